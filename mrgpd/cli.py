@@ -1,0 +1,83 @@
+"""The `mrgpd` command (CONTRACTS section 4).
+
+Each subcommand lives in `mrgpd/commands/<name>.py` with two functions:
+`add_arguments(parser)` and `run(args, cfg) -> int`. This file only registers
+them, loads the config (`--config`, repeated `--set`) and turns `InputError`
+into a one-line message and exit code 2.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import InputError, NotBuiltError
+
+# name -> (module under mrgpd.commands, one-line help)
+SUBCOMMANDS = {
+    "record": ("record", "render recorded RGB-D scenes with ground truth from the simulator"),
+    "detect": ("detect", "grasps for one scene folder or point cloud"),
+    "evaluate": ("evaluate", "offline evaluation over a folder of recorded scenes"),
+    "sim-trials": ("sim_trials", "clutter-removal grasp trials in PyBullet"),
+    "bench": ("bench", "benchmarks (bench grasp-stage: time the grasp stage on one cloud)"),
+    "train-seg": ("train_seg", "train the Mask R-CNN segmenter"),
+    "gen-grasp-data": ("gen_grasp_data", "make labelled grasp-image data for the scorer"),
+    "train-scorer": ("train_scorer", "train the CNN grasp scorer"),
+    "serve": ("serve", "the HTTP planner service"),
+    "demo": ("demo", "a short simulated trial: what `make demo` runs"),
+}
+
+
+def _load(module_name: str):
+    try:
+        return importlib.import_module(f"mrgpd.commands.{module_name}")
+    except ModuleNotFoundError as e:
+        if e.name == f"mrgpd.commands.{module_name}":
+            return None
+        raise
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mrgpd", description="MR-GPD grasp detection: Mask R-CNN + GPD.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module_name, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.add_argument("--config", default=None, help="YAML config file (see configs/default.yaml)")
+        p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                       help="override one config value, e.g. --set candidates.num_samples=200 (repeatable)")
+        module = _load(module_name)
+        if module is not None:
+            module.add_arguments(p)
+        else:
+            p.add_argument("rest", nargs=argparse.REMAINDER)
+        p.set_defaults(_module=module_name)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 2
+    module = _load(args._module)
+    if module is None:
+        print(f"mrgpd {args.command}: not built yet", file=sys.stderr)
+        return 2
+    from .config import load_config
+
+    try:
+        cfg = load_config(args.config, args.overrides)
+        return int(module.run(args, cfg) or 0)
+    except InputError as e:
+        print(f"mrgpd {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except NotBuiltError as e:
+        print(f"mrgpd {args.command}: not built yet: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,229 @@
+"""Configuration: YAML files in `configs/` loaded into typed dataclasses.
+
+The dataclass defaults below are the one source of defaults; `configs/default.yaml`
+lists the same values (a test keeps them equal). Overrides come as `a.b=value`
+strings (the CLI's `--set`); values are parsed with YAML's safe loader and then
+checked against the field's type; nothing is ever `eval`ed.
+"""
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .errors import InputError
+
+
+@dataclass
+class CameraConfig:
+    """The simulated camera (and the default intrinsics of recorded scenes)."""
+
+    width: int = 640
+    height: int = 480
+    fx: float = 540.0
+    fy: float = 540.0
+    cx: float = 320.0
+    cy: float = 240.0
+    near: float = 0.05          # m, renderer clipping planes
+    far: float = 2.0
+    depth_scale: float = 1000.0  # depth.png units per metre
+    # Default view like GIGA's side view: the angle from vertical and the
+    # distance to the workspace centre; azimuth drawn per scene.
+    polar_deg: float = 60.0
+    distance: float = 0.6
+    azimuth_deg: float = 0.0
+    randomize_view: bool = False      # jitter polar/azimuth/distance (segmentation training data)
+    polar_jitter_deg: float = 15.0
+    distance_jitter: float = 0.1
+    noise: str = "gamma"             # none | gaussian | gamma (GIGA's dex-net style noise)
+    gaussian_sigma: float = 0.001    # m
+    gamma_shape: float = 1000.0      # multiplicative Gamma noise; larger = weaker
+    correlated_sigma: float = 0.5    # px-scale correlated noise (GIGA's gp_sigma, in mm at 1 m)
+
+
+@dataclass
+class SimConfig:
+    """The PyBullet world, scenes and grasp execution."""
+
+    scene_type: str = "pile"          # pile | packed
+    objects: int = 5
+    split: str = "train"              # train | test | unseen (random_urdfs 500-999)
+    object_set: str = "meshes/objects.yaml"
+    gripper: str = "panda"
+    time_step: float = 1.0 / 240.0
+    workspace_size: float = 0.30      # m, square workspace on the table, centred at origin
+    drop_height: float = 0.2          # m, pile scenes drop objects from about this height
+    settle_max_steps: int = 2000
+    settle_speed: float = 0.005       # m/s, considered still below this
+    pregrasp_offset: float = 0.05     # m, back along the approach
+    lift_height: float = 0.10         # m
+    lift_vertical_above_deg: float = 60.0  # lift straight up when approach is further from vertical
+    success_min_gap_frac: float = 0.10     # finger gap above this fraction of max width
+    hand_speed: float = 0.15          # m/s of the free-floating hand
+
+
+@dataclass
+class PerceptionConfig:
+    """Depth to clouds: workspace crop, voxels, normals (world frame)."""
+
+    workspace_min: list = field(default_factory=lambda: [-0.2, -0.2, -0.01])
+    workspace_max: list = field(default_factory=lambda: [0.2, 0.2, 0.3])
+    voxel_size: float = 0.003         # m
+    normal_radius: float = 0.015      # m, Open3D hybrid search radius
+    normal_max_nn: int = 30
+    min_object_points: int = 30       # object clouds with fewer points are dropped
+
+
+@dataclass
+class CandidatesConfig:
+    """GPD's candidate generation (see mrgpd.candidates)."""
+
+    num_samples: int = 500
+    num_orientations: int = 8
+    num_finger_placements: int = 10
+    frame_radius: float = 0.01        # m, neighbourhood of a sample for its local frame
+    friction_deg: float = 20.0        # antipodal friction cone half-angle
+    min_points_closing: int = 6       # surface points needed in the closing region
+    approach_step: float = 0.005      # m, push-forward step
+    table_remove: bool = True
+    seed: int = 0
+
+
+@dataclass
+class DescriptorsConfig:
+    image_size: int = 60
+    channels: int = 15                # 15 (normals, depth, occupancy per view) or 3
+
+
+@dataclass
+class ScoringConfig:
+    kind: str = "cnn"                 # cnn | antipodal
+    weights: str = ""                 # empty = the weights shipped in the package
+    batch_size: int = 512
+
+
+@dataclass
+class SegmentationConfig:
+    kind: str = "maskrcnn"            # maskrcnn | oracle | geometric
+    weights: str = ""                 # empty = the weights shipped in the package
+    norm: str = "group"               # group | batch
+    input_width: int = 320            # the network runs at this resolution
+    input_height: int = 240
+    score_thresh: float = 0.5
+    mask_thresh: float = 0.5
+    # geometric segmenter (table plane + Euclidean clustering)
+    plane_distance: float = 0.005
+    cluster_eps: float = 0.01
+    cluster_min_points: int = 30
+
+
+@dataclass
+class ScreeningConfig:
+    enabled: bool = True
+    iou_i: float = 0.7                # closing-region points on the target: more than this
+    iou_j: float = 0.1                # on any other instance: less than this
+
+
+@dataclass
+class RuntimeConfig:
+    precision: str = "bf16"           # bf16 | fp32 (CPU autocast)
+    device: str = "auto"              # auto | cpu | cuda
+    threads: int = 2
+
+
+@dataclass
+class Config:
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    candidates: CandidatesConfig = field(default_factory=CandidatesConfig)
+    descriptors: DescriptorsConfig = field(default_factory=DescriptorsConfig)
+    scoring: ScoringConfig = field(default_factory=ScoringConfig)
+    segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
+    screening: ScreeningConfig = field(default_factory=ScreeningConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def save(self, path: str | Path) -> None:
+        with open(path, "w") as f:
+            yaml.safe_dump(self.to_dict(), f, sort_keys=False)
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Check `value` against the annotated type `tp`, converting int to float where harmless."""
+    if tp in (float, "float"):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp in (int, "int"):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp in (bool, "bool"):
+        if not isinstance(value, bool):
+            raise InputError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp in (str, "str"):
+        if not isinstance(value, str):
+            raise InputError(f"{where}: expected a string, got {value!r}")
+        return value
+    if tp in (list, "list"):
+        if not isinstance(value, list):
+            raise InputError(f"{where}: expected a list, got {value!r}")
+        return value
+    return value
+
+
+def _apply(obj: Any, d: dict, where: str) -> None:
+    if not isinstance(d, dict):
+        raise InputError(f"{where}: expected a mapping, got {d!r}")
+    hints = typing.get_type_hints(type(obj))
+    names = {f.name for f in dataclasses.fields(obj)}
+    for key, value in d.items():
+        if key not in names:
+            raise InputError(f"{where}: unknown key '{key}' (known: {', '.join(sorted(names))})")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            _apply(current, value, f"{where}.{key}")
+        else:
+            setattr(obj, key, _coerce(value, hints[key], f"{where}.{key}"))
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """'a.b=value' to (['a', 'b'], parsed value)."""
+    if "=" not in text:
+        raise InputError(f"--set {text!r}: expected KEY=VALUE, e.g. candidates.num_samples=200")
+    key, raw = text.split("=", 1)
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    return key.strip().split("."), value
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Defaults, then the YAML file at `path` (if any), then `a.b=value` overrides."""
+    cfg = Config()
+    if path:
+        p = Path(path)
+        if not p.exists():
+            raise InputError(f"{p}: config file not found")
+        try:
+            with open(p) as f:
+                d = yaml.safe_load(f) or {}
+        except yaml.YAMLError as e:
+            raise InputError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
+        _apply(cfg, d, str(p))
+    for text in overrides or []:
+        keys, value = parse_override(text)
+        nested: Any = value
+        for k in reversed(keys):
+            nested = {k: nested}
+        _apply(cfg, nested, f"--set {text}")
+    return cfg

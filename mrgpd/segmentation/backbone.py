@@ -1,0 +1,162 @@
+"""ResNet-50 from pre-activation bottleneck blocks, with an FPN, for torchvision's Mask R-CNN.
+
+Pre-activation (He et al. 2016, "Identity Mappings in Deep Residual Networks"): every
+step of a block is norm -> ReLU -> conv, so the residual stream between blocks is a
+clean sum and never passes through a non-linearity. Where a block changes shape, its
+projection shortcut reads the *pre-activated* input (the output of the block's first
+norm + ReLU), as in the paper's v2 networks. Because the residual stream is never
+normalised, each stage output gets its own norm + ReLU before it feeds the FPN.
+
+The norm is GroupNorm by default (we train from scratch with batches of 2, where batch
+statistics are useless; Wu & He 2018) or BatchNorm.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+from typing import Callable
+
+import torch
+from torch import nn
+from torchvision.ops import FeaturePyramidNetwork
+from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
+
+NormFactory = Callable[[int], nn.Module]
+
+#: blocks per stage of ResNet-50, and the bottleneck width of each stage
+RESNET50_LAYERS = (3, 4, 6, 3)
+RESNET50_WIDTHS = (64, 128, 256, 512)
+EXPANSION = 4
+
+
+def norm_factory(kind: str, groups: int = 32) -> NormFactory:
+    """A function channels -> norm module: 'group' (GroupNorm, `groups` groups) or 'batch'."""
+    if kind == "group":
+        return lambda channels: nn.GroupNorm(min(groups, channels), channels)
+    if kind == "batch":
+        return lambda channels: nn.BatchNorm2d(channels)
+    raise ValueError(f"segmentation.norm must be 'group' or 'batch', got {kind!r}")
+
+
+class PreActBottleneck(nn.Module):
+    """Pre-activation bottleneck: (norm, ReLU, 1x1) -> (norm, ReLU, 3x3/stride) -> (norm, ReLU, 1x1).
+
+    Input (B, in_channels, H, W); output (B, 4*width, H/stride, W/stride). The identity
+    shortcut is the raw input; a 1x1 projection (with the stride) on the pre-activated
+    input replaces it only when the channel count or resolution changes.
+    """
+
+    def __init__(self, in_channels: int, width: int, stride: int, norm: NormFactory) -> None:
+        super().__init__()
+        out_channels = width * EXPANSION
+        self.norm1 = norm(in_channels)
+        self.conv1 = nn.Conv2d(in_channels, width, 1, bias=False)
+        self.norm2 = norm(width)
+        self.conv2 = nn.Conv2d(width, width, 3, stride=stride, padding=1, bias=False)
+        self.norm3 = norm(width)
+        self.conv3 = nn.Conv2d(width, out_channels, 1, bias=False)
+        self.relu = nn.ReLU(inplace=False)
+        self.shortcut: nn.Module | None = None
+        if stride != 1 or in_channels != out_channels:
+            self.shortcut = nn.Conv2d(in_channels, out_channels, 1, stride=stride, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        pre = self.relu(self.norm1(x))
+        identity = x if self.shortcut is None else self.shortcut(pre)
+        out = self.conv1(pre)
+        out = self.conv2(self.relu(self.norm2(out)))
+        out = self.conv3(self.relu(self.norm3(out)))
+        return out + identity
+
+
+class PreActResNetStage(nn.Module):
+    """A run of bottleneck blocks; the first one carries the stride.
+
+    `forward` returns the raw residual stream (for the next stage); `tap` gives the
+    stage's norm + ReLU output for the FPN.
+    """
+
+    def __init__(self, in_channels: int, width: int, blocks: int, stride: int, norm: NormFactory) -> None:
+        super().__init__()
+        layers = [PreActBottleneck(in_channels, width, stride, norm)]
+        layers += [PreActBottleneck(width * EXPANSION, width, 1, norm) for _ in range(blocks - 1)]
+        self.blocks = nn.Sequential(*layers)
+        self.out_norm = norm(width * EXPANSION)
+        self.out_relu = nn.ReLU(inplace=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.blocks(x)
+
+    def tap(self, x: torch.Tensor) -> torch.Tensor:
+        return self.out_relu(self.out_norm(x))
+
+
+class PreActResNet(nn.Module):
+    """Pre-activation ResNet body (no classifier).
+
+    Input (B,3,H,W) normalised image; `forward` returns the four stage outputs C2..C5
+    after each stage's final norm + ReLU, at strides 4, 8, 16, 32, with
+    `stage_channels` = (256, 512, 1024, 2048) for ResNet-50.
+    """
+
+    def __init__(self, layers=RESNET50_LAYERS, widths=RESNET50_WIDTHS, norm: str = "group") -> None:
+        super().__init__()
+        make_norm = norm_factory(norm)
+        # The stem is a plain conv -> norm -> ReLU -> max-pool, as in the v2 ImageNet networks.
+        self.stem = nn.Sequential(OrderedDict(
+            conv=nn.Conv2d(3, 64, 7, stride=2, padding=3, bias=False),
+            norm=make_norm(64),
+            relu=nn.ReLU(inplace=False),
+            pool=nn.MaxPool2d(3, stride=2, padding=1),
+        ))
+        stages = []
+        in_channels = 64
+        for i, (blocks, width) in enumerate(zip(layers, widths)):
+            stages.append(PreActResNetStage(in_channels, width, blocks, 1 if i == 0 else 2, make_norm))
+            in_channels = width * EXPANSION
+        self.stages = nn.ModuleList(stages)
+        self.stage_channels = tuple(w * EXPANSION for w in widths)
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, (nn.GroupNorm, nn.BatchNorm2d)):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+        # Start each residual branch near zero (its last norm's scale sits before conv3
+        # here, so zero conv3 instead): each block begins as the identity, which is what
+        # makes training a deep net from scratch stable (Goyal et al. 2017).
+        for m in self.modules():
+            if isinstance(m, PreActBottleneck):
+                nn.init.zeros_(m.conv3.weight)
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        x = self.stem(x)
+        outs = []
+        for stage in self.stages:
+            x = stage(x)
+            outs.append(stage.tap(x))
+        return outs
+
+
+class PreActResNetFPN(nn.Module):
+    """Pre-activation ResNet-50 + FPN (P2..P5 and a max-pooled P6), for torchvision detectors.
+
+    Input (B,3,H,W); output an OrderedDict '0','1','2','3','pool' of (B, out_channels, H/s, W/s)
+    for s = 4, 8, 16, 32, 64. `out_channels` is what `torchvision.models.detection.MaskRCNN`
+    reads from its backbone.
+    """
+
+    def __init__(self, norm: str = "group", out_channels: int = 256, fpn_norm: bool = True) -> None:
+        super().__init__()
+        self.body = PreActResNet(norm=norm)
+        # GroupNorm in the FPN as well when training from scratch (Wu & He 2018).
+        fpn_norm_layer = norm_factory(norm) if fpn_norm else None
+        self.fpn = FeaturePyramidNetwork(list(self.body.stage_channels), out_channels,
+                                         extra_blocks=LastLevelMaxPool(), norm_layer=fpn_norm_layer)
+        self.out_channels = out_channels
+
+    def forward(self, x: torch.Tensor) -> "OrderedDict[str, torch.Tensor]":
+        feats = self.body(x)
+        return self.fpn(OrderedDict((str(i), f) for i, f in enumerate(feats)))
