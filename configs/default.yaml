@@ -17,7 +17,9 @@ camera:
   noise: gamma
   gaussian_sigma: 0.001
   gamma_shape: 1000.0
-  correlated_sigma: 0.5
+  gp_rate: 0.5
+  gp_sigma: 0.005
+  gp_scale: 4.0
 sim:
   scene_type: pile
   objects: 5
@@ -33,7 +35,16 @@ sim:
   lift_height: 0.1
   lift_vertical_above_deg: 60.0
   success_min_gap_frac: 0.1
-  hand_speed: 0.15
+  hand_speed: 0.1
+  hand_step: 0.002
+  open_margin: 0.02
+  solver_iterations: 150
+  object_friction: 0.8
+  table_friction: 0.6
+  pile_box_size: 0.16
+  packed_margin: 0.04
+  packed_gap: 0.004
+  packed_attempts: 12
 perception:
   workspace_min:
   - -0.2
@@ -51,15 +62,30 @@ candidates:
   num_samples: 500
   num_orientations: 8
   num_finger_placements: 10
+  approach_cone_deg: 60.0
   frame_radius: 0.01
-  friction_deg: 20.0
-  min_points_closing: 6
+  axis_radius: 0.025
+  init_bite: 0.01
   approach_step: 0.005
+  min_points_closing: 6
+  point_radius: 0.0015
   table_remove: true
+  table_distance: 0.005
+  table_min_fraction: 0.2
+  table_clearance: 0.002
+  friction_deg: 20.0
+  antipodal_min_contacts: 6
+  contact_thresh: 0.003
   seed: 0
 descriptors:
   image_size: 60
   channels: 15
+  volume_depth: 0.0
+  volume_width: 0.0
+  volume_half_height: 0.0
+  shadow_resolution: 10
+  shadow_pixel_deg: 0.25
+  dtype: uint8
 scoring:
   kind: cnn
   weights: ''
@@ -72,8 +98,18 @@ segmentation:
   input_height: 240
   score_thresh: 0.5
   mask_thresh: 0.5
+  nms_thresh: 0.5
+  max_detections: 50
+  exclusive_masks: true
+  rpn_pre_nms_top_n: 500
+  rpn_post_nms_top_n: 200
+  box_batch_size_per_image: 256
+  mask_head_channels: 256
+  mask_head_layers: 4
   plane_distance: 0.005
   cluster_eps: 0.01
+  cluster_voxel: 0.003
+  cluster_density: 5
   cluster_min_points: 30
 screening:
   enabled: true

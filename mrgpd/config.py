@@ -41,8 +41,10 @@ class CameraConfig:
     distance_jitter: float = 0.1
     noise: str = "gamma"             # none | gaussian | gamma (GIGA's dex-net style noise)
     gaussian_sigma: float = 0.001    # m
-    gamma_shape: float = 1000.0      # multiplicative Gamma noise; larger = weaker
-    correlated_sigma: float = 0.5    # px-scale correlated noise (GIGA's gp_sigma, in mm at 1 m)
+    gamma_shape: float = 1000.0      # multiplicative Gamma(k, 1/k) noise per image; larger = weaker
+    gp_rate: float = 0.5             # probability of adding GIGA's correlated noise to an image
+    gp_sigma: float = 0.005          # m, std of the correlated noise
+    gp_scale: float = 4.0            # the correlated noise grid is this many times coarser than the image
 
 
 @dataclass
@@ -63,7 +65,16 @@ class SimConfig:
     lift_height: float = 0.10         # m
     lift_vertical_above_deg: float = 60.0  # lift straight up when approach is further from vertical
     success_min_gap_frac: float = 0.10     # finger gap above this fraction of max width
-    hand_speed: float = 0.15          # m/s of the free-floating hand
+    hand_speed: float = 0.10          # m/s of the free-floating hand
+    hand_step: float = 0.002          # m between waypoints of a hand motion
+    open_margin: float = 0.02         # m, fingers open to the grasp width plus this (capped at max)
+    solver_iterations: int = 150
+    object_friction: float = 0.8
+    table_friction: float = 0.6
+    pile_box_size: float = 0.16       # m, inner side of the box the pile is dropped into
+    packed_margin: float = 0.04       # m, packed object centres stay this far inside the workspace
+    packed_gap: float = 0.004         # m, minimum gap between packed objects
+    packed_attempts: int = 12         # placement tries per object (as GIGA)
 
 
 @dataclass
@@ -83,27 +94,50 @@ class CandidatesConfig:
     """GPD's candidate generation (see mrgpd.candidates)."""
 
     num_samples: int = 500
-    num_orientations: int = 8
-    num_finger_placements: int = 10
+    num_orientations: int = 8         # hand rotations about the curvature axis, over [-90, 90) degrees
+    num_finger_placements: int = 10   # hand offsets along the closing direction
+    approach_cone_deg: float = 60.0   # approaches within this angle of the camera's line of sight (180: GPD's fan)
     frame_radius: float = 0.01        # m, neighbourhood of a sample for its local frame
-    friction_deg: float = 20.0        # antipodal friction cone half-angle
+    axis_radius: float = 0.025        # m, wider neighbourhood that picks the hand axis on flat patches
+    init_bite: float = 0.01           # m, fingertips this far past the sample before the push
+    approach_step: float = 0.005      # m, push-forward step along the approach
     min_points_closing: int = 6       # surface points needed in the closing region
-    approach_step: float = 0.005      # m, push-forward step
-    table_remove: bool = True
+    point_radius: float = 0.0015      # m, each observed point is a solid of this radius for collision
+    table_remove: bool = True         # find the table plane (RANSAC) in scene clouds and drop it
+    table_distance: float = 0.005     # m, RANSAC inlier distance of the table plane
+    table_min_fraction: float = 0.2   # the plane must hold this fraction of the points to be a table
+    table_clearance: float = 0.002    # m, the hand must stay this far above the table plane
+    friction_deg: float = 20.0        # antipodal friction cone half-angle
+    antipodal_min_contacts: int = 6   # contact points needed on each finger (GPD: 6)
+    contact_thresh: float = 0.003     # m, contact zone depth behind each finger's first contact
     seed: int = 0
 
 
 @dataclass
 class DescriptorsConfig:
+    """GPD's grasp images (see mrgpd.descriptors.grasp_images)."""
+
     image_size: int = 60
-    channels: int = 15                # 15 (normals, depth, occupancy per view) or 3
+    channels: int = 15                # 15 (normals, depth, occluded space per view) or 3 (normals, one view)
+    # Image volume in the hand frame; 0 = derived from the gripper as GPD's defaults are:
+    # depth = finger depth + 1 cm (from the hand base), width = max opening + 2 fingers,
+    # half-height = hand height.
+    volume_depth: float = 0.0         # m, along the approach from the hand base
+    volume_width: float = 0.0         # m, along the closing direction, centred
+    volume_half_height: float = 0.0   # m, half extent along the hand axis
+    shadow_resolution: int = 10       # occluded-space grid cells per volume axis
+    shadow_pixel_deg: float = 0.25    # angular bin of the z-buffer built from the cloud
+    dtype: str = "uint8"              # uint8 (0..255, GPD's storage) | float32 (0..1)
 
 
 @dataclass
 class ScoringConfig:
+    """Grasp scoring (see mrgpd.scoring)."""
+
     kind: str = "cnn"                 # cnn | antipodal
     weights: str = ""                 # empty = the weights shipped in the package
-    batch_size: int = 512
+    batch_size: int = 512             # images per forward pass
+    # kind=antipodal takes its friction cone and contact counts from the candidates section.
 
 
 @dataclass
@@ -115,10 +149,20 @@ class SegmentationConfig:
     input_height: int = 240
     score_thresh: float = 0.5
     mask_thresh: float = 0.5
+    nms_thresh: float = 0.5           # per-class box NMS of the detections
+    max_detections: int = 50
+    exclusive_masks: bool = True      # each pixel to the best-scored mask only
+    rpn_pre_nms_top_n: int = 500      # proposals per level before NMS, at inference
+    rpn_post_nms_top_n: int = 200     # proposals kept after NMS, at inference
+    box_batch_size_per_image: int = 256  # sampled RoIs per training image
+    mask_head_channels: int = 256     # mask head: layers x (3x3 conv, GroupNorm, ReLU)
+    mask_head_layers: int = 4
     # geometric segmenter (table plane + Euclidean clustering)
-    plane_distance: float = 0.005
-    cluster_eps: float = 0.01
-    cluster_min_points: int = 30
+    plane_distance: float = 0.005     # m, RANSAC inlier distance of the table plane
+    cluster_eps: float = 0.01         # m, DBSCAN neighbourhood radius
+    cluster_voxel: float = 0.003      # m, points are clustered as voxel centroids of this size
+    cluster_density: int = 5          # DBSCAN min_points (voxels within cluster_eps)
+    cluster_min_points: int = 30      # clusters with fewer points are dropped
 
 
 @dataclass

@@ -123,6 +123,56 @@ def parse_objects(data, source: str) -> list[ObjectInfo]:
     return objects
 
 
+def _decode_color(bgr: np.ndarray, source: str) -> np.ndarray:
+    if bgr.dtype != np.uint8:
+        raise InputError(f"{source}: colour must be 8-bit, got {bgr.dtype}")
+    if bgr.ndim == 2:
+        bgr = cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)
+    elif bgr.shape[2] == 4:
+        bgr = cv2.cvtColor(bgr, cv2.COLOR_BGRA2BGR)
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+def build_frame(bgr: np.ndarray, depth_raw: np.ndarray, camera: dict, names: dict[str, str],
+                instances: np.ndarray | None = None, objects: list[ObjectInfo] | None = None,
+                name: str = "") -> RGBDFrame:
+    """Validate decoded images + camera.json content into an `RGBDFrame`.
+
+    `names` maps 'color', 'depth', 'camera', 'instances', 'scene' to what error messages call them
+    (file paths for a scene folder, request fields for the service).
+    """
+    intr, depth_scale, T_world_camera = parse_camera(camera, names["camera"])
+    color = _decode_color(bgr, names["color"])
+    depth_m = decode_depth(depth_raw, depth_scale, names["depth"])
+    if color.shape[:2] != depth_m.shape:
+        raise InputError(f"{names['scene']}: colour is {color.shape[1]}x{color.shape[0]} but depth is "
+                         f"{depth_m.shape[1]}x{depth_m.shape[0]}")
+    if (intr.width, intr.height) != (depth_m.shape[1], depth_m.shape[0]):
+        raise InputError(f"{names['camera']}: width x height {intr.width}x{intr.height} does not match the "
+                         f"{depth_m.shape[1]}x{depth_m.shape[0]} images")
+    if instances is not None:
+        if instances.dtype not in (np.uint16, np.uint8) or instances.ndim != 2:
+            raise InputError(f"{names['instances']}: expected a single-channel 16-bit instance-id PNG")
+        if instances.shape != depth_m.shape:
+            raise InputError(f"{names['instances']}: size {instances.shape[1]}x{instances.shape[0]} differs "
+                             "from the depth image")
+        instances = instances.astype(np.uint16)
+        if objects:
+            known = {o.instance_id for o in objects}
+            unknown = sorted(set(np.unique(instances).tolist()) - known - {0})
+            if unknown:
+                raise InputError(f"{names['instances']}: instance ids {unknown} have no entry in objects.json")
+    return RGBDFrame(color, depth_m, intr, T_world_camera, instances, objects or [], name=name)
+
+
+def decode_png(data: bytes, source: str) -> np.ndarray:
+    """PNG bytes to an array with its bit depth kept."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(f"{source}: not a readable PNG image")
+    return img
+
+
 def read_scene(path: str | Path) -> RGBDFrame:
     """Read a recorded scene folder (CONTRACTS section 2) into an `RGBDFrame`."""
     root = Path(path)
@@ -130,47 +180,16 @@ def read_scene(path: str | Path) -> RGBDFrame:
         raise InputError(f"{root}: scene folder not found")
     if not root.is_dir():
         raise InputError(f"{root}: expected a scene folder (color.png, depth.png, camera.json)")
-    cam_path = root / "camera.json"
-    intr, depth_scale, T_world_camera = parse_camera(_read_json(cam_path), str(cam_path))
-
-    color_path = root / "color.png"
+    cam_path, color_path, depth_path = root / "camera.json", root / "color.png", root / "depth.png"
+    inst_path, obj_path = root / "instances.png", root / "objects.json"
+    camera = _read_json(cam_path)
     bgr = _read_image(color_path, cv2.IMREAD_UNCHANGED)
-    if bgr.dtype != np.uint8:
-        raise InputError(f"{color_path}: colour must be 8-bit, got {bgr.dtype}")
-    if bgr.ndim == 2:
-        bgr = cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)
-    elif bgr.shape[2] == 4:
-        bgr = cv2.cvtColor(bgr, cv2.COLOR_BGRA2BGR)
-    color = np.ascontiguousarray(bgr[:, :, ::-1])
-
-    depth_path = root / "depth.png"
-    depth_m = decode_depth(_read_image(depth_path, cv2.IMREAD_UNCHANGED), depth_scale, str(depth_path))
-    if color.shape[:2] != depth_m.shape:
-        raise InputError(f"{root}: color.png is {color.shape[1]}x{color.shape[0]} but depth.png is "
-                         f"{depth_m.shape[1]}x{depth_m.shape[0]}")
-    if (intr.width, intr.height) != (depth_m.shape[1], depth_m.shape[0]):
-        raise InputError(f"{cam_path}: width x height {intr.width}x{intr.height} does not match the "
-                         f"{depth_m.shape[1]}x{depth_m.shape[0]} images")
-
-    instances = None
-    inst_path = root / "instances.png"
-    if inst_path.exists():
-        instances = _read_image(inst_path, cv2.IMREAD_UNCHANGED)
-        if instances.dtype not in (np.uint16, np.uint8) or instances.ndim != 2:
-            raise InputError(f"{inst_path}: expected a single-channel 16-bit instance-id PNG")
-        if instances.shape != depth_m.shape:
-            raise InputError(f"{inst_path}: size {instances.shape[1]}x{instances.shape[0]} differs from depth.png")
-        instances = instances.astype(np.uint16)
-    objects: list[ObjectInfo] = []
-    obj_path = root / "objects.json"
-    if obj_path.exists():
-        objects = parse_objects(_read_json(obj_path), str(obj_path))
-        if instances is not None:
-            known = {o.instance_id for o in objects}
-            unknown = sorted(set(np.unique(instances).tolist()) - known - {0})
-            if unknown:
-                raise InputError(f"{inst_path}: instance ids {unknown} have no entry in objects.json")
-    return RGBDFrame(color, depth_m, intr, T_world_camera, instances, objects, name=root.name)
+    depth_raw = _read_image(depth_path, cv2.IMREAD_UNCHANGED)
+    instances = _read_image(inst_path, cv2.IMREAD_UNCHANGED) if inst_path.exists() else None
+    objects = parse_objects(_read_json(obj_path), str(obj_path)) if obj_path.exists() else []
+    names = {"color": str(color_path), "depth": str(depth_path), "camera": str(cam_path),
+             "instances": str(inst_path), "scene": str(root)}
+    return build_frame(bgr, depth_raw, camera, names, instances, objects, name=root.name)
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:

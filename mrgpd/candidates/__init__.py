@@ -1,0 +1,12 @@
+"""Grasp candidates, as GPD's candidate/ folder: sampling, local frames, hand search,
+collision (python-fcl) and the antipodal test."""
+from .antipodal import AntipodalResult, antipodal_test
+from .collision import SceneCollider, hand_boxes
+from .generate import CandidateInput, generate_candidates, prepare_candidates, search_candidates
+from .hand_search import HandSearchResult, hand_search
+from .local_frame import LocalFrames, local_frames
+from .sampling import find_table_plane, sample_indices
+
+__all__ = ["AntipodalResult", "antipodal_test", "SceneCollider", "hand_boxes", "CandidateInput",
+           "generate_candidates", "prepare_candidates", "search_candidates", "HandSearchResult", "hand_search",
+           "LocalFrames", "local_frames", "find_table_plane", "sample_indices"]

@@ -1,0 +1,304 @@
+"""GPD's hand search (candidate/hand_search + finger_hand), vectorised.
+
+For every sample frame and every rotation about its curvature axis, the open hand is
+slid across the closing direction (finger placements) with its fingertips
+`init_bite` past the sample; a placement is kept when its fingers and palm are free
+of points, then the hand is pushed forward along the approach in `approach_step`
+steps until a finger or the palm would touch a point or the table, and the closing
+region between the fingers must hold at least `min_points_closing` points. The
+width is the extent of those points along the closing direction; the hand is
+re-centred on them when its fingers stay free there.
+
+All hypotheses (samples x orientations x placements) are evaluated at once with
+numpy over (point, placement) arrays reduced per hypothesis; samples go in chunks
+only to bound memory. Every observed point is a ball of `cfg.point_radius`, as in
+the FCL check that follows (mrgpd.candidates.collision).
+
+Hypothesis frame: origin at the sample, columns (X, Y, Z) = (axis, closing,
+approach), Z = -(cos t * normal + sin t * binormal), Y = cos t * binormal - sin t * normal.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..config import CandidatesConfig
+from ..gripper import GripperGeometry
+from .local_frame import LocalFrames, ball_pairs
+
+_INF = np.float32(np.inf)
+
+
+@dataclass(frozen=True)
+class HandSearchResult:
+    """Hands found: poses (M,4,4) `T_frame_grasp` (CONTRACTS section 3), widths (M,) m,
+    sample (M,) index into the frames, orientation (M,) index, closing_points (M,) count."""
+
+    poses: np.ndarray
+    widths: np.ndarray
+    sample: np.ndarray
+    orientation: np.ndarray
+    closing_points: np.ndarray
+
+    @classmethod
+    def empty(cls) -> "HandSearchResult":
+        return cls(np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))
+
+    def __len__(self) -> int:
+        return len(self.widths)
+
+
+def orientation_angles(num_orientations: int) -> np.ndarray:
+    """GPD's rotations about the curvature axis: num_orientations angles over [-pi/2, pi/2)."""
+    return np.linspace(-np.pi / 2, np.pi / 2, num_orientations + 1)[:-1]
+
+
+@dataclass(frozen=True)
+class HandFrames:
+    """The frames hands are rotated in: F rows of (origin, normal, binormal, axis), each (F,3),
+    with `angles` (F,O) about the axis and `angle_ok` (F,O); `sample` (F,) the sample's row."""
+
+    origins: np.ndarray
+    normal: np.ndarray
+    binormal: np.ndarray
+    axis: np.ndarray
+    angles: np.ndarray
+    angle_ok: np.ndarray
+    sample: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.origins)
+
+    def subset(self, keep) -> "HandFrames":
+        return HandFrames(*(getattr(self, f)[keep] for f in
+                            ("origins", "normal", "binormal", "axis", "angles", "angle_ok", "sample")))
+
+
+def hand_frames(frames: LocalFrames, num_orientations: int, viewpoint: np.ndarray | None = None,
+                approach_cone_deg: float = 180.0) -> HandFrames:
+    """Rotations to try at each sample.
+
+    Curved samples: num_orientations angles about the curvature axis. Flat samples (see
+    LocalFrames.flat): half about the axis and half about the binormal, since either may
+    run along the face's edges. Without a viewpoint the angles are GPD's, over [-90, 90)
+    degrees from the inward normal. With one, they are spread evenly over the part of that
+    range whose approach lies within `approach_cone_deg` of the camera's line of sight to
+    the sample: a hand approaching from where the camera could not see would push its
+    fingers into unseen geometry. Rows with no such angle are dropped.
+    """
+    O = num_orientations
+    flat = frames.flat
+    rows = np.concatenate([np.arange(len(frames)), np.flatnonzero(flat)])
+    second = np.r_[np.zeros(len(frames), bool), np.ones(int(flat.sum()), bool)]
+    n = frames.normal[rows]
+    b = np.where(second[:, None], -frames.axis[rows], frames.binormal[rows])
+    a = np.where(second[:, None], frames.binormal[rows], frames.axis[rows])
+    count = np.where(flat[rows], max(O // 2, 1), O)
+    k = np.arange(O)[None, :]
+    ok = k < count[:, None]
+    if viewpoint is None or approach_cone_deg >= 180.0:
+        lo = np.full(len(rows), -np.pi / 2)
+        angles = lo[:, None] + k * (np.pi / count[:, None])
+    else:
+        # Approach Z(t) = -(cos t n + sin t b); its cosine with the line of sight v is
+        # A cos(t - t*), so the cone is |t - t*| <= arccos(cos(cone) / A).
+        v = frames.origins[rows] - np.asarray(viewpoint, dtype=np.float64)
+        v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+        nv, bv = np.einsum("ij,ij->i", n, v), np.einsum("ij,ij->i", b, v)
+        A = np.hypot(nv, bv)
+        t_star = np.arctan2(-bv, -nv)
+        cos_c = np.cos(np.deg2rad(approach_cone_deg))
+        half = np.arccos(np.clip(cos_c / np.maximum(A, 1e-12), -1.0, 1.0))
+        lo = np.maximum(t_star - half, -np.pi / 2)
+        hi = np.minimum(t_star + half, np.pi / 2)
+        reach = (A > cos_c) & (hi > lo)
+        angles = lo[:, None] + (k + 0.5) * ((hi - lo) / count)[:, None]
+        ok &= reach[:, None]
+    keep = ok.any(axis=1) & frames.valid[rows]
+    return HandFrames(frames.origins[rows], n, b, a, angles, ok, rows).subset(keep)
+
+
+def hypothesis_rotations(frames: HandFrames) -> np.ndarray:
+    """(F,O,3,3) rotations with columns (X, Y, Z) = (axis, closing, approach) per frame and angle."""
+    c, s = np.cos(frames.angles)[:, :, None], np.sin(frames.angles)[:, :, None]
+    n, b = frames.normal[:, None, :], frames.binormal[:, None, :]
+    Z = -(c * n + s * b)
+    Y = c * b - s * n
+    X = np.cross(Y, Z)
+    return np.stack([X, Y, Z], axis=-1)
+
+
+def search_radius(gripper: GripperGeometry, cfg: CandidatesConfig) -> float:
+    """Radius (m) around a sample that holds every point any hand hypothesis can touch."""
+    r = cfg.point_radius
+    W, ft, fd, pd = gripper.max_width, gripper.finger_thickness, gripper.finger_depth, gripper.palm_depth
+    y = W + ft + r
+    z = max(gripper.finger_depth + r, fd + pd - cfg.init_bite + r)
+    x = max(gripper.palm_height, gripper.hand_height) / 2 + r
+    return float(np.sqrt(x * x + y * y + z * z))
+
+
+def _table_limit(plane, origins, R, centres_y, cfg, gripper):
+    """Largest fingertip depth t (H,P) keeping fingers and palm `table_clearance` above the plane;
+    -inf where even t = init_bite is too low. origins (H,3), R (H,3,3), centres_y (H,P)."""
+    if plane is None:
+        return np.full(centres_y.shape, np.inf)
+    nt, d0 = plane[:3], plane[3]
+    ds = (origins @ nt + d0)[:, None]
+    k = np.einsum("hij,i->hj", R, nt)  # plane normal in hypothesis coordinates (H,3)
+    kx, ky, kz = k[:, 0:1], k[:, 1:2], k[:, 2:3]
+    W, ft, fd, pd = gripper.max_width, gripper.finger_thickness, gripper.finger_depth, gripper.palm_depth
+    boxes = [  # (centre y offset from placement, centre z at t = 0, half extents)
+        (-(W / 2 + ft / 2), -fd / 2, (gripper.hand_height / 2, ft / 2, fd / 2)),
+        (+(W / 2 + ft / 2), -fd / 2, (gripper.hand_height / 2, ft / 2, fd / 2)),
+        (0.0, -fd - pd / 2, (gripper.palm_height / 2, W / 2 + ft, pd / 2)),
+    ]
+    limit = np.full(centres_y.shape, np.inf)
+    for off_y, cz, (hx, hy, hz) in boxes:  # three boxes, each vectorised over all hypotheses
+        m0 = ds + ky * (centres_y + off_y) + kz * cz - np.abs(kx) * hx - np.abs(ky) * hy - np.abs(kz) * hz
+        m0 = m0 - cfg.table_clearance
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lim = np.where(kz < 0, m0 / -kz, np.where(m0 + kz * cfg.init_bite >= 0, np.inf, -np.inf))
+        limit = np.minimum(limit, lim)
+    return limit
+
+
+def hand_search(frames: LocalFrames, points: np.ndarray, gripper: GripperGeometry, cfg: CandidatesConfig,
+                tree: cKDTree | None = None, table_plane: np.ndarray | None = None,
+                viewpoint: np.ndarray | None = None, workers: int = 1, chunk: int = 96) -> HandSearchResult:
+    """Hands around each valid frame against the obstacle `points` (N,3), same frame as the frames.
+
+    table_plane: (4,) plane the hand must stay above (see sampling.find_table_plane) or None.
+    viewpoint: (3,) camera position, for the approach cone (see hand_frames), or None.
+    Returns at most one hand per (frame, orientation), like GPD.
+    """
+    hf = hand_frames(frames, cfg.num_orientations, viewpoint, cfg.approach_cone_deg)
+    if len(hf) == 0 or len(points) == 0:
+        return HandSearchResult.empty()
+    tree = cKDTree(points) if tree is None else tree
+    radius = search_radius(gripper, cfg)
+    parts = []
+    for start in range(0, len(hf), chunk):  # chunks bound memory; each chunk is fully vectorised
+        sel = np.arange(start, min(start + chunk, len(hf)))
+        res = _search_chunk(hf.subset(sel), points, tree, radius, gripper, cfg, table_plane, workers)
+        if res is not None:
+            res["sample"] = hf.sample[sel[res["sample"]]]
+            parts.append(res)
+    if not parts:
+        return HandSearchResult.empty()
+    cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return HandSearchResult(cat["poses"], cat["widths"], cat["sample"], cat["orientation"], cat["closing_points"])
+
+
+def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_plane, workers):
+    S, O, P = len(frames), frames.angles.shape[1], cfg.num_finger_placements
+    r = cfg.point_radius
+    W, ft, fd, pd = gripper.max_width, gripper.finger_thickness, gripper.finger_depth, gripper.palm_depth
+    t0, step = cfg.init_bite, cfg.approach_step
+
+    owner, idx = ball_pairs(tree, frames.origins, radius, workers)
+    d = points[idx] - frames.origins[owner]
+    x = np.einsum("ij,ij->i", d, frames.axis[owner])
+    keep = np.abs(x) <= gripper.palm_height / 2 + r  # X is the rotation axis: one crop for all angles
+    owner, d, x = owner[keep], d[keep], x[keep]
+    if len(owner) == 0:
+        return None
+    u = np.einsum("ij,ij->i", d, frames.normal[owner])
+    v = np.einsum("ij,ij->i", d, frames.binormal[owner])
+    c, s = np.cos(frames.angles)[owner], np.sin(frames.angles)[owner]
+    z_all = -(u[:, None] * c + v[:, None] * s)  # (Lp,O)
+    y_all = v[:, None] * c - u[:, None] * s
+    # Angle-major order, h = angle * S + sample: pairs come grouped by sample, so each
+    # hypothesis's points form one contiguous segment (for reduceat) after a transpose.
+    yy = np.ascontiguousarray(y_all.T, dtype=np.float32).ravel()
+    zz = np.ascontiguousarray(z_all.T, dtype=np.float32).ravel()
+    xs = np.tile(np.abs(x) <= gripper.hand_height / 2 + r, O)
+    hh = (np.arange(O)[:, None] * S + owner[None, :]).ravel()
+    ok_all = frames.angle_ok[owner].T.ravel()
+    m = ok_all & (np.abs(yy) <= W + ft + r) & (zz >= t0 - fd - pd - r) & (zz <= fd + r)
+    yy, zz, xs, hh = yy[m], zz[m], xs[m], hh[m]
+    if len(hh) == 0:
+        return None
+    starts = np.flatnonzero(np.r_[True, hh[1:] != hh[:-1]])
+    hyp = hh[starts]                          # (H,) hypothesis ids that have points
+    seg = np.repeat(np.arange(len(hyp)), np.diff(np.r_[starts, len(hh)]))
+
+    # (P,L) layout: each placement's row is contiguous, so the per-hypothesis reductions
+    # (reduceat along axis 1) run over contiguous memory.
+    cy = np.linspace(-W / 2, W / 2, P + 2)[1:-1].astype(np.float32)  # placements (P,)
+    ady = np.abs(yy[None, :] - cy[:, None])
+    finger = (ady >= np.float32(W / 2 - r)) & (ady <= np.float32(W / 2 + ft + r))
+    finger &= xs[None, :]
+    palm = ady <= np.float32(W / 2 + ft + r)
+    # Hand volume at the start (fingertips at t0) and what the push can run into, per point.
+    z_fing0 = (zz >= t0 - fd - r) & (zz <= t0 + r)
+    z_palm0 = (zz >= t0 - fd - pd - r) & (zz <= t0 - fd + r)
+    blocked = (finger & z_fing0) | (palm & z_palm0)
+    blocked0 = np.logical_or.reduceat(blocked, starts, axis=1).T
+    del blocked
+    stop_f = np.where(zz > t0 + r, zz - np.float32(r), _INF)          # tip depth at finger contact
+    stop_p = np.where(zz > t0 - fd + r, zz + np.float32(fd - r), _INF)  # tip depth at palm contact
+    lim = np.where(finger, stop_f[None, :], _INF)
+    np.minimum(lim, np.where(palm, stop_p[None, :], _INF), out=lim)
+    lim = np.minimum.reduceat(lim, starts, axis=1).T.astype(np.float64)  # (H,P)
+    del palm
+
+    s_idx, o_idx = hyp % S, hyp // S
+    R_all = hypothesis_rotations(frames)  # (S,O,3,3)
+    R = R_all[s_idx, o_idx]
+    origins = frames.origins[s_idx]
+    lim = np.minimum(lim, fd)
+    lim = np.minimum(lim, _table_limit(table_plane, origins, R, np.broadcast_to(cy, lim.shape), cfg, gripper))
+    ok = ~blocked0 & (lim >= t0)
+    t_fin = np.where(ok, t0 + np.floor((lim - t0) / step + 1e-9) * step, t0).astype(np.float32)
+
+    tf = t_fin.T[:, seg]  # (P,L) fingertip depth of each point's hypothesis
+    close = ady < np.float32(W / 2 - r)
+    close &= xs[None, :]
+    close &= zz[None, :] >= tf - np.float32(fd)
+    close &= zz[None, :] <= tf
+    del tf, ady, finger
+    n_close = np.add.reduceat(close.astype(np.float32), starts, axis=1).T.astype(np.int64)
+    y_lo = np.minimum.reduceat(np.where(close, yy[None, :], _INF), starts, axis=1).T
+    y_hi = np.maximum.reduceat(np.where(close, yy[None, :], -_INF), starts, axis=1).T
+    ok &= n_close >= cfg.min_points_closing
+    del close
+    if not np.any(ok):
+        return None
+
+    # One placement per hypothesis: the feasible one best centred on its closing points.
+    mid = (y_lo + y_hi) / 2
+    off = np.where(ok, np.abs(mid - cy[None, :]), np.inf)
+    best = np.argmin(off, axis=1)
+    has = np.isfinite(off[np.arange(len(hyp)), best])
+    rows = np.flatnonzero(has)
+    best = best[rows]
+    c_best = cy[best].astype(np.float64)
+    t_best = t_fin[rows, best].astype(np.float64)
+    mid_best = mid[rows, best].astype(np.float64)
+    width = np.clip((y_hi - y_lo)[rows, best].astype(np.float64), gripper.min_width, W)
+    n_best = n_close[rows, best]
+
+    # Re-centre on the closing points where fingers, palm and table allow it.
+    sub = np.full(len(hyp), -1)
+    sub[rows] = np.arange(len(rows))
+    pick = sub[seg] >= 0
+    ps = sub[seg[pick]]
+    ady_c = np.abs(yy[pick] - mid_best[ps])
+    zc, tc = zz[pick], t_best[ps]
+    hit = (((ady_c >= W / 2 - r) & (ady_c <= W / 2 + ft + r) & xs[pick] & (zc >= tc - fd - r) & (zc <= tc + r))
+           | ((ady_c <= W / 2 + ft + r) & (zc >= tc - fd - pd - r) & (zc <= tc - fd + r)))
+    moved_hit = np.bincount(ps, weights=hit, minlength=len(rows)) > 0
+    table_ok = _table_limit(table_plane, origins[rows], R[rows], mid_best[:, None], cfg, gripper)[:, 0] >= t_best
+    recentre = ~moved_hit & table_ok
+    y_c = np.where(recentre, mid_best, c_best)
+
+    Rr = R[rows]
+    T = np.zeros((len(rows), 4, 4))
+    T[:, :3, :3] = Rr
+    T[:, :3, 3] = origins[rows] + Rr[:, :, 1] * y_c[:, None] + Rr[:, :, 2] * (t_best - fd / 2)[:, None]
+    T[:, 3, 3] = 1.0
+    return {"poses": T, "widths": width, "sample": s_idx[rows], "orientation": o_idx[rows],
+            "closing_points": n_best.astype(np.int64)}

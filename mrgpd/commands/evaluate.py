@@ -1,0 +1,40 @@
+"""`mrgpd evaluate DATASET --json OUT [--vis DIR]`: offline evaluation over recorded scenes."""
+from __future__ import annotations
+
+from .common import write_json
+
+
+def add_arguments(p) -> None:
+    p.add_argument("dataset", help="a folder of recorded scene folders (or one scene folder)")
+    p.add_argument("--json", required=True)
+    p.add_argument("--vis", default=None, help="write one picture per scene into this folder")
+    p.add_argument("--segmenter", choices=("maskrcnn", "oracle", "geometric"), default=None)
+    p.add_argument("--no-screening", action="store_true")
+    p.add_argument("--limit", type=int, default=0, help="evaluate only the first N scenes")
+
+
+def run(args, cfg) -> int:
+    from tqdm import tqdm
+
+    from .. import io
+    from ..eval.offline import evaluate_scenes
+    from ..pipeline import GraspPipeline
+
+    if args.segmenter:
+        cfg.segmentation.kind = args.segmenter
+    if args.no_screening:
+        cfg.screening.enabled = False
+    scenes = io.list_scenes(args.dataset)
+    if args.limit > 0:
+        scenes = scenes[:args.limit]
+    pipeline = GraspPipeline(cfg)
+    bar = tqdm(total=len(scenes), desc="scenes", unit="scene")
+    doc = evaluate_scenes(scenes, cfg, pipeline, args.vis, progress=lambda: bar.update(1))
+    bar.close()
+    doc["config"] = cfg.to_dict()
+    write_json(args.json, doc)
+    s, g = doc["segmentation"], doc["grasps"]
+    print(f"scenes {doc['scenes']}  mask AP {s.get('mask_ap')}  AP50 {s.get('mask_ap50')}  "
+          f"precision {s.get('precision')}  recall {s.get('recall')}")
+    print(f"grasps: top-1 success {g['top1_success']}  AP {g['ap']}  collision-free {g['collision_free']}")
+    return 0

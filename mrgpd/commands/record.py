@@ -1,0 +1,33 @@
+"""`mrgpd record`: render recorded RGB-D scenes with ground truth from the simulator."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--out", required=True, help="output dataset folder (one scene folder per scene)")
+    parser.add_argument("--scenes", type=int, default=20, help="number of scenes")
+    parser.add_argument("--scene-type", choices=["pile", "packed"], default="pile")
+    parser.add_argument("--objects", type=int, default=5, help="objects per scene")
+    parser.add_argument("--seed", type=int, default=0, help="base seed (scene i gets its own derived seed)")
+    parser.add_argument("--split", default="train",
+                        help="train | test | unseen | random_train, or several joined with '+'")
+    parser.add_argument("--json", default=None, metavar="PATH", help="write a summary JSON here")
+
+
+def run(args, cfg) -> int:
+    from ..sim.record import record_scenes
+
+    t0 = time.perf_counter()
+    paths = record_scenes(args.out, args.scenes, args.scene_type, args.objects, args.seed, args.split, cfg)
+    seconds = time.perf_counter() - t0
+    summary = {"out": str(Path(args.out)), "scenes": len(paths), "scene_type": args.scene_type,
+               "objects": args.objects, "seed": args.seed, "split": args.split, "seconds": round(seconds, 3),
+               "config": cfg.to_dict()}
+    print(f"recorded {len(paths)} scenes to {args.out} in {seconds:.1f} s")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(summary, indent=1))
+    return 0

@@ -1,0 +1,23 @@
+"""`mrgpd serve --host 127.0.0.1 --port 8080`: the planner service (CONTRACTS section 6)."""
+from __future__ import annotations
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8080)
+
+
+def run(args, cfg) -> int:
+    from ..service import GraspService, make_server
+
+    service = GraspService(cfg)
+    server = make_server(service, args.host, args.port)
+    print(f"mrgpd serve: listening on http://{args.host}:{server.server_address[1]} "
+          "(POST /v1/grasps, GET /v1/health, GET /openapi.json)", flush=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+    return 0

@@ -1,0 +1,62 @@
+"""`mrgpd train-scorer`: train the CNN grasp scorer on `gen-grasp-data` shards.
+
+Writes runs/... (log.jsonl, last.ckpt, best_fp16.pt, report.json) and copies the best
+fp16 weights to mrgpd/weights/ (or --weights-out), where `load_scorer` finds them.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..errors import InputError
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--data", required=True, help="folder of shard_*.npz (from mrgpd gen-grasp-data)")
+    parser.add_argument("--out", default="runs/scorer", help="run folder (checkpoints, log)")
+    parser.add_argument("--epochs", type=int, default=40, help="total epochs (a resumed run continues to this)")
+    parser.add_argument("--batch-size", type=int, default=128)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--resume", default=None, metavar="CKPT", help="continue from a last.ckpt")
+    parser.add_argument("--time-limit", type=float, default=0.0, metavar="MIN",
+                        help="stop after the epoch that passes this many minutes (0 = none)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--weights-out", default=None,
+                        help="where the fp16 weights go (default: the shipped mrgpd/weights/ file)")
+    parser.add_argument("--json", default=None, metavar="PATH", help="also write the report JSON here")
+
+
+def run(args, cfg) -> int:
+    import torch
+
+    from ..scoring.cnn import default_weights_path, pick_device
+    from ..scoring.dataset import load_shards
+    from ..scoring.train import TrainSettings, train_scorer
+    from .common import write_json
+
+    if args.epochs < 1 or args.batch_size < 1 or args.threads < 1:
+        raise InputError("--epochs, --batch-size and --threads must be at least 1")
+    if not args.lr > 0:
+        raise InputError(f"--lr: must be positive, got {args.lr}")
+    torch.set_num_threads(args.threads)
+    data = load_shards(args.data)
+    C, S = data["images"].shape[1:3]
+    if (C, S) != (cfg.descriptors.channels, cfg.descriptors.image_size):
+        raise InputError(f"{args.data}: images are {C}-channel {S}px, config wants descriptors.channels="
+                         f"{cfg.descriptors.channels}, descriptors.image_size={cfg.descriptors.image_size}")
+    summary_path = Path(args.data) / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    summary.pop("config", None)
+    settings = TrainSettings(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                             precision=cfg.runtime.precision, time_limit_s=60.0 * args.time_limit)
+    weights_out = Path(args.weights_out) if args.weights_out else default_weights_path(C)
+    device = pick_device(cfg.runtime.device)
+    print(f"training on {len(data['labels'])} samples ({int(data['labels'].sum())} positive) from {args.data}, "
+          f"{device.type}, {cfg.runtime.precision}")
+    report = train_scorer(data, args.out, settings, weights_out, args.resume, device, summary)
+    b = report["best"]
+    print(f"held-out accuracy {b['accuracy']:.3f}, precision {b['precision']:.3f}, recall {b['recall']:.3f} "
+          f"(epoch {b.get('epoch')}, {b.get('n')} samples); weights: {weights_out}")
+    if args.json:
+        write_json(args.json, report)
+    return 0

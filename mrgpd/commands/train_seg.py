@@ -1,0 +1,62 @@
+"""`mrgpd train-seg`: train the Mask R-CNN segmenter (from scratch or resumed) and export its weights."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from ..errors import InputError
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--data", action="append", default=[], metavar="DIR",
+                   help="dataset folder of recorded scenes (repeatable)")
+    p.add_argument("--coco", default=None, metavar="FILE.json", help="COCO instance annotations (e.g. labelme2coco)")
+    p.add_argument("--images", default=None, metavar="DIR", help="image folder of --coco")
+    p.add_argument("--out", default="runs/seg", help="run folder: last.pt, log.jsonl, config.yaml")
+    p.add_argument("--steps", type=int, default=6000, help="final step (a resumed run continues up to it)")
+    p.add_argument("--batch", type=int, default=2)
+    p.add_argument("--resume", default=None, metavar="CKPT", help="checkpoint (last.pt) or exported weights file")
+    p.add_argument("--val", action="append", default=[], metavar="DIR",
+                   help="held-out dataset folder for periodic metrics (repeatable)")
+    p.add_argument("--val-scenes", type=int, default=50, help="scenes of --val used per evaluation")
+    p.add_argument("--val-every", type=int, default=500)
+    p.add_argument("--checkpoint-every", type=int, default=200)
+    p.add_argument("--lr", type=float, default=2e-4)
+    p.add_argument("--warmup", type=int, default=300)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=0, help="data-loading worker processes")
+    p.add_argument("--classes", default=None, help="comma-separated class names (default: the object set's)")
+    p.add_argument("--export", nargs="?", const="", default=None, metavar="PATH",
+                   help="write fp16 weights at the end (default path: mrgpd/weights/maskrcnn_preact50.pt); "
+                        "with --resume and no further steps, only exports")
+    p.add_argument("--json", default=None, metavar="OUT", help="write the result summary as JSON")
+
+
+def run(args, cfg) -> int:
+    import torch
+
+    from ..segmentation.maskrcnn import SHIPPED_WEIGHTS
+    from ..segmentation.train import TrainOptions, train_segmentation, training_class_names
+
+    for name in ("steps", "batch", "val_scenes", "val_every", "checkpoint_every"):
+        if getattr(args, name) <= 0 and not (name == "steps" and args.resume):
+            raise InputError(f"--{name.replace('_', '-')}: must be positive, got {getattr(args, name)}")
+    torch.set_num_threads(cfg.runtime.threads)
+    opts = TrainOptions(
+        data=list(args.data), coco=args.coco, images=args.images, out=args.out, steps=args.steps,
+        batch=args.batch, resume=args.resume, val=list(args.val), val_scenes=args.val_scenes, val_every=args.val_every,
+        checkpoint_every=args.checkpoint_every, lr=args.lr, warmup=args.warmup, seed=args.seed,
+        workers=args.workers,
+        export=None if args.export is None else (args.export or str(SHIPPED_WEIGHTS)),
+        class_names=[c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else None,
+    )
+    if not opts.resume and not opts.class_names:
+        opts.class_names = training_class_names(opts, cfg)
+    result = train_segmentation(opts, cfg)
+    print(f"train-seg: step {result['step']}, {result['seconds_per_step']:.2f} s/step, "
+          f"checkpoint {result['checkpoint']}" + (f", exported {result['exported']}" if "exported" in result else ""),
+          file=sys.stderr)
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1))
+    return 0

@@ -1,0 +1,1 @@
+"""Offline evaluation over recorded scenes and the simulated clutter-removal trials."""

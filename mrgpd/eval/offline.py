@@ -1,0 +1,131 @@
+"""Offline evaluation over recorded RGB-D scenes.
+
+Segmentation: COCO mask AP/AP50, precision and recall at IoU 0.5 (see
+mrgpd.segmentation.metrics). Grasps, judged on the ground-truth meshes at their
+true poses (never on the partial view):
+- top1_success: share of scenes whose best grasp (highest score over all targets)
+  is antipodal (friction cone cfg.candidates.friction_deg) and collision-free;
+- collision_free: share of chosen grasps (best per target) that are collision-free;
+- ap: GraspNet-style AP: for friction coefficients mu in 0.2, 0.4, ..., 1.2, the
+  precision of the top-k scored candidates for k = 1..50 (missing grasps count as
+  failures), averaged over k, mu and scenes.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..config import Config
+from ..types import GraspSet, InstanceMasks
+
+FRICTION_COEFFICIENTS = (0.2, 0.4, 0.6, 0.8, 1.0, 1.2)
+AP_TOP_K = 50
+TABLE_PLANE_WORLD = np.array([0.0, 0.0, 1.0, 0.0])  # z = 0, normal up
+
+
+class GraspJudge:
+    """Judges grasps against one scene's ground truth (SurfaceSamples, world frame)."""
+
+    def __init__(self, truth, gripper, cfg: Config) -> None:
+        from scipy.spatial import cKDTree
+
+        from ..candidates.collision import SceneCollider
+
+        self.truth = truth
+        self.gripper = gripper
+        self.cfg = cfg
+        objects = truth.instance_ids > 0
+        self.object_points = truth.points[objects]
+        self.object_normals = truth.normals[objects]
+        self.tree = cKDTree(self.object_points)
+        self.collider = SceneCollider(self.object_points, TABLE_PLANE_WORLD)
+
+    def collision_free(self, grasps: GraspSet) -> np.ndarray:
+        if len(grasps) == 0:
+            return np.zeros(0, bool)
+        return self.collider.collision_free(grasps.poses, self.gripper)
+
+    def antipodal(self, grasps: GraspSet, friction_deg: float) -> np.ndarray:
+        from ..candidates.antipodal import antipodal_test
+
+        c = self.cfg.candidates
+        res = antipodal_test(grasps.poses, self.object_points, self.object_normals, self.gripper, friction_deg,
+                             c.antipodal_min_contacts, c.contact_thresh, tree=self.tree)
+        return res.antipodal
+
+    def success(self, grasps: GraspSet, friction_deg: float | None = None) -> np.ndarray:
+        """(N,) antipodal on the true surface and collision-free with the true scene."""
+        if len(grasps) == 0:
+            return np.zeros(0, bool)
+        f = self.cfg.candidates.friction_deg if friction_deg is None else friction_deg
+        return self.antipodal(grasps, f) & self.collision_free(grasps)
+
+    def average_precision(self, ranked: GraspSet) -> float:
+        """GraspNet-style AP of candidates sorted best first."""
+        top = ranked[:AP_TOP_K]
+        free = self.collision_free(top)
+        k = np.arange(1, AP_TOP_K + 1)
+        aps = []
+        for mu in FRICTION_COEFFICIENTS:
+            ok = np.zeros(AP_TOP_K)
+            if len(top):
+                ok[:len(top)] = self.antipodal(top, float(np.degrees(np.arctan(mu)))) & free
+            aps.append(float(np.mean(np.cumsum(ok) / k)))
+        return float(np.mean(aps))
+
+
+def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=None) -> dict:
+    """The evaluate JSON (CONTRACTS section 5) over recorded scene folders."""
+    from .. import io
+    from ..segmentation.metrics import evaluate_segmentation
+    from .ground_truth import scene_ground_truth
+
+    preds: list[InstanceMasks] = []
+    gts: list[InstanceMasks] = []
+    top1, aps, chosen_free, cand_free = [], [], [], []
+    timings: dict[str, list[float]] = {}
+    per_scene = []
+    class_names: set[str] = set()
+    for path in scene_paths:
+        frame = io.read_scene(path)
+        result = pipeline.run(frame)
+        for k, v in result.timing_s.items():
+            timings.setdefault(k, []).append(v)
+        rec = {"scene": str(path), "objects": len(frame.objects), "found": len(result.objects),
+               "grasps": len(result.grasps)}
+        if frame.instances is not None:
+            labels = {o.instance_id: o.label for o in frame.objects}
+            gts.append(InstanceMasks.from_id_image(frame.instances, labels))
+            preds.append(result.masks if result.masks is not None else InstanceMasks.empty(*frame.depth_m.shape))
+            class_names.update(labels.values())
+        if frame.objects:
+            truth = scene_ground_truth(frame.objects, np.random.default_rng(0))
+            judge = GraspJudge(truth, pipeline.gripper, cfg)
+            best_ok = judge.success(result.grasps[:1])
+            top1.append(bool(best_ok[0]) if len(best_ok) else False)
+            aps.append(judge.average_precision(result.candidates))
+            if len(result.grasps):
+                chosen_free.extend(judge.collision_free(result.grasps).tolist())
+            if len(result.candidates):
+                cand_free.append(float(judge.collision_free(result.candidates).mean()))
+            rec.update(top1_success=top1[-1], ap=aps[-1])
+        per_scene.append(rec)
+        if vis_dir is not None:
+            from .. import vis
+            img = vis.draw_scene(frame, result.masks, result.grasps, pipeline.gripper, result.labels())
+            vis.save_rgb(f"{vis_dir}/{frame.name or len(per_scene)}.png", img)
+        if progress:
+            progress()
+    seg = evaluate_segmentation(preds, gts, sorted(class_names)) if gts else {}
+    return {
+        "scenes": len(per_scene),
+        "segmentation": seg,
+        "grasps": {
+            "top1_success": float(np.mean(top1)) if top1 else None,
+            "ap": float(np.mean(aps)) if aps else None,
+            "collision_free": float(np.mean(chosen_free)) if chosen_free else None,
+            "collision_free_candidates": float(np.mean(cand_free)) if cand_free else None,
+        },
+        "timing_s": {k: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
+                     for k, v in timings.items()},
+        "per_scene": per_scene,
+    }

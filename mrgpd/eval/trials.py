@@ -1,0 +1,159 @@
+"""The VGN/GIGA clutter-removal experiment.
+
+A round: a fresh scene of K objects, then repeatedly: render the single (noisy)
+view, ask the planner, execute its best grasp, remove the object on success.
+The round stops when the table is clear, the planner finds nothing, or after
+`max_consecutive_failures` failures in a row. Success rate = successes / attempts,
+declutter rate = objects removed / objects placed.
+
+The loop takes any planner callable `planner(frame) -> GraspSet` (world frame,
+best first), so GPD-without-screening, the oracle segmenter and future planners
+all run through the same loop.
+"""
+from __future__ import annotations
+
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..config import Config
+from ..types import GraspSet, RGBDFrame
+
+Planner = Callable[[RGBDFrame], GraspSet]
+
+
+@dataclass
+class TrialSpec:
+    scene_type: str
+    num_objects: int
+    split: str
+    max_consecutive_failures: int = 2
+    target: object = None   # a class name or an ordered list of class names, or None
+
+
+def round_seed(base_seed: int, round_index: int) -> int:
+    """Each round is reproducible from its own seed, whatever the worker that runs it."""
+    return int(np.random.SeedSequence([base_seed, round_index]).generate_state(1)[0])
+
+
+def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_index: int = 0) -> list[dict]:
+    """One clutter-removal round; returns one dict per attempt (the attempts JSONL lines).
+
+    A round where the planner finds nothing on the first view still counts its objects
+    (as not cleared) through a final record with `"attempt": null`.
+    """
+    from ..sim.world import World
+
+    world = World(cfg, seed=seed)
+    attempts: list[dict] = []
+    try:
+        objects = world.reset_scene(spec.scene_type, spec.num_objects, spec.split)
+        labels = {o.instance_id: o.label for o in objects}
+        num_placed = len(objects)
+        failures = 0
+        k = 0
+        while world.objects() and failures < spec.max_consecutive_failures and k < 3 * num_placed:
+            frame = world.render()
+            t = time.perf_counter()
+            grasps = planner(frame)
+            planning_time = time.perf_counter() - t
+            rec = {"round": round_index, "seed": seed, "attempt": k, "objects_placed": num_placed,
+                   "objects_left": len(world.objects()), "planning_time_s": planning_time}
+            if len(grasps) == 0:
+                rec.update(success=False, reason="no_grasp", instance_id=0, label="", score=None, width=None)
+                attempts.append(rec)
+                break
+            T_world_grasp, width = grasps.poses[0], float(grasps.widths[0])
+            outcome = world.execute_grasp(T_world_grasp, width)
+            target_id = int(grasps.instance_ids[0])
+            rec.update(success=bool(outcome.success), reason=outcome.reason, instance_id=target_id,
+                       label=labels.get(target_id, ""), held_instance_id=int(outcome.instance_id),
+                       score=float(grasps.scores[0]), width=width,
+                       position=T_world_grasp[:3, 3].tolist())
+            attempts.append(rec)
+            failures = 0 if outcome.success else failures + 1
+            k += 1
+        cleared = num_placed - len(world.objects())
+        for r in attempts:
+            r["objects_cleared_in_round"] = cleared
+    finally:
+        world.close()
+    return attempts
+
+
+def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
+    """The sim-trials JSON of CONTRACTS section 5."""
+    by_round: dict[int, dict] = {}
+    for r in attempts:
+        by_round[r["round"]] = r
+    real = [r for r in attempts if r["reason"] != "no_grasp"]
+    successes = sum(1 for r in real if r["success"])
+    objects_total = sum(r["objects_placed"] for r in by_round.values())
+    objects_cleared = sum(r["objects_cleared_in_round"] for r in by_round.values())
+    times = np.array([r["planning_time_s"] for r in attempts], dtype=np.float64)
+    reasons: dict[str, int] = {}
+    for r in attempts:
+        reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
+    return {
+        "rounds": rounds,
+        "attempts": len(real),
+        "successes": successes,
+        "objects_total": objects_total,
+        "objects_cleared": objects_cleared,
+        "success_rate": successes / len(real) if real else 0.0,
+        "declutter_rate": objects_cleared / objects_total if objects_total else 0.0,
+        "planning_time_s": {"median": float(np.median(times)) if len(times) else None,
+                            "p95": float(np.percentile(times, 95)) if len(times) else None},
+        "outcomes": reasons,
+        "config": cfg.to_dict(),
+    }
+
+
+# ---- parallel rounds: each worker builds its pipeline once ------------------------------
+_WORKER: dict = {}
+
+
+def _pipeline_planner(cfg: Config, target) -> Planner:
+    from ..pipeline import GraspPipeline
+
+    pipeline = GraspPipeline(cfg)
+    return lambda frame: pipeline.run(frame, target).grasps
+
+
+def _init_worker(cfg: Config, spec: TrialSpec, threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(max(1, threads))
+    _WORKER["cfg"], _WORKER["spec"] = cfg, spec
+    _WORKER["planner"] = _pipeline_planner(cfg, spec.target)
+
+
+def _worker_round(args: tuple[int, int]) -> list[dict]:
+    round_index, seed = args
+    return run_round(_WORKER["cfg"], _WORKER["spec"], seed, _WORKER["planner"], round_index)
+
+
+def run_trials(cfg: Config, spec: TrialSpec, rounds: int, seed: int, workers: int = 1, progress=None) -> list[dict]:
+    """All rounds, in parallel over `workers` processes; attempts in round order."""
+    jobs = [(i, round_seed(seed, i)) for i in range(rounds)]
+    results: dict[int, list[dict]] = {}
+    if workers <= 1:
+        _init_worker(cfg, spec, cfg.runtime.threads)
+        for job in jobs:
+            results[job[0]] = _worker_round(job)
+            if progress:
+                progress(results[job[0]])
+    else:
+        import multiprocessing as mp
+
+        threads = max(1, cfg.runtime.threads // workers)
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                 initargs=(cfg, spec, threads)) as ex:
+            for job, res in zip(jobs, ex.map(_worker_round, jobs)):
+                results[job[0]] = res
+                if progress:
+                    progress(res)
+    return [r for i in range(rounds) for r in results[i]]

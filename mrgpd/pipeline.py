@@ -1,0 +1,194 @@
+"""The MR-GPD pipeline: segmenter -> object clouds -> candidates -> grasp images -> scores -> screening.
+
+`GraspPipeline` composes the stages the way torchvision's GeneralizedRCNN
+composes its parts: each is passed in (or built from the config), has a small
+protocol, and can be swapped (oracle / geometric segmenter, antipodal scorer,
+screening off). `GraspPlanner` is the small public API a motion planner uses.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import Config, load_config
+from .errors import InputError
+from .geometry import invert
+from .gripper import GripperGeometry
+from .perception import object_clouds, points_to_cloud, scene_cloud
+from .types import GraspSet, InstanceMasks, ObjectCloud, RGBDFrame
+
+STAGES = ("segmentation", "cloud", "candidates", "descriptors", "scoring", "screening")
+
+
+@dataclass
+class PipelineResult:
+    """What one run of the pipeline found, all in the world frame.
+
+    grasps: the best grasp per target, best first.  candidates: every scored candidate with
+    its target id (after screening when on).  objects: the object clouds the grasps are for.
+    masks: the segmentation (None for point-cloud input).  timing_s: seconds per stage + total.
+    """
+
+    grasps: GraspSet
+    candidates: GraspSet
+    objects: list[ObjectCloud]
+    masks: InstanceMasks | None
+    scene: ObjectCloud
+    timing_s: dict = field(default_factory=dict)
+
+    def labels(self) -> dict[int, str]:
+        return {o.instance_id: o.label for o in self.objects}
+
+
+def _targets_filter(objects: list[ObjectCloud], target) -> list[ObjectCloud]:
+    if target is None:
+        return objects
+    wanted = [target] if isinstance(target, str) else list(target)
+    return [o for o in objects if o.label in wanted]
+
+
+class GraspPipeline:
+    """Composes the stages; `run(frame)` for RGB-D input, `run_cloud(points)` for a point cloud."""
+
+    def __init__(self, cfg: Config, segmenter=None, scorer=None, gripper: GripperGeometry | None = None,
+                 known_classes: list[str] | None = None) -> None:
+        from .candidates import generate_candidates
+        from .descriptors.grasp_images import grasp_images
+
+        self.cfg = cfg
+        self.gripper = gripper or GripperGeometry.load(cfg.sim.gripper)
+        if segmenter is None:
+            from .segmentation import load_segmenter
+            segmenter = load_segmenter(cfg)
+        if scorer is None:
+            from .scoring import load_scorer
+            scorer = load_scorer(cfg)
+        self.segmenter = segmenter
+        self.scorer = scorer
+        self.known_classes = known_classes
+        self._generate = generate_candidates
+        self._images = grasp_images
+
+    # ---- stages ---------------------------------------------------------------------
+    def _check_target(self, target) -> None:
+        if target is None or self.known_classes is None:
+            return
+        for t in [target] if isinstance(target, str) else target:
+            if t not in self.known_classes:
+                raise InputError(f"target: unknown class '{t}' (known: {', '.join(self.known_classes)})")
+
+    def _grasp_objects(self, scene: ObjectCloud, objects: list[ObjectCloud], masks: InstanceMasks | None,
+                       timing: dict, seed: int) -> tuple[GraspSet, GraspSet]:
+        from .screening import assign_nearest_object, label_points, screen_candidates, select_best_per_target
+
+        cfg = self.cfg
+        t = time.perf_counter()
+        rng = np.random.default_rng(seed)
+        per_object = [self._generate(o, scene.points, self.gripper, cfg.candidates, rng) for o in objects]
+        cands = GraspSet.concatenate(per_object, frame=scene.frame)
+        timing["candidates"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        images = None
+        if getattr(self.scorer, "needs_images", True):
+            images = self._images(scene.points, scene.normals, cands, self.gripper, cfg.descriptors.image_size,
+                                  cfg.descriptors.channels)
+        timing["descriptors"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        scores = self.scorer.score(images, cands, scene.points, scene.normals) if len(cands) else np.zeros(0)
+        cands = cands.with_scores(scores)
+        timing["scoring"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        if cfg.screening.enabled and masks is not None:
+            ids = label_points(scene.pixel_index, masks)
+            res = screen_candidates(cands, scene.points, ids, self.gripper, cfg.screening, cfg.sim.pregrasp_offset)
+            cands = cands[res.keep]
+        else:
+            # The ablation (and point clouds without masks): nearest-object assignment.
+            cands = assign_nearest_object(cands, objects)
+        best = select_best_per_target(cands)
+        timing["screening"] = time.perf_counter() - t
+        return best, cands.sorted_by_score()
+
+    def run(self, frame: RGBDFrame, target=None, seed: int | None = None) -> PipelineResult:
+        """Grasps for an RGB-D frame (world frame). `target`: a class name or an ordered list of them."""
+        self._check_target(target)
+        timing: dict = {}
+        t0 = time.perf_counter()
+        t = t0
+        masks = self.segmenter.segment(frame)
+        timing["segmentation"] = time.perf_counter() - t
+        t = time.perf_counter()
+        scene = scene_cloud(frame, self.cfg.perception)
+        objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
+        timing["cloud"] = time.perf_counter() - t
+        seed = self.cfg.candidates.seed if seed is None else seed
+        best, cands = self._grasp_objects(scene, objects, masks, timing, seed)
+        if target is not None and not isinstance(target, str):
+            best = _order_by_targets(best, objects, list(target))
+        timing["total"] = time.perf_counter() - t0
+        return PipelineResult(best, cands, objects, masks, scene, timing)
+
+    def run_cloud(self, points: np.ndarray, T_world_camera: np.ndarray | None = None, target=None,
+                  seed: int | None = None) -> PipelineResult:
+        """Grasps for a point cloud in the camera frame (camera at the origin), without Mask R-CNN:
+        objects come from the geometric segmenter (table plane + Euclidean clusters)."""
+        from .segmentation.geometric import cluster_cloud
+
+        if target is not None:
+            raise InputError("target: a point cloud has no classes; --target needs an RGB-D scene")
+        timing: dict = {"segmentation": 0.0}
+        t0 = time.perf_counter()
+        T_world_camera = np.eye(4) if T_world_camera is None else np.asarray(T_world_camera, dtype=np.float64)
+        # Voxels, normals (towards the camera at the origin) and clusters in the camera frame,
+        # where the table is found without knowing which way is up; then into the world.
+        scene_camera = points_to_cloud(points, np.zeros(3), self.cfg.perception, "camera")
+        t = time.perf_counter()
+        labels = cluster_cloud(scene_camera.points, self.cfg.segmentation)
+        timing["segmentation"] = time.perf_counter() - t
+        R, p = T_world_camera[:3, :3], T_world_camera[:3, 3]
+        scene = ObjectCloud(0, "scene", scene_camera.points @ R.T + p, scene_camera.normals @ R.T,
+                            scene_camera.pixel_index, 1.0, "world")
+        objects = []
+        for k in np.unique(labels[labels >= 0]):
+            sel = labels == k
+            if sel.sum() >= self.cfg.perception.min_object_points:
+                objects.append(ObjectCloud(int(k) + 1, "object", scene.points[sel], scene.normals[sel],
+                                           scene.pixel_index[sel], 1.0, "world"))
+        timing["cloud"] = time.perf_counter() - t0 - timing["segmentation"]
+        seed = self.cfg.candidates.seed if seed is None else seed
+        best, cands = self._grasp_objects(scene, objects, None, timing, seed)
+        timing["total"] = time.perf_counter() - t0
+        return PipelineResult(best, cands, objects, None, scene, timing)
+
+
+def _order_by_targets(best: GraspSet, objects: list[ObjectCloud], order: list[str]) -> GraspSet:
+    """Sort per-target grasps by the position of their class in `order`, then by score."""
+    label = {o.instance_id: o.label for o in objects}
+    rank = np.array([order.index(label[int(i)]) for i in best.instance_ids], dtype=np.int64)
+    return best[np.lexsort((-best.scores, rank))]
+
+
+class GraspPlanner:
+    """The Python API for motion planners.
+
+        planner = GraspPlanner("configs/default.yaml")     # or a Config, or None for defaults
+        grasps = planner.plan(frame, target="mug")          # GraspSet, world frame, best first
+    """
+
+    def __init__(self, config: Config | str | None = None, **pipeline_kwargs) -> None:
+        cfg = config if isinstance(config, Config) else load_config(config)
+        self.pipeline = GraspPipeline(cfg, **pipeline_kwargs)
+
+    def plan(self, frame: RGBDFrame, target=None, frame_out: str = "world") -> GraspSet:
+        """Best grasp per target object; `frame_out` 'world' or 'camera'."""
+        grasps = self.pipeline.run(frame, target).grasps
+        if frame_out == "camera":
+            return grasps.transformed(invert(frame.T_world_camera), "camera")
+        if frame_out != "world":
+            raise InputError(f"frame: expected 'world' or 'camera', got {frame_out!r}")
+        return grasps

@@ -1,0 +1,47 @@
+"""Instance segmentation: the "MR" of MR-GPD.
+
+A `Segmenter` turns an `RGBDFrame` into `InstanceMasks` at the frame's own
+resolution. Three kinds (`cfg.segmentation.kind`):
+
+- ``maskrcnn``: our Mask R-CNN on a pre-activation ResNet-50 + FPN (colour only);
+- ``oracle``: the simulator's ground truth (`frame.instances` + `frame.objects`);
+- ``geometric``: table-plane removal and Euclidean clustering of the depth cloud
+  (no colour, no classes: every instance is labelled "object").
+"""
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+from ..config import Config
+from ..errors import InputError
+from ..types import InstanceMasks, RGBDFrame
+
+SEGMENTER_KINDS = ("maskrcnn", "oracle", "geometric")
+
+
+@runtime_checkable
+class Segmenter(Protocol):
+    def segment(self, frame: RGBDFrame) -> InstanceMasks:
+        """Masks (K,H,W) bool at the frame's resolution, ids >= 1, labels, scores."""
+        ...
+
+
+def load_segmenter(cfg: Config, kind: str | None = None) -> Segmenter:
+    """The segmenter named by `kind` (default `cfg.segmentation.kind`), models loaded once."""
+    kind = kind or cfg.segmentation.kind
+    if kind == "maskrcnn":
+        from .maskrcnn import MaskRCNNSegmenter
+
+        return MaskRCNNSegmenter(cfg)
+    if kind == "oracle":
+        from .oracle import OracleSegmenter
+
+        return OracleSegmenter()
+    if kind == "geometric":
+        from .geometric import GeometricSegmenter
+
+        return GeometricSegmenter(cfg)
+    raise InputError(f"segmentation.kind: expected one of {', '.join(SEGMENTER_KINDS)}, got {kind!r}")
+
+
+__all__ = ["Segmenter", "load_segmenter", "SEGMENTER_KINDS"]

@@ -1,0 +1,139 @@
+"""The geometric segmenter: table-plane removal + Euclidean clustering (no colour, no classes).
+
+For depth frames and for bare point clouds (CONTRACTS section 2: `.pcd`/`.ply` input is
+never segmented by Mask R-CNN). The table is the dominant plane, found by RANSAC; what
+lies above it is clustered with Open3D's DBSCAN (Euclidean clustering with a density
+floor). Clustering runs on voxel centroids, not raw points, so its cost does not grow
+with the image resolution; every point inherits its voxel's cluster.
+
+The RANSAC is ours (numpy, vectorised over hypotheses) rather than Open3D's
+`segment_plane`, because Open3D's draws from a global, unseeded generator and our
+results must be reproducible from a seed.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..config import Config, SegmentationConfig
+from ..geometry import transform_points
+from ..perception import crop_workspace, depth_to_points
+from ..types import InstanceMasks, RGBDFrame
+
+RANSAC_HYPOTHESES = 256
+RANSAC_EVAL_POINTS = 4000       # inliers are counted on a random subset of this size
+MAX_TABLE_TILT_DEG = 25.0       # with a known up direction, the table is within this of horizontal
+
+
+def fit_table_plane(points: np.ndarray, distance: float, rng: np.random.Generator,
+                    up: np.ndarray | None = None) -> tuple[np.ndarray, float] | None:
+    """RANSAC plane n.p + d = 0 with the most inliers among (N,3) `points`.
+
+    With `up` (3,) the plane's normal must lie within MAX_TABLE_TILT_DEG of it, and the
+    normal is returned pointing along `up`; otherwise it points towards the origin (the
+    camera, for camera-frame clouds). Returns (n (3,), d) or None when no plane is found.
+    """
+    n_pts = len(points)
+    if n_pts < 3:
+        return None
+    tri = points[rng.integers(0, n_pts, size=(RANSAC_HYPOTHESES, 3))]          # (M,3,3)
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])           # (M,3)
+    norm = np.linalg.norm(normals, axis=1)
+    ok = norm > 1e-12
+    if up is not None:
+        up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+        ok &= np.abs(normals @ up) > np.cos(np.radians(MAX_TABLE_TILT_DEG)) * np.maximum(norm, 1e-12)
+    if not ok.any():
+        return None
+    normals = normals[ok] / norm[ok, None]
+    d = -np.einsum("ij,ij->i", normals, tri[ok, 0])
+    sample = points[rng.choice(n_pts, size=min(n_pts, RANSAC_EVAL_POINTS), replace=False)]
+    counts = (np.abs(sample @ normals.T + d) < distance).sum(axis=0)           # (M,)
+    best = int(np.argmax(counts))
+    n, d0 = normals[best], d[best]
+    # Least-squares refinement on all inliers of the best hypothesis.
+    inliers = points[np.abs(points @ n + d0) < distance]
+    if len(inliers) >= 3:
+        centroid = inliers.mean(axis=0)
+        _, _, vt = np.linalg.svd(inliers - centroid, full_matrices=False)
+        n_ref = vt[2]
+        if np.dot(n_ref, n) < 0:
+            n_ref = -n_ref
+        n, d0 = n_ref, -float(n_ref @ centroid)
+    # Orient the normal up, or (camera frame) so that the origin lies on its positive side.
+    if (np.dot(n, up) < 0) if up is not None else (d0 < 0):
+        n, d0 = -n, -d0
+    return n, float(d0)
+
+
+def cluster_cloud(points: np.ndarray, cfg: SegmentationConfig, up: np.ndarray | None = None,
+                  seed: int = 0) -> np.ndarray:
+    """Cluster label (N,) int64 of each of the (N,3) `points` (metres): 0..K-1 by cluster size
+    (largest first), -1 for the table plane, points below it, noise and small clusters.
+
+    `up` (3,) is the world's up direction in the points' frame, if known (see
+    `fit_table_plane`); without it the cloud is taken to be in the camera frame.
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    labels = np.full(len(points), -1, np.int64)
+    finite = np.all(np.isfinite(points), axis=1)
+    idx = np.flatnonzero(finite)
+    if len(idx) < cfg.cluster_min_points:
+        return labels
+    pts = points[idx]
+    plane = fit_table_plane(pts, cfg.plane_distance, np.random.default_rng(seed), up)
+    if plane is not None:
+        n, d = plane
+        above = pts @ n + d > cfg.plane_distance
+        idx, pts = idx[above], pts[above]
+    if len(idx) < cfg.cluster_min_points:
+        return labels
+    voxel_labels, inverse = _cluster_voxels(pts, cfg)
+    point_labels = voxel_labels[inverse]
+    # Drop small clusters (counted in points), then number the rest by size.
+    valid = point_labels >= 0
+    sizes = np.bincount(point_labels[valid], minlength=int(voxel_labels.max(initial=-1)) + 1)
+    order = np.argsort(-sizes, kind="stable")
+    keep = order[sizes[order] >= cfg.cluster_min_points]
+    remap = np.full(len(sizes) + 1, -1, np.int64)  # last slot maps label -1 to -1
+    remap[keep] = np.arange(len(keep))
+    labels[idx] = remap[point_labels]
+    return labels
+
+
+def _cluster_voxels(points: np.ndarray, cfg: SegmentationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """DBSCAN on voxel centroids: (voxel labels (V,), inverse (N,) voxel of each point)."""
+    import open3d as o3d
+
+    keys = np.floor(points / cfg.cluster_voxel).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    centroids = np.zeros((len(counts), 3))
+    np.add.at(centroids, inverse, points)
+    centroids /= counts[:, None]
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(centroids))
+    voxel_labels = np.asarray(pcd.cluster_dbscan(eps=cfg.cluster_eps, min_points=cfg.cluster_density,
+                                                 print_progress=False), dtype=np.int64)
+    return voxel_labels, inverse
+
+
+class GeometricSegmenter:
+    """Table removal + Euclidean clustering of a frame's depth, as masks labelled "object".
+
+    The cloud is cropped to `cfg.perception` workspace (world frame) first; scores are 1.
+    """
+
+    def __init__(self, cfg: Config, seed: int = 0) -> None:
+        self.cfg = cfg
+        self.seed = seed
+
+    def segment(self, frame: RGBDFrame) -> InstanceMasks:
+        H, W = frame.shape
+        points_camera, pixel_index = depth_to_points(frame)
+        points_world = transform_points(frame.T_world_camera, points_camera)
+        inside = crop_workspace(points_world, self.cfg.perception.workspace_min, self.cfg.perception.workspace_max)
+        labels = cluster_cloud(points_world[inside], self.cfg.segmentation, up=np.array([0.0, 0.0, 1.0]),
+                               seed=self.seed)
+        ids = np.zeros(H * W, np.uint16)
+        on = labels >= 0
+        ids[pixel_index[inside][on]] = labels[on] + 1
+        return InstanceMasks.from_id_image(ids.reshape(H, W))

@@ -1,0 +1,297 @@
+"""Training the Mask R-CNN segmenter: from scratch or resumed, bf16 autocast, checkpoints, logs.
+
+`train_segmentation(opts, cfg)` runs the loop behind `mrgpd train-seg`:
+
+- AdamW with a linear warm-up and a cosine decay to 10 % over `opts.steps` (the absolute
+  final step: resuming with a larger `steps` continues the schedule from where it is);
+- forward passes under bf16 autocast on CPU (`cfg.runtime.precision`), or on CUDA when
+  present; gradients clipped (training from scratch has early spikes);
+- a checkpoint `OUT/last.pt` every `checkpoint_every` steps, at the end and on
+  SIGTERM/Ctrl-C, written atomically (model, optimiser, step, classes, RNG state);
+- `OUT/log.jsonl`: one line of losses per `log_every` steps, and one line of held-out
+  metrics (`evaluate_segmentation`) per `val_every` steps when a validation set is given;
+- `export_weights` writes the fp16 weights that ship in `mrgpd/weights/`.
+
+The data order and augmentation depend only on `opts.seed` and the step (see
+`datasets.SegmentationDataset`), so a resumed run sees what an uninterrupted one would.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..config import Config
+from ..errors import InputError
+from ..io import list_scenes, read_scene
+from .datasets import (Augment, CocoSource, SceneFolderSource, SegmentationDataset, collate, object_set_class_names,
+                       scene_class_names)
+from .maskrcnn import (WEIGHTS_FORMAT, MaskRCNNSegmenter, arch_from_config, autocast_context, build_maskrcnn,
+                       resolve_device, save_weights)
+from .metrics import evaluate_segmentation
+from .oracle import OracleSegmenter
+
+CHECKPOINT_FORMAT = "mrgpd-seg-checkpoint-v1"
+
+
+@dataclass
+class TrainOptions:
+    """What `mrgpd train-seg` was asked to do (paths are strings, for the JSON log)."""
+
+    data: list = field(default_factory=list)   # dataset folders of recorded scenes
+    coco: str | None = None                     # COCO instance JSON ...
+    images: str | None = None                   # ... and its image folder
+    out: str = "runs/seg"
+    steps: int = 6000                           # absolute final step
+    batch: int = 2
+    resume: str | None = None                   # a checkpoint or an exported weights file
+    val: list = field(default_factory=list)    # held-out dataset folders
+    val_scenes: int = 50                        # how many of their scenes each evaluation uses (evenly spaced)
+    val_every: int = 500
+    checkpoint_every: int = 200
+    log_every: int = 10
+    lr: float = 2e-4
+    weight_decay: float = 1e-4
+    warmup: int = 300
+    clip_grad: float = 5.0
+    seed: int = 0
+    workers: int = 0
+    export: str | None = None                   # write fp16 weights here at the end
+    class_names: list | None = None
+
+
+def lr_factor(step: int, warmup: int, total: int) -> float:
+    """Multiplier of the base learning rate at `step` (0-based): linear warm-up, cosine to 0.1."""
+    if step < warmup:
+        return (step + 1) / warmup
+    t = min(1.0, (step - warmup) / max(1, total - warmup))
+    return 0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
+def _atomic_save(obj, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """A training checkpoint or an exported weights file, as {'model', 'class_names', 'arch', 'step', ...}."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: checkpoint not found")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise InputError(f"{path}: not a readable checkpoint ({type(e).__name__})") from None
+    if isinstance(ck, dict) and ck.get("format") == CHECKPOINT_FORMAT:
+        return ck
+    if isinstance(ck, dict) and ck.get("format") == WEIGHTS_FORMAT:
+        state = {k: (v.float() if v.is_floating_point() else v) for k, v in ck["state_dict"].items()}
+        return {"model": state, "class_names": ck["class_names"], "arch": ck["arch"],
+                "step": int(ck.get("extra", {}).get("step", 0)), "optimizer": None}
+    raise InputError(f"{path}: not an mrgpd segmentation checkpoint or weights file")
+
+
+def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
+    """Write the fp16 weights file of a training checkpoint (what ships in mrgpd/weights/)."""
+    ck = load_checkpoint(checkpoint)
+    cfg = Config()
+    for k, v in ck["arch"].items():
+        setattr(cfg.segmentation, k, v)
+    model = build_maskrcnn(len(ck["class_names"]) + 1, cfg.segmentation, ck["arch"])
+    model.load_state_dict(ck["model"])
+    save_weights(out, model, ck["class_names"], ck["arch"],
+                 extra={"step": int(ck["step"]), "val": ck.get("last_val"), "checkpoint": str(checkpoint)})
+    return Path(out)
+
+
+def training_class_names(opts: TrainOptions, cfg: Config) -> list[str]:
+    """Classes to train on: the object set's (`cfg.sim.object_set`, via mrgpd.sim.objects) when
+    the data are recorded scenes; else the COCO categories; else those found in the data."""
+    if opts.data:
+        names = object_set_class_names(cfg)
+        if names:
+            return names
+        return scene_class_names(opts.data)
+    if opts.coco and opts.images:
+        return CocoSource(opts.coco, opts.images).class_names
+    return []
+
+
+def build_sources(opts: TrainOptions, class_names: list[str]) -> list:
+    sources = []
+    if opts.data:
+        sources.append(SceneFolderSource(opts.data, class_names))
+    if opts.coco:
+        if not opts.images:
+            raise InputError("--coco needs --images (the folder its file_name entries are relative to)")
+        sources.append(CocoSource(opts.coco, opts.images, class_names))
+    if not sources:
+        raise InputError("train-seg: give training data with --data DIR and/or --coco FILE.json --images DIR")
+    return sources
+
+
+def validation_scenes(val_dirs: list[str], max_scenes: int) -> list[Path]:
+    """`max_scenes` scenes spread evenly over all scenes of `val_dirs` (a fixed subset)."""
+    scenes = [s for d in val_dirs for s in list_scenes(d)]
+    if len(scenes) <= max_scenes:
+        return scenes
+    return [scenes[int(i)] for i in np.linspace(0, len(scenes) - 1, max_scenes).round()]
+
+
+def validate(model, class_names: list[str], cfg: Config, scenes: list[Path]) -> dict:
+    """Held-out metrics of `model` (put in eval mode) on the scene folders `scenes`."""
+    seg = MaskRCNNSegmenter(cfg, model=model, class_names=class_names)
+    oracle = OracleSegmenter()
+    preds, gts = [], []
+    t0 = time.perf_counter()
+    for path in scenes:
+        frame = read_scene(path)
+        preds.append(seg.segment(frame))
+        gts.append(oracle.segment(frame))
+    metrics = evaluate_segmentation(preds, gts, class_names)
+    metrics["seconds_per_image"] = (time.perf_counter() - t0) / max(1, len(gts))
+    return metrics
+
+
+class _StopFlag:
+    """Turns SIGTERM into a clean stop (checkpoint, then exit) while training runs."""
+
+    def __init__(self) -> None:
+        self.stop = False
+        self._old = None
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGTERM, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        self.stop = True
+
+    def __exit__(self, *exc) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGTERM, self._old)
+
+
+def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -> dict:
+    """Train; returns {'step', 'checkpoint', 'last_losses', 'val', 'seconds_per_step', ...}."""
+    from tqdm import tqdm
+
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    device = resolve_device(cfg.runtime)
+    ck = load_checkpoint(opts.resume) if opts.resume else None
+    class_names = list(ck["class_names"]) if ck else list(opts.class_names or [])
+    if not class_names:
+        raise InputError("train-seg: no class names (give --classes, or data whose objects.json name classes)")
+    arch = dict(ck["arch"]) if ck else arch_from_config(cfg.segmentation)
+    for k, v in arch.items():  # the network trained is the one the checkpoint describes
+        setattr(cfg.segmentation, k, v)
+    cfg.save(out / "config.yaml")
+    with open(out / "options.json", "w") as f:
+        json.dump(asdict(opts), f, indent=1)
+
+    with torch.random.fork_rng(devices=[]):  # seeded here, global state untouched after
+        torch.manual_seed(opts.seed)
+        model = build_maskrcnn(len(class_names) + 1, cfg.segmentation, arch)
+        start = 0
+        if ck:
+            model.load_state_dict(ck["model"])
+            start = int(ck["step"])
+        model.to(device).train()
+        params = [p for p in model.parameters() if p.requires_grad]
+        opt = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
+        if ck and ck.get("optimizer"):
+            opt.load_state_dict(ck["optimizer"])
+        if ck and ck.get("torch_rng") is not None:
+            torch.set_rng_state(ck["torch_rng"])
+        sources = build_sources(opts, class_names)
+        val_scenes = validation_scenes(opts.val, opts.val_scenes) if opts.val else []
+        ds = SegmentationDataset(sources, cfg.segmentation.input_width, cfg.segmentation.input_height,
+                                 augment=Augment(), seed=opts.seed, length=max(opts.steps, start) * opts.batch)
+        loader = torch.utils.data.DataLoader(ds, batch_size=opts.batch, collate_fn=collate,
+                                             sampler=range(start * opts.batch, opts.steps * opts.batch),
+                                             num_workers=opts.workers, persistent_workers=opts.workers > 0)
+
+        log_path = out / "log.jsonl"
+        ckpt_path = out / "last.pt"
+        last_val = ck.get("last_val") if ck else None
+        step = start
+        last_losses: dict = {}
+        t_start = time.perf_counter()
+        window_t, window_n = time.perf_counter(), 0
+
+        def save() -> None:
+            _atomic_save({"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                          "step": step, "class_names": class_names, "arch": arch, "last_val": last_val,
+                          "torch_rng": torch.get_rng_state(), "options": asdict(opts)}, ckpt_path)
+
+        def log(entry: dict) -> None:
+            with open(log_path, "a") as f:
+                f.write(json.dumps(entry) + "\n")
+
+        bar = tqdm(total=opts.steps, initial=start, desc="train-seg", unit="step", disable=not progress,
+                   dynamic_ncols=True)
+        with _StopFlag() as flag:
+            try:
+                for images, targets in loader:
+                    images = [im.to(device) for im in images]
+                    targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
+                    with autocast_context(device, cfg.runtime.precision):
+                        losses = model(images, targets)
+                    loss = sum(v.float() for v in losses.values())
+                    if not torch.isfinite(loss):
+                        raise RuntimeError(f"step {step + 1}: loss is {float(loss)} "
+                                           f"({ {k: float(v) for k, v in losses.items()} })")
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    grad_norm = torch.nn.utils.clip_grad_norm_(params, opts.clip_grad)
+                    for group in opt.param_groups:  # the schedule is a function of the step alone
+                        group["lr"] = opts.lr * lr_factor(step, opts.warmup, opts.steps)
+                    opt.step()
+                    step += 1
+                    window_n += 1
+                    last_losses = {k: float(v.detach()) for k, v in losses.items()}
+                    bar.update(1)
+                    loss = float(loss.detach())
+                    bar.set_postfix(loss=f"{loss:.3f}")
+                    if step % opts.log_every == 0:
+                        now = time.perf_counter()
+                        log({"step": step, "loss": float(loss), **last_losses, "grad_norm": float(grad_norm),
+                             "lr": opt.param_groups[0]["lr"], "seconds_per_step": (now - window_t) / window_n,
+                             "time": time.time()})
+                        window_t, window_n = now, 0
+                    if opts.val and (step % opts.val_every == 0 or step == opts.steps):
+                        model.eval()
+                        last_val = validate(model, class_names, cfg, val_scenes)
+                        model.train()
+                        log({"step": step, "val": last_val, "time": time.time()})
+                        window_t, window_n = time.perf_counter(), 0  # validation time is not step time
+                    if step % opts.checkpoint_every == 0:
+                        save()
+                    if flag.stop:
+                        break
+            except KeyboardInterrupt:
+                pass
+            finally:
+                bar.close()
+                if step > start:
+                    save()
+    elapsed = time.perf_counter() - t_start
+    result = {"step": step, "checkpoint": str(ckpt_path), "last_losses": last_losses, "val": last_val,
+              "seconds_per_step": elapsed / max(1, step - start), "class_names": class_names}
+    if opts.export:
+        if step == start and not ck:
+            raise InputError("--export: nothing trained and nothing resumed, so there are no weights to export")
+        src = ckpt_path if step > start else Path(opts.resume)
+        result["exported"] = str(export_weights(src, opts.export))
+    return result

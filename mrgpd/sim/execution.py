@@ -1,0 +1,149 @@
+"""Grasp trials in the PyBullet world, as the VGN/GIGA clutter-removal benchmark runs them,
+and ground-truth top-down grasps computed from an object's mesh.
+
+A trial (`execute_grasp`):
+ 1. the hand appears at the pre-grasp pose, `sim.pregrasp_offset` back along the approach, its
+    pads opened to the grasp width plus `sim.open_margin`: any contact there -> collision_pregrasp;
+ 2. it moves along the approach to the grasp pose; touching the table, or being blocked short of
+    the pose by more than 1 cm -> collision_approach (pushing objects on the way is allowed);
+ 3. the fingers close with the gripper's force; no object touching a finger -> no_contact;
+ 4. the hand lifts `sim.lift_height`, back along the approach, or straight up when the approach
+    is more than `sim.lift_vertical_above_deg` from vertical;
+ 5. success when an object still touches the fingers and the gap is above
+    `sim.success_min_gap_frac` of the maximum opening (else slipped). The grasped object is
+    then removed, the rest left to settle, and objects pushed out of the workspace removed.
+"""
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from ..errors import InputError
+from ..geometry import is_rigid, make_transform
+from ..gripper import GripperGeometry
+from ..types import Outcome
+
+_BLOCKED_TOL = 0.01  # m, the hand counts as blocked when it ends this far from its target
+
+
+def _move(world, T_from: np.ndarray, T_to: np.ndarray, stop_on_table: bool) -> bool:
+    """Drive the hand in a straight line; returns False when it touched the table (if asked)."""
+    s = world.cfg.sim
+    dist = float(np.linalg.norm(T_to[:3, 3] - T_from[:3, 3]))
+    n = max(1, int(np.ceil(dist / s.hand_step)))
+    steps_per_waypoint = max(1, int(round(s.hand_step / s.hand_speed / s.time_step)))
+    T = T_from.copy()
+    for i in range(1, n + 1):
+        T[:3, 3] = T_from[:3, 3] + (T_to[:3, 3] - T_from[:3, 3]) * (i / n)
+        world.hand.set_target(T)
+        world.step(steps_per_waypoint)
+        if stop_on_table and any(body == world.table for body, _ in world.hand.contacts()):
+            return False
+    world.step(steps_per_waypoint * 3)  # let the constraint catch up with the last waypoint
+    return True
+
+
+def _wait_fingers(world, max_steps: int = 240) -> None:
+    """Step until the fingers stop moving (closed on something or fully shut)."""
+    last = world.hand.gap()
+    for _ in range(0, max_steps, 10):
+        world.step(10)
+        g = world.hand.gap()
+        if abs(g - last) < 1e-5:
+            break
+        last = g
+
+
+def execute_grasp(world, T_world_grasp: np.ndarray, width: float) -> Outcome:
+    """One grasp trial in `world` (a `mrgpd.sim.World`); see the module docstring.
+
+    T_world_grasp: (4,4) grasp pose (CONTRACTS section 3).  width: the grasp's opening in metres.
+    """
+    T_world_grasp = np.asarray(T_world_grasp, dtype=np.float64)
+    if T_world_grasp.shape != (4, 4) or not np.all(np.isfinite(T_world_grasp)) or not is_rigid(T_world_grasp):
+        raise InputError("T_world_grasp: expected a finite rigid 4x4 transform")
+    s, g = world.cfg.sim, world.gripper
+    width = float(width) if np.isfinite(width) else g.max_width
+    opening = float(np.clip(width + s.open_margin, g.min_width, g.max_width))
+    T_pre = T_world_grasp.copy()
+    T_pre[:3, 3] -= s.pregrasp_offset * T_world_grasp[:3, 2]
+    world.hand.spawn(T_pre, opening)
+    try:
+        outcome = _trial(world, T_pre, T_world_grasp)
+    finally:
+        world.hand.remove()
+    if outcome.success:
+        world.remove_object(outcome.instance_id)
+    world.settle()
+    world.remove_outside_workspace()
+    return outcome
+
+
+def _trial(world, T_pre: np.ndarray, T_world_grasp: np.ndarray) -> Outcome:
+    s, g, hand = world.cfg.sim, world.gripper, world.hand
+    approach = T_world_grasp[:3, 2]
+    world.client.performCollisionDetection()
+    if hand.contacts():
+        return Outcome(False, "collision_pregrasp")
+    if not _move(world, T_pre, T_world_grasp, stop_on_table=True):
+        return Outcome(False, "collision_approach")
+    if np.linalg.norm(hand.pose()[:3, 3] - T_world_grasp[:3, 3]) > _BLOCKED_TOL:
+        return Outcome(False, "collision_approach")
+    hand.close()
+    _wait_fingers(world)
+    touching = hand.finger_contacts()
+    touching.pop(world.table, None)
+    if not touching:
+        return Outcome(False, "no_contact", width=hand.gap())
+    # Lift back along the approach, or straight up for approaches far from vertical.
+    angle_from_vertical = np.degrees(np.arccos(np.clip(-approach[2], -1.0, 1.0)))
+    lift = np.array([0.0, 0.0, 1.0]) if angle_from_vertical > s.lift_vertical_above_deg else -approach
+    T_lift = hand.pose()
+    T_lift[:3, :3] = T_world_grasp[:3, :3]
+    T_up = T_lift.copy()
+    T_up[:3, 3] += s.lift_height * lift
+    _move(world, T_lift, T_up, stop_on_table=False)
+    world.step(int(0.25 / s.time_step))
+    gap = hand.gap()
+    held = {b: f for b, f in hand.finger_contacts().items() if b != world.table}
+    lut = world.body_to_instance()
+    held_bodies = sorted((b for b in held if b in lut), key=lambda b: -len(held[b]))
+    if not held_bodies or gap <= s.success_min_gap_frac * g.max_width:
+        return Outcome(False, "slipped", width=gap)
+    return Outcome(True, "success", instance_id=lut[held_bodies[0]], width=gap)
+
+
+def top_down_grasp(mesh_world: trimesh.Trimesh, gripper: GripperGeometry, table_clearance: float = 0.008,
+                   samples: int = 4000, seed: int = 0) -> tuple[np.ndarray, float]:
+    """A top-down grasp (approach = -z world) across the object's narrowest horizontal side.
+
+    The fingertips go `finger_depth` - 1 cm below the object's top (never closer than
+    `table_clearance` to the table), so the palm stays 1 cm above the object. The closing
+    direction minimises the object's extent within the slab the fingers span; the grasp is
+    centred on that extent. Returns (T_world_grasp (4,4), width in metres: the object's extent
+    along the closing direction within the hand's height band).
+    """
+    pts, _ = trimesh.sample.sample_surface(mesh_world, samples, seed=seed)
+    pts = np.vstack([pts, mesh_world.vertices])
+    z_top = float(pts[:, 2].max())
+    tip_z = max(z_top - (gripper.finger_depth - 0.01), table_clearance)
+    slab = pts[pts[:, 2] >= tip_z]
+    xy = slab[:, :2]
+    angles = np.linspace(0.0, np.pi, 180, endpoint=False)
+    dirs = np.stack([np.cos(angles), np.sin(angles)], axis=1)          # candidate closing directions
+    proj = xy @ dirs.T                                                   # (P, A)
+    extent = proj.max(axis=0) - proj.min(axis=0)
+    d = dirs[int(np.argmin(extent))]
+    e = np.array([-d[1], d[0]])                                          # in-plane, along the hand height
+    e_c = float(np.median(xy @ e))
+    band = np.abs(xy @ e - e_c) <= gripper.hand_height / 2
+    pd = (xy[band] if band.any() else xy) @ d
+    d_c = 0.5 * (pd.max() + pd.min())
+    width = float(pd.max() - pd.min())
+    centre_xy = d_c * d + e_c * e
+    y_axis = np.r_[d, 0.0]
+    z_axis = np.array([0.0, 0.0, -1.0])
+    x_axis = np.cross(y_axis, z_axis)
+    T = make_transform(np.stack([x_axis, y_axis, z_axis], axis=1),
+                       np.r_[centre_xy, tip_z + gripper.finger_depth / 2])
+    return T, width

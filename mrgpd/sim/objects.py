@@ -1,0 +1,157 @@
+"""Object sets: meshes/objects.yaml (written by scripts/make_object_meshes.py).
+
+Named classes, each with `train` and `test` instances, plus pybullet_data's `random_urdfs`
+as a class-less set (label 'object'): 000-499 train, 500-999 the "unseen" split.
+
+Splits accepted by `ObjectSet.instances(split)`:
+    train         train instances of the named classes
+    test          test instances of the named classes (no network trains on them)
+    unseen        random_urdfs 500-999 (label 'object'; never train on these)
+    random_train  random_urdfs 000-499 (label 'object')
+Several can be joined with '+', e.g. 'train+random_train'.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ..errors import InputError
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+MESHES_DIR = REPO_ROOT / "meshes"
+SPLITS = ("train", "test", "unseen", "random_train")
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """One object instance.
+
+    label: class name ('object' for random_urdfs).  visual/collision: absolute mesh paths.
+    scale: uniform factor from the mesh file's units to metres.  mass: kg.
+    mesh_ref: the mesh as written to objects.json (relative to meshes/ when it lies there,
+    else absolute).
+    """
+
+    name: str
+    label: str
+    visual: Path
+    collision: Path
+    scale: float
+    mass: float
+    split: str
+
+    @property
+    def mesh_ref(self) -> str:
+        return mesh_ref(self.visual)
+
+
+def mesh_ref(path: Path) -> str:
+    """A mesh path as CONTRACTS section 2 stores it: relative to meshes/ if inside it, else absolute."""
+    path = Path(path).resolve()
+    try:
+        return str(path.relative_to(MESHES_DIR))
+    except ValueError:
+        return str(path)
+
+
+def resolve_mesh(ref: str) -> Path:
+    """Inverse of `mesh_ref`: an objects.json 'mesh' entry to an absolute path."""
+    p = Path(ref)
+    return p if p.is_absolute() else MESHES_DIR / p
+
+
+def _urdf_scale(urdf: Path) -> float:
+    m = re.search(r'scale="([0-9.eE+-]+)', urdf.read_text())
+    return float(m.group(1)) if m else 1.0
+
+
+class ObjectSet:
+    """The object sets of one objects.yaml."""
+
+    def __init__(self, path: str | Path | None = None) -> None:
+        path = Path(path) if path else MESHES_DIR / "objects.yaml"
+        if not path.is_absolute():
+            path = REPO_ROOT / path
+        if not path.exists():
+            raise InputError(f"{path}: object set not found (run scripts/make_object_meshes.py)")
+        with open(path) as f:
+            doc = yaml.safe_load(f) or {}
+        if "classes" not in doc:
+            raise InputError(f"{path}: missing field 'classes'")
+        self.path = path
+        root = path.parent
+        self._named: list[ObjectSpec] = []
+        for label, entry in doc["classes"].items():
+            for inst in entry.get("instances", []):
+                split = inst.get("split", "train")
+                if split not in ("train", "test"):
+                    raise InputError(f"{path}: class {label} instance {inst.get('name')}: split must be train|test")
+                self._named.append(ObjectSpec(inst["name"], label, (root / inst["visual"]).resolve(),
+                                              (root / inst.get("collision", inst["visual"])).resolve(),
+                                              float(inst.get("scale", 1.0)), float(inst.get("mass", 0.1)), split))
+        self._random = doc.get("random_urdfs")
+
+    @property
+    def classes(self) -> list[str]:
+        """Named class names in file order."""
+        return list(dict.fromkeys(s.label for s in self._named))
+
+    def _random_urdfs(self, lo: int, hi: int, split: str) -> list[ObjectSpec]:
+        if not self._random:
+            return []
+        import pybullet_data
+
+        root = Path(pybullet_data.getDataPath()) / Path(self._random["root"]).name
+        label = self._random.get("label", "object")
+        out = []
+        for i in range(lo, hi + 1):
+            urdf = root / f"{i:03d}" / f"{i:03d}.urdf"
+            obj = urdf.with_suffix(".obj")
+            if obj.exists():
+                out.append(ObjectSpec(f"random_{i:03d}", label, obj, obj, _urdf_scale(urdf), 0.1, split))
+        return out
+
+    @lru_cache(maxsize=16)
+    def instances(self, split: str) -> tuple[ObjectSpec, ...]:
+        """All instances of `split` (see the module docstring), in a fixed order."""
+        out: list[ObjectSpec] = []
+        for part in split.split("+"):
+            if part in ("train", "test"):
+                out += [s for s in self._named if s.split == part]
+            elif part == "unseen":
+                out += self._random_urdfs(*self._random["test"], "unseen") if self._random else []
+            elif part == "random_train":
+                out += self._random_urdfs(*self._random["train"], "random_train") if self._random else []
+            else:
+                raise InputError(f"split '{part}': expected one of {', '.join(SPLITS)} (joined with '+')")
+        if not out:
+            raise InputError(f"split '{split}': no object instances in {self.path}")
+        return tuple(out)
+
+    def sample(self, split: str, k: int, rng: np.random.Generator) -> list[ObjectSpec]:
+        """`k` instances of `split` drawn uniformly with replacement (a class first for named sets,
+        so every class is equally likely whatever its instance count)."""
+        pool = self.instances(split)
+        labels = sorted({s.label for s in pool})
+        by_label = {lab: [s for s in pool if s.label == lab] for lab in labels}
+        out = []
+        for _ in range(k):
+            group = by_label[labels[int(rng.integers(len(labels)))]]
+            out.append(group[int(rng.integers(len(group)))])
+        return out
+
+
+@lru_cache(maxsize=4)
+def load_object_set(path: str = "") -> ObjectSet:
+    """The object set at `path` (config `sim.object_set`), cached."""
+    return ObjectSet(path or None)
+
+
+def class_names(cfg) -> list[str]:
+    """The named classes of the object set in `cfg.sim.object_set` (without 'object')."""
+    return load_object_set(cfg.sim.object_set).classes

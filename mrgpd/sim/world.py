@@ -1,0 +1,302 @@
+"""The PyBullet world: a table, clutter scenes as in the VGN/GIGA benchmark, a camera, a hand.
+
+World frame: the table top is z = 0 and the square workspace (side `sim.workspace_size`) is
+centred at the origin. Every World owns its own `BulletClient` in DIRECT mode (no global
+PyBullet state), and all randomness comes from the generator it was given.
+
+    world = World(cfg, seed=0)
+    objects = world.reset_scene("packed", 5, "train")   # list[ObjectInfo], ids 1..K
+    frame = world.render()                              # RGBDFrame with instances + objects
+    outcome = world.execute_grasp(T_world_grasp, width) # types.Outcome
+    world.close()
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import pybullet
+import trimesh
+from pybullet_utils.bullet_client import BulletClient
+
+from ..config import Config
+from ..errors import InputError
+from ..geometry import make_transform, matrix_to_quat_xyzw, quat_xyzw_to_matrix, rotation_about_z
+from ..gripper import GripperGeometry
+from ..types import ObjectInfo, Outcome, RGBDFrame
+from .camera import Camera, apply_depth_noise, side_view_pose
+from .hand import Hand, pose_from_pybullet
+from .objects import ObjectSpec, load_object_set
+
+SCENE_TYPES = ("pile", "packed")
+_TABLE_HALF = 0.5      # m, half side of the table
+_TABLE_THICK = 0.02
+
+
+@dataclass
+class _Body:
+    uid: int
+    spec: ObjectSpec
+    instance_id: int = 0
+
+
+@lru_cache(maxsize=256)
+def _load_mesh(path: str, scale: float) -> trimesh.Trimesh:
+    mesh = trimesh.load(path, force="mesh", process=False)
+    mesh.apply_scale(scale)
+    return mesh
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A rotation (3,3) uniform on SO(3) (from a uniform unit quaternion)."""
+    q = rng.normal(size=4)
+    return quat_xyzw_to_matrix(q / np.linalg.norm(q))
+
+
+class World:
+    """A simulated table-top world; see the module docstring."""
+
+    def __init__(self, cfg: Config, seed: int | np.random.Generator = 0) -> None:
+        self.cfg = cfg
+        self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        self.gripper = GripperGeometry.load(cfg.sim.gripper)
+        self.object_set = load_object_set(cfg.sim.object_set)
+        self.camera = Camera(cfg.camera)
+        self.client = BulletClient(connection_mode=pybullet.DIRECT)
+        self._bodies: dict[int, _Body] = {}   # by instance id
+        self._reset_physics()
+
+    # ---- set-up --------------------------------------------------------------------
+    def _reset_physics(self) -> None:
+        c, s = self.client, self.cfg.sim
+        c.resetSimulation()
+        c.setPhysicsEngineParameter(fixedTimeStep=s.time_step, numSolverIterations=s.solver_iterations,
+                                    deterministicOverlappingPairs=1)
+        c.setGravity(0, 0, -9.81)
+        col = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=[_TABLE_HALF, _TABLE_HALF, _TABLE_THICK / 2])
+        colour = np.r_[self.rng.uniform(0.55, 0.85, 3), 1.0]
+        vis = c.createVisualShape(pybullet.GEOM_BOX, halfExtents=[_TABLE_HALF, _TABLE_HALF, _TABLE_THICK / 2],
+                                  rgbaColor=colour.tolist())
+        self.table = c.createMultiBody(0, col, vis, basePosition=[0, 0, -_TABLE_THICK / 2])
+        c.changeDynamics(self.table, -1, lateralFriction=s.table_friction)
+        self.hand = Hand(c, self.gripper)
+        self._shapes: dict[tuple, int] = {}
+        self._bodies = {}
+
+    def close(self) -> None:
+        """Disconnect the physics client (the world is unusable afterwards)."""
+        if self.client is not None:
+            self.client.disconnect()
+            self.client = None  # type: ignore[assignment]
+
+    def __enter__(self) -> "World":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            self.client.stepSimulation()
+
+    # ---- objects ---------------------------------------------------------------------
+    def _collision_shape(self, spec: ObjectSpec) -> int:
+        key = (str(spec.collision), spec.scale)
+        if key not in self._shapes:
+            self._shapes[key] = self.client.createCollisionShape(
+                pybullet.GEOM_MESH, fileName=str(spec.collision), meshScale=[spec.scale] * 3)
+        return self._shapes[key]
+
+    def add_object(self, spec: ObjectSpec, T_world_object: np.ndarray, color=None) -> int:
+        """Add `spec` at pose `T_world_object` (4,4) (RGBA `color` or a random one); returns its
+        instance id (the next free one; `reset_scene` renumbers its scene 1..K)."""
+        c = self.client
+        if color is None:
+            color = np.r_[self.rng.uniform(0.05, 0.95, 3), 1.0]
+        vis = c.createVisualShape(pybullet.GEOM_MESH, fileName=str(spec.visual), meshScale=[spec.scale] * 3,
+                                  rgbaColor=list(map(float, color)))
+        T = np.asarray(T_world_object, dtype=np.float64)
+        uid = c.createMultiBody(spec.mass, self._collision_shape(spec), vis, basePosition=T[:3, 3].tolist(),
+                                baseOrientation=matrix_to_quat_xyzw(T[:3, :3]).tolist())
+        c.changeDynamics(uid, -1, lateralFriction=self.cfg.sim.object_friction, spinningFriction=0.002,
+                         rollingFriction=0.0005, linearDamping=0.05, angularDamping=0.05)
+        iid = max(self._bodies, default=0) + 1
+        self._bodies[iid] = _Body(uid, spec, iid)
+        return iid
+
+    def _number(self) -> None:
+        """Give the bodies instance ids 1..K in creation order."""
+        bodies = [self._bodies[k] for k in sorted(self._bodies)]
+        self._bodies = {}
+        for i, b in enumerate(bodies, start=1):
+            b.instance_id = i
+            self._bodies[i] = b
+
+    def remove_object(self, instance_id: int) -> None:
+        """Delete an object from the world (its instance id is not reused)."""
+        body = self._bodies.pop(int(instance_id), None)
+        if body is None:
+            raise InputError(f"instance_id {instance_id}: no such object in the world")
+        self.client.removeBody(body.uid)
+
+    def objects(self) -> list[ObjectInfo]:
+        """Ground truth of the objects now in the world, by instance id."""
+        out = []
+        for iid in sorted(self._bodies):
+            b = self._bodies[iid]
+            T = pose_from_pybullet(*self.client.getBasePositionAndOrientation(b.uid))
+            out.append(ObjectInfo(iid, b.spec.label, b.spec.mesh_ref, b.spec.scale, T))
+        return out
+
+    def object_mesh(self, instance_id: int) -> trimesh.Trimesh:
+        """The object's visual mesh (ground-truth geometry) in the world frame, metres."""
+        b = self._bodies.get(int(instance_id))
+        if b is None:
+            raise InputError(f"instance_id {instance_id}: no such object in the world")
+        T = pose_from_pybullet(*self.client.getBasePositionAndOrientation(b.uid))
+        mesh = _load_mesh(str(b.spec.visual), b.spec.scale).copy()
+        mesh.apply_transform(T)
+        return mesh
+
+    def body_to_instance(self) -> dict[int, int]:
+        """PyBullet body id -> instance id."""
+        return {b.uid: iid for iid, b in self._bodies.items()}
+
+    # ---- scenes --------------------------------------------------------------------
+    def reset_scene(self, scene_type: str | None = None, num_objects: int | None = None,
+                    split: str | None = None, specs: list[ObjectSpec] | None = None) -> list[ObjectInfo]:
+        """A new scene of `num_objects` objects of `split` (defaults from `cfg.sim`), settled.
+
+        pile: dropped one by one from about `drop_height` into a box at random orientations,
+        the box then removed (GIGA). packed: upright at random yaw, placed without touching.
+        Objects that end outside the workspace are removed, so fewer may remain. `specs`, when
+        given, are the objects to place (instead of drawing `num_objects` from `split`).
+        Returns the objects with instance ids 1..K.
+        """
+        s = self.cfg.sim
+        scene_type = scene_type or s.scene_type
+        num_objects = s.objects if num_objects is None else int(num_objects)
+        split = split or s.split
+        if scene_type not in SCENE_TYPES:
+            raise InputError(f"scene_type '{scene_type}': expected pile or packed")
+        if num_objects < 0:
+            raise InputError(f"num_objects {num_objects}: must be >= 0")
+        self._reset_physics()
+        if specs is None:
+            specs = self.object_set.sample(split, num_objects, self.rng)
+        if scene_type == "pile":
+            self._make_pile(specs)
+        else:
+            self._make_packed(specs)
+        self.settle()
+        self.remove_outside_workspace()
+        self._number()
+        return self.objects()
+
+    def _lowest_z(self, spec: ObjectSpec, R: np.ndarray) -> float:
+        """Lowest z of the collision geometry of `spec` rotated by R (3,3), object origin at 0."""
+        verts = _load_mesh(str(spec.collision), spec.scale).vertices
+        return float((verts @ R.T)[:, 2].min())
+
+    def _make_pile(self, specs: list[ObjectSpec]) -> None:
+        s, c = self.cfg.sim, self.client
+        half = s.pile_box_size / 2
+        wall_h = 0.15
+        walls = []
+        for dx, dy, hx, hy in ((half, 0, 0.005, half), (-half, 0, 0.005, half),
+                               (0, half, half, 0.005), (0, -half, half, 0.005)):
+            col = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=[hx, hy, wall_h / 2])
+            walls.append(c.createMultiBody(0, col, -1, basePosition=[dx + np.sign(dx) * 0.005,
+                                                                      dy + np.sign(dy) * 0.005, wall_h / 2]))
+        for spec in specs:
+            R = _random_rotation(self.rng)
+            xy = self.rng.uniform(-half / 2, half / 2, 2)
+            z = s.drop_height + self.rng.uniform(0.0, 0.05)
+            self.add_object(spec, make_transform(R, np.r_[xy, z]))
+            self.settle(max_steps=int(0.6 / s.time_step))  # let each one land (GIGA waits too)
+        for w in walls:
+            c.removeBody(w)
+
+    def _make_packed(self, specs: list[ObjectSpec]) -> None:
+        s, c = self.cfg.sim, self.client
+        lim = s.workspace_size / 2 - s.packed_margin
+        for spec in specs:
+            for _ in range(s.packed_attempts):
+                R = rotation_about_z(self.rng.uniform(0, 2 * np.pi))
+                xy = self.rng.uniform(-lim, lim, 2)
+                z = -self._lowest_z(spec, R) + 0.001
+                iid = self.add_object(spec, make_transform(R, np.r_[xy, z]))
+                uid = self._bodies[iid].uid
+                touching = any(c.getClosestPoints(uid, b.uid, s.packed_gap) for b in self._bodies.values()
+                               if b.uid != uid)
+                if not touching:
+                    break
+                self.remove_object(iid)
+
+    def settle(self, max_steps: int | None = None) -> int:
+        """Step until every object is still (speed below `sim.settle_speed`); returns the steps run."""
+        s = self.cfg.sim
+        max_steps = s.settle_max_steps if max_steps is None else max_steps
+        check_every = 10
+        for n in range(0, max_steps, check_every):
+            self.step(check_every)
+            still = True
+            for b in self._bodies.values():
+                lin, ang = self.client.getBaseVelocity(b.uid)
+                if np.linalg.norm(lin) > s.settle_speed or np.linalg.norm(ang) > 20 * s.settle_speed:
+                    still = False
+                    break
+            if still:
+                return n + check_every
+        return max_steps
+
+    def remove_outside_workspace(self) -> list[int]:
+        """Remove objects that left the workspace or fell off the table (as GIGA does after every
+        grasp); returns their instance ids."""
+        lim = self.cfg.sim.workspace_size / 2
+        removed = []
+        for key, b in list(self._bodies.items()):
+            p, _ = self.client.getBasePositionAndOrientation(b.uid)
+            if abs(p[0]) > lim or abs(p[1]) > lim or p[2] < -0.01:
+                self.client.removeBody(b.uid)
+                del self._bodies[key]
+                removed.append(key)
+        return removed
+
+    # ---- camera ----------------------------------------------------------------------
+    def default_camera_pose(self) -> np.ndarray:
+        """The GIGA-like side view, T_world_camera (4,4): `camera.polar_deg` from vertical at
+        `camera.distance` from the workspace centre, azimuth drawn from the world's generator;
+        polar, distance and the look-at point jittered when `camera.randomize_view`."""
+        cam = self.cfg.camera
+        azimuth = cam.azimuth_deg + self.rng.uniform(0.0, 360.0)
+        polar, distance, target = cam.polar_deg, cam.distance, np.zeros(3)
+        if cam.randomize_view:
+            polar = float(np.clip(polar + self.rng.uniform(-1, 1) * cam.polar_jitter_deg, 0.0, 80.0))
+            distance = float(max(0.3, distance + self.rng.uniform(-1, 1) * cam.distance_jitter))
+            target = np.r_[self.rng.uniform(-0.03, 0.03, 2), 0.0]
+        return side_view_pose(polar, azimuth, distance, target)
+
+    def render(self, T_world_camera: np.ndarray | None = None, noise: bool = True) -> RGBDFrame:
+        """One RGB-D view with ground truth: instances (H,W) uint16 with the objects' instance ids
+        (0 = table/background), depth in metres with `camera.noise` applied when `noise`."""
+        if T_world_camera is None:
+            T_world_camera = self.default_camera_pose()
+        color, depth, seg = self.camera.render(self.client, T_world_camera)
+        lut = self.body_to_instance()
+        instances = np.zeros(seg.shape, np.uint16)
+        for uid, iid in lut.items():
+            instances[seg == uid] = iid
+        if noise:
+            depth = apply_depth_noise(depth, self.cfg.camera, self.rng)
+        return RGBDFrame(color=color, depth_m=depth, intrinsics=self.camera.intrinsics,
+                         T_world_camera=np.asarray(T_world_camera, dtype=np.float64), instances=instances,
+                         objects=self.objects())
+
+    # ---- grasps -------------------------------------------------------------------
+    def execute_grasp(self, T_world_grasp: np.ndarray, width: float) -> Outcome:
+        """Run one grasp trial (see mrgpd.sim.execution); a successful grasp removes the object."""
+        from .execution import execute_grasp
+
+        return execute_grasp(self, T_world_grasp, width)

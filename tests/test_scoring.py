@@ -1,0 +1,125 @@
+import numpy as np
+import pytest
+import torch
+
+from mrgpd.config import Config
+from mrgpd.descriptors import grasp_images
+from mrgpd.errors import InputError
+from mrgpd.gripper import GripperGeometry
+from mrgpd.scoring import Scorer, load_scorer
+from mrgpd.scoring.cnn import CNNScorer, LeNetScorerNet, default_weights_path, load_net, save_weights
+from mrgpd.scoring.heuristic import AntipodalHeuristicScorer
+from mrgpd.scoring.train import binary_metrics, split_by_scene
+from mrgpd.types import GraspSet, ObjectCloud
+
+from grasp_fixtures import VIEWPOINT, air_grasp, box_cloud, edge_grasp, good_grasp
+
+GRIPPER = GripperGeometry.load("panda")
+SHIPPED = default_weights_path(15)
+
+
+def grasp_set(*grasps):
+    return GraspSet(np.stack([g[0] for g in grasps]), [g[1] for g in grasps])
+
+
+def fixture_images(cfg: Config, grasps: GraspSet) -> np.ndarray:
+    points, normals = box_cloud()
+    d = cfg.descriptors
+    return grasp_images(points, normals, grasps, GRIPPER, d.image_size, d.channels, viewpoint=VIEWPOINT,
+                        shadow_resolution=d.shadow_resolution, shadow_pixel_deg=d.shadow_pixel_deg, dtype=np.uint8)
+
+
+@pytest.fixture(scope="module")
+def random_weights(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("w") / "w.pt"
+    save_weights(path, LeNetScorerNet(15, 60).eval(), {"note": "untrained"})
+    return path
+
+
+def test_cnn_scorer_runs_on_an_empty_batch(random_weights):
+    scorer = CNNScorer(random_weights, "bf16", "cpu")
+    out = scorer.score(np.zeros((0, 15, 60, 60), np.uint8))
+    assert out.shape == (0,)
+    assert isinstance(scorer, Scorer)
+
+
+@pytest.mark.parametrize("precision", ["bf16", "fp32"])
+def test_cnn_scores_are_probabilities_and_batching_does_not_change_them(random_weights, precision):
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (7, 15, 60, 60)).astype(np.uint8)
+    whole = CNNScorer(random_weights, precision, "cpu", batch_size=512).score(images)
+    pieces = CNNScorer(random_weights, precision, "cpu", batch_size=3).score(images)
+    assert whole.shape == (7,) and np.all((whole >= 0) & (whole <= 1))
+    np.testing.assert_allclose(whole, pieces, atol=1e-2 if precision == "bf16" else 1e-6)
+    # float images in [0, 1] and uint8 images mean the same thing
+    as_float = CNNScorer(random_weights, precision, "cpu").score(images.astype(np.float32) / 255)
+    np.testing.assert_allclose(as_float, whole, atol=1e-2 if precision == "bf16" else 1e-5)
+
+
+def test_weights_round_trip_in_fp16(random_weights, tmp_path):
+    net, blob = load_net(random_weights)
+    assert all(v.dtype == torch.float16 for v in blob["state_dict"].values() if v.is_floating_point())
+    assert all(p.dtype == torch.float32 for p in net.parameters())
+    with pytest.raises(InputError, match="not found"):
+        load_net(tmp_path / "missing.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="not a scorer weights file"):
+        load_net(tmp_path / "junk.pt")
+
+
+def test_cnn_rejects_images_of_the_wrong_shape(random_weights):
+    with pytest.raises(InputError, match="expected images"):
+        CNNScorer(random_weights, "fp32", "cpu").score(np.zeros((2, 3, 60, 60), np.uint8))
+
+
+def test_shipped_weights_load_by_default_small_and_fp16():
+    assert SHIPPED.exists(), "train them with `mrgpd train-scorer` (see README)"
+    assert SHIPPED.stat().st_size < 1_000_000
+    scorer = load_scorer(Config())
+    assert isinstance(scorer, CNNScorer) and scorer.weights_path == SHIPPED
+    assert scorer.meta["heldout"]["accuracy"] > 0.7   # the training run's own held-out figure
+
+
+@pytest.mark.parametrize("precision", ["bf16", "fp32"])
+def test_shipped_weights_rank_an_antipodal_grasp_above_bad_ones(precision):
+    cfg = Config()
+    cfg.runtime.precision = precision
+    grasps = grasp_set(good_grasp(), edge_grasp(), air_grasp())
+    scores = load_scorer(cfg).score(fixture_images(cfg, grasps), grasps)
+    assert scores[0] > scores[1] and scores[0] > scores[2], scores
+
+
+def test_heuristic_scorer_prefers_the_antipodal_grasp():
+    points, normals = box_cloud(visible_only=False)
+    cloud = ObjectCloud(0, "scene", points, normals, np.full(len(points), -1))
+    grasps = grasp_set(good_grasp(), edge_grasp(), air_grasp())
+    scorer = AntipodalHeuristicScorer(GRIPPER)
+    s = scorer.score(None, grasps, cloud)
+    assert s.shape == (3,) and np.all((s >= 0) & (s <= 1))
+    assert s[0] >= 0.5 > max(s[1], s[2])
+    assert scorer.score(None, GraspSet.empty(), cloud).shape == (0,)
+    with pytest.raises(InputError, match="needs"):
+        scorer.score(None, grasps, None)
+
+
+def test_load_scorer_kinds():
+    cfg = Config()
+    cfg.scoring.kind = "antipodal"
+    s = load_scorer(cfg)
+    assert isinstance(s, AntipodalHeuristicScorer) and not s.needs_images
+    cfg.scoring.kind = "magic"
+    with pytest.raises(InputError, match="scoring.kind"):
+        load_scorer(cfg)
+    cfg = Config()
+    cfg.descriptors.channels = 3
+    cfg.scoring.weights = str(SHIPPED)
+    with pytest.raises(InputError, match="descriptors.channels"):
+        load_scorer(cfg)
+
+
+def test_metrics_and_scene_split():
+    m = binary_metrics(np.array([0.9, 0.8, 0.2, 0.6]), np.array([1, 0, 0, 1]))
+    assert m["accuracy"] == 0.75 and m["precision"] == 2 / 3 and m["recall"] == 1.0
+    tr, va = split_by_scene(np.array([0, 0, 1, 2, 10, 11]), 10)
+    assert list(va) == [0, 1, 4] and list(tr) == [2, 3, 5]

@@ -1,0 +1,333 @@
+"""Segmentation: pre-activation backbone, Mask R-CNN segmenter, training, datasets, metrics,
+oracle and geometric segmenters. Networks run at a tiny 128x96 input to stay fast."""
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from mrgpd import io
+from mrgpd.config import Config
+from mrgpd.errors import InputError
+from mrgpd.geometry import CameraIntrinsics
+from mrgpd.segmentation import load_segmenter
+from mrgpd.segmentation.backbone import PreActBottleneck, PreActResNet, PreActResNetFPN
+from mrgpd.segmentation.datasets import CocoSource, SceneFolderSource, SegmentationDataset, Augment, collate
+from mrgpd.segmentation.geometric import cluster_cloud
+from mrgpd.segmentation.maskrcnn import SHIPPED_WEIGHTS, MaskRCNNSegmenter, build_maskrcnn, load_weights
+from mrgpd.segmentation.metrics import evaluate_segmentation
+from mrgpd.segmentation.oracle import OracleSegmenter
+from mrgpd.segmentation.train import TrainOptions, train_segmentation
+from mrgpd.types import InstanceMasks, ObjectInfo, RGBDFrame
+
+FIXTURES = Path(__file__).parent / "fixtures"
+CLASSES = ["box", "mug"]
+
+
+def tiny_cfg(**seg) -> Config:
+    cfg = Config()
+    cfg.segmentation.input_width, cfg.segmentation.input_height = 128, 96
+    for k, v in seg.items():
+        setattr(cfg.segmentation, k, v)
+    return cfg
+
+
+def make_frame(h=144, w=192, objects=True) -> RGBDFrame:
+    """Camera 0.6 m above a table (z = 0), looking straight down; two 10 cm tall boxes."""
+    rng = np.random.default_rng(1)
+    color = rng.integers(90, 110, (h, w, 3), dtype=np.uint8)
+    depth = np.full((h, w), 0.6, np.float32)
+    inst = np.zeros((h, w), np.uint16)
+    objs = []
+    if objects:
+        for iid, (v0, v1, u0, u1), label, rgb in [(3, (20, 60, 20, 70), "box", (200, 30, 30)),
+                                                  (5, (80, 130, 110, 170), "mug", (30, 30, 200))]:
+            depth[v0:v1, u0:u1] = 0.5
+            inst[v0:v1, u0:u1] = iid
+            color[v0:v1, u0:u1] = rgb
+            objs.append(ObjectInfo(iid, label, f"objects/{label}.obj", 1.0, np.eye(4)))
+    T_world_camera = np.eye(4)
+    T_world_camera[:3, :3] = np.diag([1.0, -1.0, -1.0])  # optical z points down at the table
+    T_world_camera[2, 3] = 0.6
+    intr = CameraIntrinsics(w, h, 160.0, 160.0, w / 2, h / 2)
+    return RGBDFrame(color, depth, intr, T_world_camera, inst, objs, name="synthetic")
+
+
+# ---- backbone ----------------------------------------------------------------------------
+
+def test_every_block_applies_norm_and_relu_before_each_conv():
+    net = PreActResNet(norm="group")
+    calls: list[tuple[PreActBottleneck, str, nn.Module]] = []
+    blocks = [m for m in net.modules() if isinstance(m, PreActBottleneck)]
+    assert len(blocks) == 3 + 4 + 6 + 3
+    handles = []
+    for b in blocks:
+        for name, m in b.named_children():
+            handles.append(m.register_forward_hook(
+                lambda mod, inp, out, b=b, name=name: calls.append((b, name, inp[0], out))))
+    net(torch.randn(1, 3, 64, 64))
+    for h in handles:
+        h.remove()
+    for b in blocks:
+        seq = [(n, i, o) for bb, n, i, o in calls if bb is b]
+        names = [n for n, _, _ in seq]
+        steps = [n for n in names if n != "shortcut"]
+        assert steps == ["norm1", "relu", "conv1", "norm2", "relu", "conv2", "norm3", "relu", "conv3"]
+        assert all(isinstance(getattr(b, f"norm{k}"), nn.GroupNorm) for k in (1, 2, 3))
+        # each conv consumes exactly the output of the ReLU just before it
+        main = [x for x in seq if x[0] != "shortcut"]
+        for k in (2, 5, 8):
+            assert main[k][1] is main[k - 1][2]
+        if b.shortcut is not None:  # projection reads the pre-activated input (output of the first ReLU)
+            sc_in = next(i for n, i, _ in seq if n == "shortcut")
+            assert sc_in is seq[names.index("relu")][2]
+    # projections only where the shape changes: the first block of each stage
+    assert sum(b.shortcut is not None for b in blocks) == 4
+
+
+def test_identity_shortcut_is_clean_and_stage_outputs_are_normalised():
+    torch.manual_seed(0)
+    block = PreActBottleneck(256, 64, 1, lambda c: nn.GroupNorm(32, c))
+    assert block.shortcut is None
+    nn.init.zeros_(block.conv3.weight)
+    x = torch.randn(2, 256, 8, 8)
+    assert torch.equal(block(x), x)  # nothing on the residual stream but the sum
+    net = PreActResNet(norm="batch").eval()
+    assert all(isinstance(s.out_norm, nn.BatchNorm2d) for s in net.stages)
+    outs = net(torch.randn(1, 3, 64, 96))
+    assert [o.shape[1] for o in outs] == [256, 512, 1024, 2048]
+    assert [o.shape[2:] for o in outs] == [(16, 24), (8, 12), (4, 6), (2, 3)]
+    assert all((o >= 0).all() for o in outs)  # each stage tap ends in ReLU
+
+
+def test_fpn_levels_and_out_channels():
+    fpn = PreActResNetFPN().eval()
+    feats = fpn(torch.randn(1, 3, 96, 128))
+    assert fpn.out_channels == 256
+    assert list(feats) == ["0", "1", "2", "3", "pool"]
+    assert [tuple(f.shape[2:]) for f in feats.values()] == [(24, 32), (12, 16), (6, 8), (3, 4), (2, 2)]
+
+
+# ---- Mask R-CNN segmenter ------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def tiny_model():
+    cfg = tiny_cfg(score_thresh=0.0)
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        model = build_maskrcnn(len(CLASSES) + 1, cfg.segmentation)
+    return model
+
+
+@pytest.mark.parametrize("precision", ["bf16", "fp32"])
+def test_segmenter_masks_at_input_resolution(tiny_model, precision):
+    cfg = tiny_cfg(score_thresh=0.0)
+    cfg.runtime.precision = precision
+    seg = MaskRCNNSegmenter(cfg, model=tiny_model, class_names=CLASSES)
+    frame = make_frame(144, 192)
+    out = seg.segment(frame)
+    assert isinstance(out, InstanceMasks)
+    assert out.masks.dtype == bool and out.masks.shape[1:] == (144, 192)
+    assert len(out) > 0  # score threshold 0: an untrained net still proposes something
+    assert out.instance_ids.tolist() == list(range(1, len(out) + 1))
+    assert set(out.labels) <= set(CLASSES)
+    assert np.all(np.diff(out.scores) <= 0) and out.scores.dtype == np.float64
+    assert out.masks.sum(axis=0).max() <= 1  # exclusive masks: no pixel in two instances
+
+
+def test_segmenter_empty_result_and_bad_input(tiny_model):
+    seg = MaskRCNNSegmenter(tiny_cfg(), model=tiny_model, class_names=CLASSES)
+    seg.model.roi_heads.score_thresh = 1.01  # nothing can pass
+    out = seg.segment(make_frame(96, 128))
+    assert out.masks.shape == (0, 96, 128) and out.labels == []
+    with pytest.raises(InputError, match="uint8"):
+        seg.segment_batch([np.zeros((10, 10), np.float32)])
+
+
+def test_training_step_finite_losses_with_and_without_objects(tiny_model):
+    tiny_model.train()
+    image = torch.rand(3, 96, 128)
+    masks = torch.zeros(1, 96, 128, dtype=torch.uint8)
+    masks[0, 20:50, 30:80] = 1
+    with_obj = {"boxes": torch.tensor([[30.0, 20.0, 80.0, 50.0]]), "labels": torch.tensor([2]), "masks": masks}
+    empty = {"boxes": torch.zeros(0, 4), "labels": torch.zeros(0, dtype=torch.int64),
+             "masks": torch.zeros(0, 96, 128, dtype=torch.uint8)}
+    for target in (with_obj, empty):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            losses = tiny_model([image], [target])
+        assert set(losses) == {"loss_classifier", "loss_box_reg", "loss_mask", "loss_objectness", "loss_rpn_box_reg"}
+        total = sum(v.float() for v in losses.values())
+        assert torch.isfinite(total)
+        tiny_model.zero_grad()
+        total.backward()
+        assert all(torch.isfinite(p.grad).all() for p in tiny_model.parameters() if p.grad is not None)
+    tiny_model.eval()
+
+
+def test_train_resume_export_load(tmp_path):
+    data = tmp_path / "data"
+    io.write_scene(data / "s0", make_frame(96, 128))
+    io.write_scene(data / "s1", make_frame(96, 128, objects=False))
+    cfg = tiny_cfg()
+    opts = TrainOptions(data=[str(data)], out=str(tmp_path / "run"), steps=1, batch=2, val=[str(data)], val_scenes=2,
+                        val_every=100, checkpoint_every=100, log_every=1, warmup=1, class_names=CLASSES)
+    res = train_segmentation(opts, cfg, progress=False)
+    assert res["step"] == 1 and (tmp_path / "run" / "last.pt").exists()
+    val = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines() if '"val"' in x]
+    assert val and {"mask_ap", "precision", "recall"} <= set(val[0]["val"])
+    # resume to step 2, then export fp16 weights and load them as the segmenter would
+    opts.steps, opts.resume, opts.val = 2, str(tmp_path / "run" / "last.pt"), []
+    opts.export = str(tmp_path / "w.pt")
+    res = train_segmentation(opts, cfg, progress=False)
+    assert res["step"] == 2
+    lines = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    losses = [x for x in lines if "loss" in x]
+    assert [x["step"] for x in losses] == [1, 2] and all(math.isfinite(x["loss"]) for x in losses)
+    raw = torch.load(tmp_path / "w.pt", weights_only=True)
+    assert raw["class_names"] == CLASSES
+    assert all(v.dtype == torch.float16 for v in raw["state_dict"].values() if v.is_floating_point())
+    assert all(v.dtype == torch.float32 for v in load_weights(tmp_path / "w.pt")["state_dict"].values()
+               if v.is_floating_point())
+    seg = MaskRCNNSegmenter(cfg, weights=tmp_path / "w.pt")
+    assert seg.class_names == CLASSES and seg.segment(make_frame(96, 128)).masks.shape[1:] == (96, 128)
+
+
+def test_missing_weights_is_an_input_error(tmp_path):
+    with pytest.raises(InputError, match="not found"):
+        MaskRCNNSegmenter(tiny_cfg(), weights=tmp_path / "nope.pt")
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="bad.pt"):
+        MaskRCNNSegmenter(tiny_cfg(), weights=tmp_path / "bad.pt")
+
+
+# ---- datasets ------------------------------------------------------------------------------
+
+def _write_coco_images(folder: Path) -> None:
+    folder.mkdir()
+    for name in ("img_a.png", "img_b.png"):
+        cv2.imwrite(str(folder / name), np.full((24, 32, 3), 128, np.uint8))
+
+
+def test_coco_fixture_polygons_rle_and_empty_images(tmp_path):
+    _write_coco_images(tmp_path / "images")
+    src = CocoSource(FIXTURES / "coco_tiny.json", tmp_path / "images")
+    assert src.class_names == ["mug", "box"]  # categories sorted by id (3, 7)
+    a, b = src.load(0), src.load(1)
+    assert a.masks.shape == (3, 24, 32) and a.labels.tolist() == [1, 2, 2]  # crowd annotation skipped
+    assert 70 <= a.masks[0].sum() <= 110 and a.masks[0][8, 9] and not a.masks[0][20, 20]   # polygon
+    expected = np.zeros((24, 32), bool)
+    expected[14:20, 18:28] = True
+    np.testing.assert_array_equal(a.masks[1], expected)                                  # compressed RLE
+    expected = np.zeros((24, 32), bool)
+    expected[2:6, 24:30] = True
+    np.testing.assert_array_equal(a.masks[2], expected)                                  # uncompressed RLE
+    assert b.masks.shape == (0, 24, 32) and b.labels.shape == (0,)
+    ds = SegmentationDataset([src], 64, 48, augment=Augment(), seed=3)
+    image, target = ds[0]
+    assert image.shape == (3, 48, 64) and image.dtype == torch.float32
+    assert target["masks"].shape[1:] == (48, 64) and target["boxes"].shape == (len(target["labels"]), 4)
+    assert torch.equal(ds[0][0], image)  # same seed and item: same augmentation
+    images, targets = collate([ds[k] for k in range(2)])
+    assert len(images) == 2 and any(len(t["labels"]) == 0 for t in targets)
+
+
+def test_coco_errors(tmp_path):
+    _write_coco_images(tmp_path / "images")
+    with pytest.raises(InputError, match="not one of the training classes"):
+        CocoSource(FIXTURES / "coco_tiny.json", tmp_path / "images", class_names=["box"])
+    (tmp_path / "x.json").write_text('{"images": []}')
+    with pytest.raises(InputError, match="annotations"):
+        CocoSource(tmp_path / "x.json", tmp_path / "images")
+
+
+def test_scene_dataset_boxes_match_masks(tmp_path):
+    io.write_scene(tmp_path / "d" / "s0", make_frame(96, 128))
+    src = SceneFolderSource(tmp_path / "d", CLASSES)
+    ds = SegmentationDataset([src], 128, 96, augment=None)
+    _, target = ds[0]
+    assert target["labels"].tolist() == [1, 2]  # instance 3 is a box, 5 a mug
+    # box: rows 20:60, cols 20:70; mug: rows 80:130, cols 110:170 clipped by the 96x128 image
+    assert target["boxes"].tolist() == [[20.0, 20.0, 70.0, 60.0], [110.0, 80.0, 128.0, 96.0]]
+    with pytest.raises(InputError, match="objects.json"):
+        SceneFolderSource(tmp_path / "d", ["box"]).load(0)
+
+
+# ---- oracle, geometric -----------------------------------------------------------------------
+
+def test_oracle_reproduces_ground_truth():
+    frame = make_frame()
+    out = OracleSegmenter().segment(frame)
+    assert out.instance_ids.tolist() == [3, 5] and out.labels == ["box", "mug"]
+    np.testing.assert_array_equal(out.to_id_image(), frame.instances)
+    frame.instances = None
+    with pytest.raises(InputError, match="ground truth"):
+        OracleSegmenter().segment(frame)
+
+
+def test_geometric_segmenter_finds_the_two_boxes():
+    frame = make_frame()
+    cfg = Config()
+    cfg.segmentation.kind = "geometric"
+    cfg.perception.workspace_min, cfg.perception.workspace_max = [-1, -1, -0.05], [1, 1, 1]
+    out = load_segmenter(cfg).segment(frame)
+    assert len(out) == 2 and out.labels == ["object", "object"] and out.masks.shape[1:] == frame.shape
+    gt = OracleSegmenter().segment(frame)
+    for m in gt.masks:
+        iou = (out.masks & m).sum(axis=(1, 2)) / (out.masks | m).sum(axis=(1, 2))
+        assert iou.max() > 0.9
+
+
+def test_cluster_cloud_on_a_bare_cloud():
+    rng = np.random.default_rng(0)
+    table = np.c_[rng.uniform(-0.2, 0.2, (4000, 2)), np.zeros(4000)]
+    a = rng.normal([0.05, 0.0, 0.04], 0.01, (800, 3))
+    b = rng.normal([-0.08, 0.05, 0.04], 0.01, (800, 3))
+    pts = np.vstack([table, a, b, [[np.nan, 0, 0]]])
+    labels = cluster_cloud(pts, Config().segmentation, up=np.array([0, 0, 1.0]))
+    assert labels.shape == (len(pts),) and labels[-1] == -1
+    assert np.mean(labels[:4000] == -1) > 0.99
+    la, lb = np.bincount(labels[4000:4800][labels[4000:4800] >= 0]).argmax(), \
+        np.bincount(labels[4800:5600][labels[4800:5600] >= 0]).argmax()
+    assert la != lb and np.mean(labels[4000:4800] == la) > 0.9 and np.mean(labels[4800:5600] == lb) > 0.9
+    assert (cluster_cloud(np.zeros((0, 3)), Config().segmentation) == -1).all()
+
+
+# ---- metrics ------------------------------------------------------------------------------------
+
+def test_metrics_perfect_missing_and_wrong_class():
+    gt = OracleSegmenter().segment(make_frame())
+    perfect = evaluate_segmentation([gt], [gt], CLASSES)
+    assert perfect["mask_ap"] == pytest.approx(1.0) and perfect["mask_ap50"] == pytest.approx(1.0)
+    assert perfect["precision"] == 1.0 and perfect["recall"] == 1.0 and perfect["class_accuracy"] == 1.0
+    assert set(perfect["per_class_ap"]) == set(CLASSES)
+    one = InstanceMasks(gt.masks[:1], [1], ["box"], [0.9])
+    half = evaluate_segmentation([one], [gt], CLASSES)
+    assert half["precision"] == 1.0 and half["recall"] == 0.5 and half["per_class_ap"]["mug"] == 0.0
+    swapped = InstanceMasks(gt.masks, [1, 2], ["mug", "box"], [0.9, 0.8])
+    wrong = evaluate_segmentation([swapped], [gt], CLASSES)
+    assert wrong["recall"] == 0.0 and wrong["class_accuracy"] == 0.0 and wrong["agnostic_recall"] == 1.0
+    unseen = InstanceMasks(gt.masks, [1, 2], ["object", "object"], [1, 1])
+    u = evaluate_segmentation([gt], [unseen], CLASSES)
+    assert u["agnostic_recall"] == 1.0 and u["mask_ap"] is None and u["agnostic_mask_ap"] == pytest.approx(1.0)
+    json.dumps(u)  # no NaN, JSON-safe
+
+
+# ---- shipped weights ---------------------------------------------------------------------------
+
+SHIPPED_SCENE = FIXTURES / "scene_seg"
+
+
+@pytest.mark.skipif(not SHIPPED_WEIGHTS.exists() or not SHIPPED_SCENE.exists(),
+                    reason="shipped segmentation weights or test scene not present yet")
+def test_shipped_weights_find_every_object():
+    frame = io.read_scene(SHIPPED_SCENE)
+    cfg = Config()
+    pred = MaskRCNNSegmenter(cfg).segment(frame)
+    gt = OracleSegmenter().segment(frame)
+    for m, label in zip(gt.masks, gt.labels):
+        iou = (pred.masks & m).sum(axis=(1, 2)) / np.maximum((pred.masks | m).sum(axis=(1, 2)), 1)
+        assert len(iou) and iou.max() > 0.7, f"{label} not found"
