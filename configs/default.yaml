@@ -64,10 +64,10 @@ candidates:
   num_finger_placements: 10
   approach_cone_deg: 60.0
   frame_radius: 0.01
-  axis_radius: 0.025
+  axis_radius: 0.04
   init_bite: 0.01
   approach_step: 0.005
-  min_points_closing: 6
+  min_points_closing: 40
   point_radius: 0.0015
   table_remove: true
   table_distance: 0.005
@@ -77,6 +77,7 @@ candidates:
   antipodal_min_contacts: 6
   contact_thresh: 0.003
   seed: 0
+  min_samples_per_object: 60
 descriptors:
   image_size: 60
   channels: 15

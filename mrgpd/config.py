@@ -94,14 +94,14 @@ class CandidatesConfig:
     """GPD's candidate generation (see mrgpd.candidates)."""
 
     num_samples: int = 500
-    num_orientations: int = 8         # hand rotations about the curvature axis, over [-90, 90) degrees
+    num_orientations: int = 8         # hand rotations about the curvature axis (within the approach cone)
     num_finger_placements: int = 10   # hand offsets along the closing direction
     approach_cone_deg: float = 60.0   # approaches within this angle of the camera's line of sight (180: GPD's fan)
     frame_radius: float = 0.01        # m, neighbourhood of a sample for its local frame
-    axis_radius: float = 0.025        # m, wider neighbourhood that picks the hand axis on flat patches
+    axis_radius: float = 0.04         # m, wider neighbourhood that picks the hand axis on flat patches
     init_bite: float = 0.01           # m, fingertips this far past the sample before the push
     approach_step: float = 0.005      # m, push-forward step along the approach
-    min_points_closing: int = 6       # surface points needed in the closing region
+    min_points_closing: int = 40      # observed points needed in the closing region (3 mm voxels)
     point_radius: float = 0.0015      # m, each observed point is a solid of this radius for collision
     table_remove: bool = True         # find the table plane (RANSAC) in scene clouds and drop it
     table_distance: float = 0.005     # m, RANSAC inlier distance of the table plane
@@ -111,6 +111,7 @@ class CandidatesConfig:
     antipodal_min_contacts: int = 6   # contact points needed on each finger (GPD: 6)
     contact_thresh: float = 0.003     # m, contact zone depth behind each finger's first contact
     seed: int = 0
+    min_samples_per_object: int = 60  # the pipeline shares num_samples among objects, at least this each
 
 
 @dataclass

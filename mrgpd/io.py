@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
+import uuid
 from pathlib import Path
 
 import cv2
@@ -192,11 +192,18 @@ def read_scene(path: str | Path) -> RGBDFrame:
     return build_frame(bgr, depth_raw, camera, names, instances, objects, name=root.name)
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write `data` to `path` through a temporary file and a rename: readers never see half a file."""
+    path = Path(path)
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the umask applies, unlike mkstemp's 0600
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _encode_png(img: np.ndarray, path: Path) -> bytes:
@@ -214,16 +221,16 @@ def write_scene(path: str | Path, frame: RGBDFrame, depth_scale: float = 1000.0)
         raise InputError(f"{root}: colour {frame.color.shape[:2]} and depth {frame.depth_m.shape} sizes differ")
     depth = np.nan_to_num(np.asarray(frame.depth_m, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
     depth_raw = np.clip(np.round(depth * depth_scale), 0, 65535).astype(np.uint16)
-    _atomic_write_bytes(root / "color.png", _encode_png(np.ascontiguousarray(frame.color[:, :, ::-1]), root / "color.png"))
-    _atomic_write_bytes(root / "depth.png", _encode_png(depth_raw, root / "depth.png"))
+    atomic_write_bytes(root / "color.png", _encode_png(np.ascontiguousarray(frame.color[:, :, ::-1]), root / "color.png"))
+    atomic_write_bytes(root / "depth.png", _encode_png(depth_raw, root / "depth.png"))
     cam = dict(frame.intrinsics.to_dict(), depth_scale=float(depth_scale),
                T_world_camera=np.asarray(frame.T_world_camera).tolist())
-    _atomic_write_bytes(root / "camera.json", json.dumps(cam, indent=1).encode())
+    atomic_write_bytes(root / "camera.json", json.dumps(cam, indent=1).encode())
     if frame.instances is not None:
-        _atomic_write_bytes(root / "instances.png",
+        atomic_write_bytes(root / "instances.png",
                             _encode_png(np.asarray(frame.instances, dtype=np.uint16), root / "instances.png"))
     if frame.objects:
-        _atomic_write_bytes(root / "objects.json", json.dumps([o.to_dict() for o in frame.objects], indent=1).encode())
+        atomic_write_bytes(root / "objects.json", json.dumps([o.to_dict() for o in frame.objects], indent=1).encode())
     return root
 
 

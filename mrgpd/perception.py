@@ -39,8 +39,10 @@ def voxel_downsample(points: np.ndarray, voxel_size: float,
     return points[kept], (normals[kept] if normals is not None else None), kept
 
 
-def estimate_normals(points: np.ndarray, viewpoint: np.ndarray, radius: float, max_nn: int) -> np.ndarray:
-    """Unit normals (N,3) from local PCA (Open3D hybrid KD-tree search), flipped to face `viewpoint` (3,)."""
+def estimate_normals(points: np.ndarray, viewpoint: np.ndarray, radius: float, max_nn: int,
+                     outward_from_centroid: bool = False) -> np.ndarray:
+    """Unit normals (N,3) from local PCA (Open3D hybrid KD-tree search), flipped to face `viewpoint` (3,),
+    or, for a complete scan of one object, to point away from its centroid."""
     import open3d as o3d
 
     if len(points) == 0:
@@ -49,14 +51,18 @@ def estimate_normals(points: np.ndarray, viewpoint: np.ndarray, radius: float, m
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
     normals = np.asarray(pcd.normals, dtype=np.float64).copy()
     # Orient by hand (vectorised, same rule as orient_normals_towards_camera_location).
-    flip = np.einsum("ij,ij->i", normals, np.asarray(viewpoint, dtype=np.float64) - points) < 0
+    if outward_from_centroid:
+        flip = np.einsum("ij,ij->i", normals, points - points.mean(axis=0)) < 0
+    else:
+        flip = np.einsum("ij,ij->i", normals, np.asarray(viewpoint, dtype=np.float64) - points) < 0
     normals[flip] *= -1
     return normals
 
 
 def points_to_cloud(points: np.ndarray, viewpoint: np.ndarray, cfg: PerceptionConfig, frame: str,
                     pixel_index: np.ndarray | None = None, normals: np.ndarray | None = None,
-                    crop: bool = False, instance_id: int = 0, label: str = "scene") -> ObjectCloud:
+                    crop: bool = False, instance_id: int = 0, label: str = "scene",
+                    outward_from_centroid: bool = False) -> ObjectCloud:
     """A cloud from raw points: drop non-finite points, optional workspace crop, voxel filter,
     normals towards `viewpoint` (estimated unless given). `pixel_index` -1 when unknown."""
     points = np.asarray(points, dtype=np.float64)
@@ -71,7 +77,7 @@ def points_to_cloud(points: np.ndarray, viewpoint: np.ndarray, cfg: PerceptionCo
     points, normals, kept = voxel_downsample(points, cfg.voxel_size, normals)
     pix = pix[kept]
     if normals is None:
-        normals = estimate_normals(points, viewpoint, cfg.normal_radius, cfg.normal_max_nn)
+        normals = estimate_normals(points, viewpoint, cfg.normal_radius, cfg.normal_max_nn, outward_from_centroid)
     return ObjectCloud(instance_id, label, points, normals, pix, 1.0, frame)
 
 

@@ -7,6 +7,7 @@ screening off). `GraspPlanner` is the small public API a motion planner uses.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -59,17 +60,21 @@ class GraspPipeline:
 
         self.cfg = cfg
         self.gripper = gripper or GripperGeometry.load(cfg.sim.gripper)
-        if segmenter is None:
-            from .segmentation import load_segmenter
-            segmenter = load_segmenter(cfg)
         if scorer is None:
             from .scoring import load_scorer
             scorer = load_scorer(cfg)
-        self.segmenter = segmenter
+        self._segmenter = segmenter  # built on first RGB-D input: point clouds do not need it
         self.scorer = scorer
         self.known_classes = known_classes
         self._generate = generate_candidates
         self._images = grasp_images
+
+    @property
+    def segmenter(self):
+        if self._segmenter is None:
+            from .segmentation import load_segmenter
+            self._segmenter = load_segmenter(self.cfg)
+        return self._segmenter
 
     # ---- stages ---------------------------------------------------------------------
     def _check_target(self, target) -> None:
@@ -80,13 +85,16 @@ class GraspPipeline:
                 raise InputError(f"target: unknown class '{t}' (known: {', '.join(self.known_classes)})")
 
     def _grasp_objects(self, scene: ObjectCloud, objects: list[ObjectCloud], masks: InstanceMasks | None,
-                       timing: dict, seed: int) -> tuple[GraspSet, GraspSet]:
+                       timing: dict, seed: int, viewpoint: np.ndarray | None) -> tuple[GraspSet, GraspSet]:
         from .screening import assign_nearest_object, label_points, screen_candidates, select_best_per_target
 
         cfg = self.cfg
         t = time.perf_counter()
         rng = np.random.default_rng(seed)
-        per_object = [self._generate(o, scene.points, self.gripper, cfg.candidates, rng) for o in objects]
+        # The sample budget is for the whole scene (as GPD's), shared among the objects.
+        per_cfg = dataclasses.replace(cfg.candidates, num_samples=max(
+            cfg.candidates.min_samples_per_object, cfg.candidates.num_samples // max(len(objects), 1)))
+        per_object = [self._generate(o, scene.points, self.gripper, per_cfg, rng, viewpoint) for o in objects]
         cands = GraspSet.concatenate(per_object, frame=scene.frame)
         timing["candidates"] = time.perf_counter() - t
 
@@ -98,7 +106,7 @@ class GraspPipeline:
         timing["descriptors"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        scores = self.scorer.score(images, cands, scene.points, scene.normals) if len(cands) else np.zeros(0)
+        scores = self.scorer.score(images, cands, scene) if len(cands) else np.zeros(0)
         cands = cands.with_scores(scores)
         timing["scoring"] = time.perf_counter() - t
 
@@ -127,7 +135,7 @@ class GraspPipeline:
         objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
         timing["cloud"] = time.perf_counter() - t
         seed = self.cfg.candidates.seed if seed is None else seed
-        best, cands = self._grasp_objects(scene, objects, masks, timing, seed)
+        best, cands = self._grasp_objects(scene, objects, masks, timing, seed, frame.T_world_camera[:3, 3])
         if target is not None and not isinstance(target, str):
             best = _order_by_targets(best, objects, list(target))
         timing["total"] = time.perf_counter() - t0
@@ -146,7 +154,15 @@ class GraspPipeline:
         T_world_camera = np.eye(4) if T_world_camera is None else np.asarray(T_world_camera, dtype=np.float64)
         # Voxels, normals (towards the camera at the origin) and clusters in the camera frame,
         # where the table is found without knowing which way is up; then into the world.
-        scene_camera = points_to_cloud(points, np.zeros(3), self.cfg.perception, "camera")
+        points = np.asarray(points, dtype=np.float64)
+        finite = points[np.all(np.isfinite(points), axis=1)]
+        viewpoint = np.zeros(3)
+        if len(finite) and np.all(finite.min(axis=0) < 0) and np.all(finite.max(axis=0) > 0):
+            # The camera sits inside the cloud's box: a complete (merged) scan of an object, not one
+            # view. Orient normals away from the centroid and let the hand approach from any side.
+            viewpoint = None
+        scene_camera = points_to_cloud(points, np.zeros(3), self.cfg.perception, "camera",
+                                       outward_from_centroid=viewpoint is None)
         t = time.perf_counter()
         labels = cluster_cloud(scene_camera.points, self.cfg.segmentation)
         timing["segmentation"] = time.perf_counter() - t
@@ -161,7 +177,8 @@ class GraspPipeline:
                                            scene.pixel_index[sel], 1.0, "world"))
         timing["cloud"] = time.perf_counter() - t0 - timing["segmentation"]
         seed = self.cfg.candidates.seed if seed is None else seed
-        best, cands = self._grasp_objects(scene, objects, None, timing, seed)
+        viewpoint_world = None if viewpoint is None else T_world_camera[:3, 3]
+        best, cands = self._grasp_objects(scene, objects, None, timing, seed, viewpoint_world)
         timing["total"] = time.perf_counter() - t0
         return PipelineResult(best, cands, objects, None, scene, timing)
 

@@ -118,3 +118,11 @@ def test_stack_dilation_keeps_images_apart():
     rng = np.random.default_rng(1)
     img = ((rng.random((4, 3, 9, 7)) < 0.1) * rng.integers(1, 255, (4, 3, 9, 7))).astype(np.uint8)
     np.testing.assert_array_equal(_dilate3_stack(img), _dilate3(img))
+
+
+def test_three_channel_image_is_view_zero_normals_of_the_fifteen():
+    points, normals = box_cloud()
+    gs = grasp_set(good_grasp(), air_grasp())
+    img15 = grasp_images(points, normals, gs, GRIPPER, channels=15, viewpoint=VIEWPOINT, dtype=np.uint8)
+    img3 = grasp_images(points, normals, gs, GRIPPER, channels=3, viewpoint=VIEWPOINT, dtype=np.uint8)
+    np.testing.assert_array_equal(img3, img15[:, :3])

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from mrgpd.config import Config
-from mrgpd.descriptors import grasp_images
+from mrgpd.descriptors import grasp_images_for
 from mrgpd.errors import InputError
 from mrgpd.gripper import GripperGeometry
 from mrgpd.scoring import Scorer, load_scorer
@@ -23,10 +23,10 @@ def grasp_set(*grasps):
 
 
 def fixture_images(cfg: Config, grasps: GraspSet) -> np.ndarray:
+    """The pipeline's images of `grasps` on the partial view of the box on its table."""
     points, normals = box_cloud()
-    d = cfg.descriptors
-    return grasp_images(points, normals, grasps, GRIPPER, d.image_size, d.channels, viewpoint=VIEWPOINT,
-                        shadow_resolution=d.shadow_resolution, shadow_pixel_deg=d.shadow_pixel_deg, dtype=np.uint8)
+    cloud = ObjectCloud(0, "scene", points, normals, np.full(len(points), -1))
+    return grasp_images_for(cloud, grasps, GRIPPER, cfg.descriptors, VIEWPOINT)
 
 
 @pytest.fixture(scope="module")
@@ -121,5 +121,30 @@ def test_load_scorer_kinds():
 def test_metrics_and_scene_split():
     m = binary_metrics(np.array([0.9, 0.8, 0.2, 0.6]), np.array([1, 0, 0, 1]))
     assert m["accuracy"] == 0.75 and m["precision"] == 2 / 3 and m["recall"] == 1.0
-    tr, va = split_by_scene(np.array([0, 0, 1, 2, 10, 11]), 10)
-    assert list(va) == [0, 1, 4] and list(tr) == [2, 3, 5]
+    assert m["auc"] == 0.75   # positives 0.9, 0.6 vs negatives 0.8, 0.2: 3 of 4 pairs ordered
+    tr, va, te = split_by_scene(np.array([0, 0, 1, 5, 10, 11, 15]), 10)
+    assert list(va) == [0, 1, 4] and list(te) == [3, 6] and list(tr) == [2, 5]
+
+
+@pytest.mark.slow
+def test_gen_grasp_data_and_train_scorer_end_to_end(tmp_path):
+    """A few simulated scenes -> balanced labelled shards with physical checks -> a resumable training run."""
+    from mrgpd.cli import main
+    from mrgpd.scoring.dataset import load_shards
+
+    data = tmp_path / "data"
+    assert main(["gen-grasp-data", "--out", str(data), "--scenes", "6", "--seed", "3", "--per-class", "10",
+                 "--samples", "60"]) == 0
+    d = load_shards(data)
+    assert d["images"].dtype == np.uint8 and d["images"].shape[1:] == (15, 60, 60)
+    assert d["labels"].sum() * 2 == len(d["labels"]) > 0              # balanced per scene
+    summary = __import__("json").loads((data / "summary.json").read_text())
+    assert summary["physical"]["executed"] > 0 and 0 <= summary["physical"]["agreement"] <= 1
+    assert main(["gen-grasp-data", "--out", str(data), "--scenes", "1"]) == 2   # refuses to mix runs
+    run, w = tmp_path / "run", tmp_path / "w.pt"
+    assert main(["train-scorer", "--data", str(data), "--out", str(run), "--epochs", "1",
+                 "--weights-out", str(w)]) == 0
+    assert main(["train-scorer", "--data", str(data), "--out", str(run), "--epochs", "2",
+                 "--resume", str(run / "last.ckpt"), "--weights-out", str(w)]) == 0
+    assert len((run / "log.jsonl").read_text().splitlines()) == 2
+    assert CNNScorer(w, "fp32", "cpu").score(d["images"][:4]).shape == (4,)

@@ -105,7 +105,16 @@ class SceneCollider:
         hit = np.zeros(len(poses), bool)
         near_o, near_i = [], []
         for b in range(3):
-            owner, idx = ball_pairs(self.tree, centres[:, b], float(np.linalg.norm(half[b])) + r, self.workers)
+            # Query balls around pieces of the box no longer than they are thick (the palm is
+            # flat and wide: one ball around it would hold several times the points).
+            n_pieces = max(1, int(np.ceil(half[b, 1] / max(half[b, 0], half[b, 2]))))
+            piece = half[b].copy()
+            piece[1] /= n_pieces
+            offsets = (2 * np.arange(n_pieces) - (n_pieces - 1)) * piece[1]
+            pairs = [ball_pairs(self.tree, centres[:, b] + off * R[:, :, 1], float(np.linalg.norm(piece)) + r,
+                                self.workers) for off in offsets]
+            owner = np.concatenate([o for o, _ in pairs])
+            idx = np.concatenate([i for _, i in pairs])
             if len(owner) == 0:
                 continue
             rel = np.abs(np.einsum("pij,pi->pj", R[owner], self.points[idx] - centres[owner, b]))  # box axes

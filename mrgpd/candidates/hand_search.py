@@ -1,6 +1,8 @@
 """GPD's hand search (candidate/hand_search + finger_hand), vectorised.
 
-For every sample frame and every rotation about its curvature axis, the open hand is
+For every sample frame and every rotation about its curvature axis (see hand_frames:
+GPD's fan, narrowed to approaches the camera could see along, and split between two
+axes on flat patches), the open hand is
 slid across the closing direction (finger placements) with its fingertips
 `init_bite` past the sample; a placement is kept when its fingers and palm are free
 of points, then the hand is pushed forward along the approach in `approach_step`
@@ -50,11 +52,6 @@ class HandSearchResult:
         return len(self.widths)
 
 
-def orientation_angles(num_orientations: int) -> np.ndarray:
-    """GPD's rotations about the curvature axis: num_orientations angles over [-pi/2, pi/2)."""
-    return np.linspace(-np.pi / 2, np.pi / 2, num_orientations + 1)[:-1]
-
-
 @dataclass(frozen=True)
 class HandFrames:
     """The frames hands are rotated in: F rows of (origin, normal, binormal, axis), each (F,3),
@@ -92,6 +89,8 @@ def hand_frames(frames: LocalFrames, num_orientations: int, viewpoint: np.ndarra
     flat = frames.flat
     rows = np.concatenate([np.arange(len(frames)), np.flatnonzero(flat)])
     second = np.r_[np.zeros(len(frames), bool), np.ones(int(flat.sum()), bool)]
+    order = np.argsort(rows, kind="stable")  # a sample's two frames side by side: one neighbour query
+    rows, second = rows[order], second[order]
     n = frames.normal[rows]
     b = np.where(second[:, None], -frames.axis[rows], frames.binormal[rows])
     a = np.where(second[:, None], frames.binormal[rows], frames.axis[rows])
@@ -192,13 +191,27 @@ def hand_search(frames: LocalFrames, points: np.ndarray, gripper: GripperGeometr
     return HandSearchResult(cat["poses"], cat["widths"], cat["sample"], cat["orientation"], cat["closing_points"])
 
 
+def _segments(seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Starts of the runs of equal values in the sorted `seg` (L,) and the value of each run."""
+    starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
+    return starts, seg[starts]
+
+
 def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_plane, workers):
     S, O, P = len(frames), frames.angles.shape[1], cfg.num_finger_placements
     r = cfg.point_radius
     W, ft, fd, pd = gripper.max_width, gripper.finger_thickness, gripper.finger_depth, gripper.palm_depth
     t0, step = cfg.init_bite, cfg.approach_step
 
-    owner, idx = ball_pairs(tree, frames.origins, radius, workers)
+    # One neighbour query per sample; a flat sample's two frames share it.
+    uniq, first_row, inv = np.unique(frames.sample, return_index=True, return_inverse=True)
+    owner_u, idx_u = ball_pairs(tree, frames.origins[first_row], radius, workers)
+    n_u = np.bincount(owner_u, minlength=len(uniq))
+    start_u = np.concatenate([[0], np.cumsum(n_u)[:-1]])
+    lengths = n_u[inv]
+    owner = np.repeat(np.arange(S), lengths)
+    idx = idx_u[np.repeat(start_u[inv] - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+                + np.arange(int(lengths.sum()))]
     d = points[idx] - frames.origins[owner]
     x = np.einsum("ij,ij->i", d, frames.axis[owner])
     keep = np.abs(x) <= gripper.palm_height / 2 + r  # X is the rotation axis: one crop for all angles
@@ -225,25 +238,39 @@ def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_
     hyp = hh[starts]                          # (H,) hypothesis ids that have points
     seg = np.repeat(np.arange(len(hyp)), np.diff(np.r_[starts, len(hh)]))
 
+    H = len(hyp)
     # (P,L) layout: each placement's row is contiguous, so the per-hypothesis reductions
     # (reduceat along axis 1) run over contiguous memory.
     cy = np.linspace(-W / 2, W / 2, P + 2)[1:-1].astype(np.float32)  # placements (P,)
-    ady = np.abs(yy[None, :] - cy[:, None])
-    finger = (ady >= np.float32(W / 2 - r)) & (ady <= np.float32(W / 2 + ft + r))
-    finger &= xs[None, :]
-    palm = ady <= np.float32(W / 2 + ft + r)
+    a_in, a_out = np.float32(W / 2 - r), np.float32(W / 2 + ft + r)
     # Hand volume at the start (fingertips at t0) and what the push can run into, per point.
     z_fing0 = (zz >= t0 - fd - r) & (zz <= t0 + r)
     z_palm0 = (zz >= t0 - fd - pd - r) & (zz <= t0 - fd + r)
-    blocked = (finger & z_fing0) | (palm & z_palm0)
-    blocked0 = np.logical_or.reduceat(blocked, starts, axis=1).T
-    del blocked
     stop_f = np.where(zz > t0 + r, zz - np.float32(r), _INF)          # tip depth at finger contact
     stop_p = np.where(zz > t0 - fd + r, zz + np.float32(fd - r), _INF)  # tip depth at palm contact
-    lim = np.where(finger, stop_f[None, :], _INF)
-    np.minimum(lim, np.where(palm, stop_p[None, :], _INF), out=lim)
-    lim = np.minimum.reduceat(lim, starts, axis=1).T.astype(np.float64)  # (H,P)
-    del palm
+    blocked0 = np.zeros((P, H), bool)
+    lim = np.full((P, H), _INF)
+    # Points in the fingers' slab (|x| <= hand_height / 2) meet fingers, palm and closing
+    # region; the rest of the palm's slab meets only the palm and skips the other work.
+    slab = np.flatnonzero(xs)
+    ady_slab = None
+    for sel, in_slab in ((slab, True), (np.flatnonzero(~xs), False)):
+        if len(sel) == 0:
+            continue
+        st, rows = _segments(seg[sel])
+        ady = np.abs(yy[sel][None, :] - cy[:, None])
+        palm = ady <= a_out
+        blk = palm & z_palm0[sel]
+        stop = np.where(palm, stop_p[sel], _INF)
+        if in_slab:
+            finger = palm & (ady >= a_in)
+            blk |= finger & z_fing0[sel]
+            np.minimum(stop, np.where(finger, stop_f[sel], _INF), out=stop)
+            ady_slab = ady
+        blocked0[:, rows] |= np.logical_or.reduceat(blk, st, axis=1)
+        lim[:, rows] = np.minimum(lim[:, rows], np.minimum.reduceat(stop, st, axis=1))
+    blocked0 = blocked0.T
+    lim = lim.T.astype(np.float64)  # (H,P)
 
     s_idx, o_idx = hyp % S, hyp // S
     R_all = hypothesis_rotations(frames)  # (S,O,3,3)
@@ -254,17 +281,22 @@ def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_
     ok = ~blocked0 & (lim >= t0)
     t_fin = np.where(ok, t0 + np.floor((lim - t0) / step + 1e-9) * step, t0).astype(np.float32)
 
-    tf = t_fin.T[:, seg]  # (P,L) fingertip depth of each point's hypothesis
-    close = ady < np.float32(W / 2 - r)
-    close &= xs[None, :]
-    close &= zz[None, :] >= tf - np.float32(fd)
-    close &= zz[None, :] <= tf
-    del tf, ady, finger
-    n_close = np.add.reduceat(close.astype(np.float32), starts, axis=1).T.astype(np.int64)
-    y_lo = np.minimum.reduceat(np.where(close, yy[None, :], _INF), starts, axis=1).T
-    y_hi = np.maximum.reduceat(np.where(close, yy[None, :], -_INF), starts, axis=1).T
+    n_close = np.zeros((H, P), np.int64)
+    y_lo = np.full((H, P), _INF)
+    y_hi = np.full((H, P), -_INF)
+    if len(slab):
+        st, rows = _segments(seg[slab])
+        ys, zs = yy[slab][None, :], zz[slab][None, :]
+        tf = t_fin.T[:, seg[slab]]  # (P,L) fingertip depth of each point's hypothesis
+        close = ady_slab < a_in
+        close &= zs >= tf - np.float32(fd)
+        close &= zs <= tf
+        del tf, ady_slab
+        n_close[rows] = np.add.reduceat(close.astype(np.float32), st, axis=1).T.astype(np.int64)
+        y_lo[rows] = np.minimum.reduceat(np.where(close, ys, _INF), st, axis=1).T
+        y_hi[rows] = np.maximum.reduceat(np.where(close, ys, -_INF), st, axis=1).T
+        del close
     ok &= n_close >= cfg.min_points_closing
-    del close
     if not np.any(ok):
         return None
 

@@ -50,6 +50,10 @@ def find_table_plane(points: np.ndarray, cfg: CandidatesConfig, rng: np.random.G
     normal = np.linalg.svd(p_in - centre, full_matrices=False)[2][2]
     d = -normal @ centre
     dist = points @ normal + d
+    # A table's inliers hug the plane (sensor noise); a band cut out of a curved object
+    # fills the whole +-distance slab.
+    if np.median(np.abs(dist[inliers])) > 0.3 * cfg.table_distance:
+        return None
     off = np.abs(dist) > 2 * cfg.table_distance
     if viewpoint is not None:
         if normal @ np.asarray(viewpoint, dtype=np.float64) + d < 0:

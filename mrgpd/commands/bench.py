@@ -34,15 +34,18 @@ def add_arguments(p) -> None:
     p.add_argument("--gt", default=None, help="complete surfaces with normals (same frame) to judge the grasps")
     p.add_argument("--repeats", type=int, default=5, help="runs to take the median of (default 5)")
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: runtime.threads)")
+    p.add_argument("--viewpoint", default="0,0,0", metavar="X,Y,Z",
+                   help="camera position in the cloud's frame, metres (default: the origin)")
 
 
 def _set_threads(threads: int) -> None:
-    """Thread counts for OpenMP (Open3D), BLAS and torch; must run before those libraries start."""
+    """Thread counts for OpenMP (Open3D) and BLAS; must run before those libraries start."""
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(threads)
-    import torch
 
-    torch.set_num_threads(threads)
+
+def _peak_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _scorer(cfg):
@@ -60,36 +63,62 @@ def _scorer(cfg):
     return load_scorer(cfg), cfg.scoring.kind
 
 
-def run_once(points_camera: np.ndarray, cfg, gripper, scorer, threads: int, seed: int) -> dict:
-    """One timed pass of the grasp stage. Returns the stage times (s), the cloud, the
-    candidate input and the scored candidates."""
+class _Clock:
+    """`with clock(name):` records wall (perf_counter) and process CPU seconds of a stage. The
+    CPU time (all threads) tells what the stage costs when other jobs share the cores."""
+
+    def __init__(self, wall: dict, cpu: dict) -> None:
+        self.wall, self.cpu, self.name = wall, cpu, None
+
+    def __call__(self, name: str) -> "_Clock":
+        self.name = name
+        return self
+
+    def __enter__(self) -> None:
+        self.t0, self.c0 = time.perf_counter(), time.process_time()
+
+    def __exit__(self, *exc) -> None:
+        self.wall[self.name] = time.perf_counter() - self.t0
+        self.cpu[self.name] = time.process_time() - self.c0
+
+
+def parse_viewpoint(text: str) -> np.ndarray:
+    try:
+        v = np.array([float(x) for x in text.split(",")])
+    except ValueError:
+        v = np.zeros(0)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise InputError(f"--viewpoint: expected X,Y,Z in metres, got {text!r}")
+    return v
+
+
+def run_once(points_camera: np.ndarray, cfg, gripper, scorer, threads: int, seed: int,
+             viewpoint: np.ndarray | None = None) -> dict:
+    """One timed pass of the grasp stage on a cloud seen from `viewpoint` (3,) (default the
+    origin). Returns the stage times (s), the cloud, the candidate input and the scored candidates."""
     from ..candidates import prepare_candidates, search_candidates
     from ..perception import points_to_cloud
 
-    viewpoint = np.zeros(3)
-    times = {}
-    t = time.perf_counter()
-    cloud = points_to_cloud(points_camera, viewpoint, cfg.perception, "camera")
-    inp = prepare_candidates(cloud, cloud.points, cfg.candidates, np.random.default_rng(seed), viewpoint)
-    times["preprocess"] = time.perf_counter() - t
+    viewpoint = np.zeros(3) if viewpoint is None else viewpoint
+    times, cpu = {}, {}
+    clock = _Clock(times, cpu)
+    with clock("preprocess"):
+        cloud = points_to_cloud(points_camera, viewpoint, cfg.perception, "camera")
+        inp = prepare_candidates(cloud, cloud.points, cfg.candidates, np.random.default_rng(seed), viewpoint)
+    with clock("candidates"):
+        grasps = search_candidates(inp, gripper, cfg.candidates, workers=threads)
+    with clock("descriptors"):
+        images = None
+        if len(grasps):
+            from ..descriptors.grasp_images import grasp_images
 
-    t = time.perf_counter()
-    grasps = search_candidates(inp, gripper, cfg.candidates, workers=threads)
-    times["candidates"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    images = None
-    if len(grasps):
-        from ..descriptors.grasp_images import grasp_images
-
-        images = grasp_images(cloud.points, cloud.normals, grasps, gripper, cfg.descriptors.image_size,
-                              cfg.descriptors.channels, viewpoint=viewpoint, dtype=np.uint8)
-    times["descriptors"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    scores = scorer.score(images, grasps=grasps, cloud=cloud) if len(grasps) else np.zeros(0)
-    times["scoring"] = time.perf_counter() - t
+            images = grasp_images(cloud.points, cloud.normals, grasps, gripper, cfg.descriptors.image_size,
+                                  cfg.descriptors.channels, viewpoint=viewpoint, dtype=np.uint8)
+    with clock("scoring"):
+        scores = scorer.score(images, grasps=grasps, cloud=cloud) if len(grasps) else np.zeros(0)
     times["total"] = sum(times[k] for k in STAGES)
+    cpu["total"] = sum(cpu[k] for k in STAGES)
+    times["cpu"] = cpu
     return {"times": times, "cloud": cloud, "input": inp, "grasps": grasps.with_scores(scores)}
 
 
@@ -138,14 +167,18 @@ def run(args, cfg) -> int:
     threads = cfg.runtime.threads if args.threads is None else args.threads
     if threads < 1:
         raise InputError(f"--threads: expected a positive integer, got {threads}")
+    viewpoint = parse_viewpoint(args.viewpoint)
     _set_threads(threads)
     points, _, _ = io.read_cloud(args.cloud)
     gripper = GripperGeometry.load(cfg.sim.gripper)
     scorer, scorer_name = _scorer(cfg)
+    if "torch" in sys.modules:  # only a CNN scorer brings torch in (about 600 MiB resident by itself)
+        sys.modules["torch"].set_num_threads(threads)
+    peak_before = _peak_mib()
 
     runs = []
     for _ in tqdm(range(args.repeats), desc="bench grasp-stage", file=sys.stderr, leave=False):
-        runs.append(run_once(points, cfg, gripper, scorer, threads, cfg.candidates.seed))
+        runs.append(run_once(points, cfg, gripper, scorer, threads, cfg.candidates.seed, viewpoint))
     last = runs[-1]
     grasps = last["grasps"]
     timing = {k: float(np.median([r["times"][k] for r in runs])) for k in STAGES + ("total",)}
@@ -154,7 +187,8 @@ def run(args, cfg) -> int:
         "samples": int(len(last["input"].sample_index)),
         "candidates": int(len(grasps)),
         "timing_s": timing,
-        "timing_runs_s": [{k: round(v, 4) for k, v in r["times"].items()} for r in runs],
+        "cpu_s": {k: float(np.median([r["times"]["cpu"][k] for r in runs])) for k in STAGES + ("total",)},
+        "timing_runs_s": [{k: round(v, 4) for k, v in r["times"].items() if k != "cpu"} for r in runs],
         "counts": {"points_read": int(len(points)), "points_voxel": int(len(last["cloud"])),
                    "points_above_table": int(len(last["input"].points)),
                    "table_plane": None if last["input"].table_plane is None else last["input"].table_plane.tolist(),
@@ -163,10 +197,14 @@ def run(args, cfg) -> int:
         "threads": threads,
         "repeats": args.repeats,
         "cloud": str(args.cloud),
+        "viewpoint": viewpoint.tolist(),
+        "load_average": list(os.getloadavg()),
     }
     if args.gt:
         doc.update(judge_on_truth(grasps, args.gt, gripper, cfg, threads))
-    doc["peak_memory_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    doc["peak_memory_mib"] = _peak_mib()
+    # What the libraries (Open3D, torch when the CNN scores) and the input take before any work.
+    doc["peak_memory_before_work_mib"] = peak_before
     ref = GPD_REFERENCE
     doc["gpd_reference"] = ref
     doc["speedup_vs_gpd"] = {k: (ref[k] / timing[k] if timing[k] > 0 else None) for k in STAGES + ("total",)}

@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -29,10 +27,9 @@ def write_json(path: str | Path, doc: dict) -> Path:
     """Write JSON atomically (a reader never sees half a file)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.")
-    with os.fdopen(fd, "w") as f:
-        json.dump(doc, f, indent=1)
-    os.replace(tmp, p)
+    from ..io import atomic_write_bytes
+
+    atomic_write_bytes(p, json.dumps(doc, indent=1).encode())
     return p
 
 

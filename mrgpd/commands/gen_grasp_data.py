@@ -67,8 +67,11 @@ def run(args, cfg) -> int:
         c = counts
         return {"out": str(out), "seed": args.seed, "split": "train", **c,
                 "candidate_positive_rate": c["candidate_positives"] / max(c["candidates"], 1),
-                "label": "antipodal (GPD's test) and collision-free on the ground-truth meshes",
-                "physical": agreement(physical), "shards": writer.shards,
+                "label": "antipodal (GPD's test) and collision-free on the ground-truth meshes, registered to "
+                         "the view's global depth scale (labels); as placed (labels_true)",
+                "physical": agreement(physical, "geometric"),
+                "physical_label_as_placed": agreement(physical, "geometric_true"),
+                "shards": writer.shards,
                 "seconds": round(time.perf_counter() - t0, 1), "config": cfg.to_dict()}
 
     ctx = mp.get_context("spawn")

@@ -21,12 +21,18 @@ def add_arguments(parser) -> None:
     parser.add_argument("--time-limit", type=float, default=0.0, metavar="MIN",
                         help="stop after the epoch that passes this many minutes (0 = none)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--channels", type=int, choices=[15, 3], default=None,
+                        help="train the 3-channel variant from 15-channel data (its channels are the first 3); "
+                             "default: descriptors.channels")
     parser.add_argument("--weights-out", default=None,
                         help="where the fp16 weights go (default: the shipped mrgpd/weights/ file)")
+    parser.add_argument("--label", choices=["registered", "as_placed"], default="registered",
+                        help="training label: true geometry registered to the view's depth scale, or as placed")
     parser.add_argument("--json", default=None, metavar="PATH", help="also write the report JSON here")
 
 
 def run(args, cfg) -> int:
+    import numpy as np
     import torch
 
     from ..scoring.cnn import default_weights_path, pick_device
@@ -39,14 +45,20 @@ def run(args, cfg) -> int:
     if not args.lr > 0:
         raise InputError(f"--lr: must be positive, got {args.lr}")
     torch.set_num_threads(args.threads)
-    data = load_shards(args.data)
+    data = load_shards(args.data, args.label)
     C, S = data["images"].shape[1:3]
-    if (C, S) != (cfg.descriptors.channels, cfg.descriptors.image_size):
-        raise InputError(f"{args.data}: images are {C}-channel {S}px, config wants descriptors.channels="
-                         f"{cfg.descriptors.channels}, descriptors.image_size={cfg.descriptors.image_size}")
+    want = args.channels or cfg.descriptors.channels
+    if want == 3 and C == 15:
+        # GPD's 3-channel image is view 0's normals: channels 0-2 of the 15-channel image.
+        data["images"] = np.ascontiguousarray(data["images"][:, :3])
+        C = 3
+    if (C, S) != (want, cfg.descriptors.image_size):
+        raise InputError(f"{args.data}: images are {C}-channel {S}px, but {want}-channel "
+                         f"{cfg.descriptors.image_size}px are wanted (descriptors.channels, --channels)")
     summary_path = Path(args.data) / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     summary.pop("config", None)
+    summary["training_label"] = args.label
     settings = TrainSettings(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                              precision=cfg.runtime.precision, time_limit_s=60.0 * args.time_limit)
     weights_out = Path(args.weights_out) if args.weights_out else default_weights_path(C)
@@ -54,9 +66,11 @@ def run(args, cfg) -> int:
     print(f"training on {len(data['labels'])} samples ({int(data['labels'].sum())} positive) from {args.data}, "
           f"{device.type}, {cfg.runtime.precision}")
     report = train_scorer(data, args.out, settings, weights_out, args.resume, device, summary)
-    b = report["best"]
-    print(f"held-out accuracy {b['accuracy']:.3f}, precision {b['precision']:.3f}, recall {b['recall']:.3f} "
-          f"(epoch {b.get('epoch')}, {b.get('n')} samples); weights: {weights_out}")
+    b, h = report["best"], report["heldout"] or {}
+    print(f"held-out test scenes: accuracy {h.get('accuracy', float('nan')):.3f}, precision "
+          f"{h.get('precision', float('nan')):.3f}, recall {h.get('recall', float('nan')):.3f}, "
+          f"AUC {h.get('auc', float('nan')):.3f} ({h.get('n')} samples; epoch {b.get('epoch')} chosen on "
+          f"validation scenes); weights: {weights_out}")
     if args.json:
         write_json(args.json, report)
     return 0

@@ -4,15 +4,20 @@ One scene (train split only) -> one rendered partial view -> the pipeline's own
 clouds (scene cloud, per-object clouds from the simulator's instance masks) ->
 `generate_candidates` -> grasp images, exactly as at inference. Each candidate is
 labelled on the ground truth: the world's true meshes sampled densely into points
-with outward normals; a grasp is positive when it is antipodal on that surface
+with outward normals, scaled about the camera by the view's global depth-noise
+factor so they register with what the camera saw (GIGA's noise scales a whole depth
+image by about 3 %, which no image can reveal); a grasp is positive when it is
+antipodal on that surface
 (GPD's test, mrgpd.candidates.antipodal) and its open hand collides with neither
 the true surfaces nor the table (mrgpd.candidates.collision on the dense samples).
 Classes are balanced per scene. A few candidates of each class are also executed
 in PyBullet, each on a fresh copy of the scene (same seed, same settled poses), to
 measure how well the geometric label predicts a physical success.
 
-Shards: `shard_XXXXX.npz` with images (n,C,S,S) uint8, labels (n,) uint8,
-scene (n,) int32, widths (n,) float16, antipodal_left/right (n,) uint8.
+Shards: `shard_XXXXX.npz` with images (n,C,S,S) uint8, labels (n,) uint8 (the
+training label: true geometry registered to the view's global depth scale),
+labels_true (n,) uint8 (true geometry as placed), scene (n,) int32, widths (n,)
+float16, antipodal_left/right (n,) uint8, depth_scale (n,) float32.
 `summary.json` holds the counts, the physical agreement and the config.
 """
 from __future__ import annotations
@@ -37,9 +42,10 @@ def scene_seed(seed: int, index: int) -> int:
 
 @dataclass
 class SceneSamples:
-    """What one scene contributes. images (n,C,S,S) uint8, labels (n,) uint8, widths (n,),
-    left/right (n,) antipodal contact counts on the true surface; physical: one dict per
-    executed grasp {"geometric": 0/1, "success": bool, "reason": str}."""
+    """What one scene contributes. images (n,C,S,S) uint8, labels (n,) uint8 (on the true geometry
+    registered to the view's depth scale), widths (n,), left/right (n,) antipodal contact counts,
+    labels_true (n,) uint8 (on the true geometry as placed); physical: one dict per executed grasp
+    {"geometric": 0/1, "geometric_true": 0/1, "success": bool, "reason": str}."""
 
     index: int
     images: np.ndarray
@@ -47,25 +53,45 @@ class SceneSamples:
     widths: np.ndarray
     left: np.ndarray
     right: np.ndarray
+    labels_true: np.ndarray
     physical: list = field(default_factory=list)
     candidates: int = 0
     positives: int = 0
     objects: int = 0
+    depth_scale: float = 1.0
+
+
+def depth_scale_of_view(world, frame) -> float:
+    """The global depth scale the noise model gave `frame` (GIGA's per-image multiplicative Gamma
+    noise, about 3 % at the default shape): median of noisy / exact depth over valid pixels."""
+    exact = world.render(frame.T_world_camera, noise=False).depth_m
+    valid = (exact > 0) & (frame.depth_m > 0)
+    return float(np.median(frame.depth_m[valid] / exact[valid])) if valid.any() else 1.0
 
 
 def label_on_ground_truth(world, poses: np.ndarray, gripper, cfg: Config, rng: np.random.Generator,
-                          spacing: float = 0.002):
-    """(antipodal result, collision_free (N,)) of grasps `poses` (N,4,4, world) on the world's true geometry."""
+                          spacing: float = 0.002, scale: float = 1.0, centre: np.ndarray | None = None):
+    """(antipodal result, collision_free (N,)) of grasps `poses` (N,4,4, world) on the world's true
+    geometry: the meshes sampled into dense points with outward normals, and the table half-space.
+
+    scale, centre: the true geometry is first scaled by `scale` about `centre` (the camera), which
+    registers it to a view whose depth was scaled by that factor (see depth_scale_of_view).
+    """
     from ..candidates.antipodal import antipodal_test
     from ..candidates.collision import SceneCollider
     from ..eval.ground_truth import sample_surfaces
 
     meshes = {o.instance_id: world.object_mesh(o.instance_id) for o in world.objects()}
     gt = sample_surfaces(meshes, rng, spacing)
-    c = cfg.candidates
-    ap = antipodal_test(poses, gt.points, gt.normals, gripper, c.friction_deg, c.antipodal_min_contacts,
-                        c.contact_thresh)
-    free = SceneCollider(gt.points, TABLE_PLANE, c.point_radius, 0.001).collision_free(poses, gripper)
+    points, plane = gt.points, TABLE_PLANE.copy()
+    if scale != 1.0:
+        c = np.zeros(3) if centre is None else np.asarray(centre, dtype=np.float64)
+        points = c + scale * (points - c)
+        plane[3] = -c[2] * (1.0 - scale)          # z = 0 maps to z = c_z (1 - scale)
+    k = cfg.candidates
+    ap = antipodal_test(poses, points, gt.normals, gripper, k.friction_deg, k.antipodal_min_contacts,
+                        k.contact_thresh)
+    free = SceneCollider(points, plane, k.point_radius, 0.001).collision_free(poses, gripper)
     return ap, free
 
 
@@ -88,7 +114,8 @@ def scene_samples(cfg: Config, seed: int, index: int, per_class: int = 40, max_c
 
     d = cfg.descriptors
     empty = SceneSamples(index, np.zeros((0, d.channels, d.image_size, d.image_size), np.uint8),
-                         np.zeros(0, np.uint8), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64))
+                         np.zeros(0, np.uint8), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64),
+                         np.zeros(0, np.uint8))
     rng = np.random.default_rng(scene_seed(seed, index) + 1)
     world = make_scene(cfg, seed, index)
     try:
@@ -106,8 +133,15 @@ def scene_samples(cfg: Config, seed: int, index: int, per_class: int = 40, max_c
             return empty
         if n_cands > max_candidates:
             cands = cands[np.sort(rng.choice(n_cands, max_candidates, replace=False))]
-        ap, free = label_on_ground_truth(world, cands.poses, world.gripper, cfg, rng)
+        # Two labels on the true geometry: as placed (what execution meets) and registered to this
+        # view's global depth scale (what the image can show); training uses the registered one,
+        # the noise's unobservable global shift being no property of the grasp.
+        ap_true, free_true = label_on_ground_truth(world, cands.poses, world.gripper, cfg, rng)
+        scale = depth_scale_of_view(world, frame)
+        ap, free = label_on_ground_truth(world, cands.poses, world.gripper, cfg, rng, scale=scale,
+                                         centre=viewpoint)
         label = ap.antipodal & free
+        label_true = ap_true.antipodal & free_true
         pos, neg = np.flatnonzero(label), np.flatnonzero(~label)
         k = min(len(pos), len(neg), per_class)
         pick = np.concatenate([rng.choice(pos, k, replace=False), rng.choice(neg, k, replace=False)])
@@ -115,8 +149,8 @@ def scene_samples(cfg: Config, seed: int, index: int, per_class: int = 40, max_c
         d_u8 = dataclasses.replace(d, dtype="uint8")
         images = grasp_images_for(scene, chosen, world.gripper, d_u8, viewpoint)
         out = SceneSamples(index, images, label[pick].astype(np.uint8), chosen.widths, ap.left[pick],
-                           ap.right[pick], candidates=n_cands, positives=int(label.sum()),
-                           objects=len(world.objects()))
+                           ap.right[pick], label_true[pick].astype(np.uint8), candidates=n_cands,
+                           positives=int(label.sum()), objects=len(world.objects()), depth_scale=scale)
     finally:
         world.close()
     # Physical check: the first `execute_per_class` picks of each class, each on a fresh copy.
@@ -126,18 +160,19 @@ def scene_samples(cfg: Config, seed: int, index: int, per_class: int = 40, max_c
             outcome = fresh.execute_grasp(chosen.poses[j], float(chosen.widths[j]))
         finally:
             fresh.close()
-        out.physical.append({"geometric": int(out.labels[j]), "success": bool(outcome.success),
-                             "reason": outcome.reason})
+        out.physical.append({"geometric": int(out.labels[j]), "geometric_true": int(out.labels_true[j]),
+                             "success": bool(outcome.success), "reason": outcome.reason})
     return out
 
 
-def agreement(physical: list[dict]) -> dict:
-    """How well the geometric label predicts the physical outcome, over executed grasps."""
-    geo = np.array([p["geometric"] for p in physical], bool)
+def agreement(physical: list[dict], key: str = "geometric") -> dict:
+    """How well a geometric label (`key` of each executed grasp) predicts the physical outcome."""
+    geo = np.array([p[key] for p in physical], bool)
     ok = np.array([p["success"] for p in physical], bool)
     n = len(geo)
     if n == 0:
         return {"executed": 0}
+    reasons = sorted({p["reason"] for p in physical})
     return {
         "executed": n,
         "agreement": float(np.mean(geo == ok)),
@@ -145,10 +180,9 @@ def agreement(physical: list[dict]) -> dict:
         "success_given_negative": float(ok[~geo].mean()) if (~geo).any() else None,
         "executed_positive": int(geo.sum()),
         "executed_negative": int((~geo).sum()),
-        "reasons_negative": {r: int(sum(1 for p in physical if not p["geometric"] and p["reason"] == r))
-                             for r in sorted({p["reason"] for p in physical})},
-        "reasons_positive": {r: int(sum(1 for p in physical if p["geometric"] and p["reason"] == r))
-                             for r in sorted({p["reason"] for p in physical})},
+        "reasons_positive": {r: int(sum(1 for p, g in zip(physical, geo) if g and p["reason"] == r)) for r in reasons},
+        "reasons_negative": {r: int(sum(1 for p, g in zip(physical, geo) if not g and p["reason"] == r))
+                             for r in reasons},
     }
 
 
@@ -181,7 +215,9 @@ class ShardWriter:
             scene=np.concatenate([np.full(len(s.labels), s.index, np.int32) for s in b]),
             widths=np.concatenate([s.widths for s in b]).astype(np.float16),
             antipodal_left=np.concatenate([np.minimum(s.left, 255) for s in b]).astype(np.uint8),
-            antipodal_right=np.concatenate([np.minimum(s.right, 255) for s in b]).astype(np.uint8))
+            antipodal_right=np.concatenate([np.minimum(s.right, 255) for s in b]).astype(np.uint8),
+            labels_true=np.concatenate([s.labels_true for s in b]),
+            depth_scale=np.concatenate([np.full(len(s.labels), s.depth_scale, np.float32) for s in b]))
         tmp.replace(path)
         self.shards += 1
         self._buf, self._n = [], 0
@@ -195,8 +231,18 @@ def write_summary(out_dir: str | Path, summary: dict) -> Path:
     return path
 
 
-def load_shards(data_dir: str | Path) -> dict[str, np.ndarray]:
-    """All shards of a data folder concatenated: images (N,C,S,S) uint8, labels (N,), scene (N,)."""
+LABEL_KINDS = ("registered", "as_placed")
+
+
+def load_shards(data_dir: str | Path, label: str = "registered") -> dict[str, np.ndarray]:
+    """All shards of a data folder concatenated: images (N,C,S,S) uint8, labels (N,), scene (N,).
+
+    label: 'registered' (the shards' `labels`: true geometry registered to the view's depth scale)
+    or 'as_placed' (`labels_true`: true geometry where it is, what execution meets).
+    """
+    if label not in LABEL_KINDS:
+        raise InputError(f"--label: expected one of {', '.join(LABEL_KINDS)}, got {label!r}")
+    key = "labels" if label == "registered" else "labels_true"
     d = Path(data_dir)
     if not d.is_dir():
         raise InputError(f"{d}: data folder not found (make it with `mrgpd gen-grasp-data`)")
@@ -208,8 +254,9 @@ def load_shards(data_dir: str | Path) -> dict[str, np.ndarray]:
     for f in files:
         try:
             with np.load(f) as z:
-                for k in parts:
-                    parts[k].append(z[k])
+                parts["images"].append(z["images"])
+                parts["scene"].append(z["scene"])
+                parts["labels"].append(z[key])
         except (OSError, KeyError, ValueError) as e:
-            raise InputError(f"{f}: not a grasp-data shard ({e})") from None
+            raise InputError(f"{f}: not a grasp-data shard with '{key}' ({e})") from None
     return {k: np.concatenate(v) for k, v in parts.items()}

@@ -1,10 +1,12 @@
 """Training of the CNN scorer on `mrgpd gen-grasp-data` shards.
 
-Held-out data are whole scenes (every `holdout_every`-th scene index), so no view
-of a held-out scene is seen in training. Each epoch ends with the held-out
-accuracy, precision and recall (threshold 0.5); `last.ckpt` (model, optimiser,
-epoch, best so far) is written every epoch and `--resume` continues from it; the
-best epoch by held-out accuracy is written as fp16 weights.
+Held-out data are whole scenes, so no view of a held-out scene is seen in
+training: scene index % holdout_every == 0 is the validation set (it picks the
+epoch), == holdout_every // 2 the test set (its figures are the ones reported, free
+of that selection). Each epoch ends with accuracy, precision, recall (threshold
+0.5) and ROC AUC on both; `last.ckpt` (model, optimiser, epoch, best so
+far) is written every epoch and `--resume` continues from it; the best epoch by
+validation accuracy is written as fp16 weights.
 """
 from __future__ import annotations
 
@@ -41,13 +43,28 @@ def binary_metrics(prob: np.ndarray, labels: np.ndarray, threshold: float = 0.5)
     return {"accuracy": float(np.mean(pred == y)) if len(y) else float("nan"),
             "precision": tp / (tp + fp) if tp + fp else 0.0,
             "recall": tp / (tp + fn) if tp + fn else 0.0,
+            "auc": roc_auc(prob, y),
             "n": int(len(y)), "positives": int(y.sum())}
 
 
-def split_by_scene(scene: np.ndarray, holdout_every: int) -> tuple[np.ndarray, np.ndarray]:
-    """(train indices, held-out indices): held out are the samples of scenes index % holdout_every == 0."""
-    held = (scene % holdout_every) == 0
-    return np.flatnonzero(~held), np.flatnonzero(held)
+def roc_auc(prob: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the ROC curve (the chance a random positive outscores a random negative; ties half)."""
+    from scipy.stats import rankdata
+
+    y = labels.astype(bool)
+    n_pos, n_neg = int(y.sum()), int((~y).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    ranks = rankdata(prob)
+    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def split_by_scene(scene: np.ndarray, holdout_every: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(train, validation, test) sample indices by scene index: validation scene % holdout_every == 0,
+    test scene % holdout_every == holdout_every // 2, train the rest."""
+    r = scene % holdout_every
+    val, test = r == 0, r == holdout_every // 2
+    return np.flatnonzero(~val & ~test), np.flatnonzero(val), np.flatnonzero(test)
 
 
 def predict(net: nn.Module, images: np.ndarray, idx: np.ndarray, device: torch.device, precision: str,
@@ -57,7 +74,7 @@ def predict(net: nn.Module, images: np.ndarray, idx: np.ndarray, device: torch.d
     out = np.empty(len(idx))
     with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
         for s in range(0, len(idx), batch_size):
-            x = to_float_batch(images[idx[s:s + batch_size]], device)
+            x = to_float_batch(images[idx[s:s + batch_size]], device, channels_last=True)
             out[s:s + len(x)] = torch.sigmoid(net(x).float()).cpu().numpy()
     return out
 
@@ -70,19 +87,18 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
     images, labels, scene = data["images"], data["labels"].astype(np.float32), data["scene"]
     if images.ndim != 4 or images.dtype != np.uint8:
         raise InputError(f"data: images must be (N,C,S,S) uint8, got {images.shape} {images.dtype}")
-    tr, va = split_by_scene(scene, settings.holdout_every)
-    if len(tr) == 0 or len(va) == 0:
-        raise InputError(f"data: need scenes for both training and held-out (holdout_every={settings.holdout_every}); "
-                         f"got {len(tr)} training and {len(va)} held-out samples")
+    tr, va, te = split_by_scene(scene, settings.holdout_every)
+    if len(tr) == 0 or len(va) == 0 or len(te) == 0:
+        raise InputError(f"data: need scenes for training, validation and test (holdout_every="
+                         f"{settings.holdout_every}); got {len(tr)}, {len(va)} and {len(te)} samples")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     C, S = images.shape[1], images.shape[2]
     torch.manual_seed(settings.seed)
     rng = np.random.default_rng(settings.seed)
-    net = LeNetScorerNet(C, S).to(device)
+    net = LeNetScorerNet(C, S).to(device).to(memory_format=torch.channels_last)   # oneDNN's fast layout
     opt = torch.optim.AdamW(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=settings.epochs)
-    start_epoch, best, history = 0, {"accuracy": -1.0}, []
+    start_epoch, best, history = 0, {}, []
     if resume:
         rp = Path(resume)
         if not rp.exists():
@@ -93,21 +109,24 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
                              f"data are {C}x{S}")
         net.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
         start_epoch, best, history = ck["epoch"], ck["best"], ck["history"]
         rng = np.random.default_rng([settings.seed, start_epoch])
         log(f"resumed from {rp} at epoch {start_epoch}")
     pos_frac = float(labels[tr].mean())
-    loss_fn = nn.BCEWithLogitsLoss()
+    # Weight positives so both classes count alike (the as-placed labels are not balanced).
+    loss_fn = nn.BCEWithLogitsLoss(pos_weight=torch.tensor((1 - pos_frac) / max(pos_frac, 1e-6), device=device))
     t0 = time.perf_counter()
     autocast = dict(device_type=device.type, dtype=torch.bfloat16, enabled=settings.precision == "bf16")
     for epoch in range(start_epoch, settings.epochs):
+        # Cosine schedule over the run's total epochs (computed, so a resumed run may extend it).
+        for group in opt.param_groups:
+            group["lr"] = settings.lr * 0.5 * (1 + np.cos(np.pi * epoch / settings.epochs))
         net.train()
         order = rng.permutation(tr)
         total, seen = 0.0, 0
         for s in range(0, len(order), settings.batch_size):
             idx = np.sort(order[s:s + settings.batch_size])
-            x = to_float_batch(images[idx], device)
+            x = to_float_batch(images[idx], device, channels_last=True)
             y = torch.from_numpy(labels[idx]).to(device)
             with torch.autocast(**autocast):
                 logits = net(x)
@@ -117,22 +136,23 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
             opt.step()
             total += loss.item() * len(idx)
             seen += len(idx)
-        sched.step()
-        prob = predict(net, images, va, device, settings.precision)
-        m = binary_metrics(prob, labels[va])
-        m.update(epoch=epoch + 1, train_loss=total / max(seen, 1), seconds=round(time.perf_counter() - t0, 1),
-                 lr=float(opt.param_groups[0]["lr"]))
+        m = {"epoch": epoch + 1, "train_loss": total / max(seen, 1), "seconds": round(time.perf_counter() - t0, 1),
+             "lr": float(opt.param_groups[0]["lr"]),
+             "val": binary_metrics(predict(net, images, va, device, settings.precision), labels[va]),
+             "test": binary_metrics(predict(net, images, te, device, settings.precision), labels[te])}
         history.append(m)
         log(json.dumps(m))
         with open(out_dir / "log.jsonl", "a") as f:
             f.write(json.dumps(m) + "\n")
-        if m["accuracy"] > best["accuracy"]:
+        if m["val"]["accuracy"] > best.get("val", {}).get("accuracy", -1.0):
             best = dict(m)
-            meta = {"heldout": best, "train_samples": int(len(tr)), "heldout_samples": int(len(va)),
+            meta = {"heldout": best["test"], "validation": best["val"], "epoch": best["epoch"],
+                    "train_samples": int(len(tr)), "val_samples": int(len(va)), "test_samples": int(len(te)),
                     "train_positive_fraction": pos_frac, "data": data_summary or {},
-                    "holdout": f"scenes with index % {settings.holdout_every} == 0"}
+                    "split": f"scenes: validation index % {settings.holdout_every} == 0, "
+                             f"test index % {settings.holdout_every} == {settings.holdout_every // 2}"}
             save_weights(out_dir / "best_fp16.pt", net, meta)
-        torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+        torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(),
                     "epoch": epoch + 1, "best": best, "history": history, "channels": C, "image_size": S},
                    out_dir / "last.ckpt")
         if settings.time_limit_s and time.perf_counter() - t0 > settings.time_limit_s:
@@ -142,7 +162,7 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
     if best_path.exists():
         Path(weights_out).parent.mkdir(parents=True, exist_ok=True)
         Path(weights_out).write_bytes(best_path.read_bytes())
-    report = {"best": best, "epochs_run": len(history), "weights": str(weights_out),
-              "train_samples": int(len(tr)), "heldout_samples": int(len(va))}
+    report = {"best": best, "heldout": best.get("test"), "epochs_run": len(history), "weights": str(weights_out),
+              "train_samples": int(len(tr)), "val_samples": int(len(va)), "test_samples": int(len(te))}
     (out_dir / "report.json").write_text(json.dumps(report, indent=1))
     return report

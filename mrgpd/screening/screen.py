@@ -21,9 +21,6 @@ from ..config import ScreeningConfig
 from ..gripper import GripperGeometry
 from ..types import GraspSet, InstanceMasks, ObjectCloud
 
-_CHUNK = 64  # candidates per vectorised block: bounds memory at 64 x M x 3 floats
-
-
 def label_points(pixel_index: np.ndarray, masks: InstanceMasks) -> np.ndarray:
     """Instance id (N,) of each point from the mask holding its pixel; 0 for background or unknown pixel."""
     ids = masks.to_id_image().reshape(-1).astype(np.int64)
@@ -32,13 +29,6 @@ def label_points(pixel_index: np.ndarray, masks: InstanceMasks) -> np.ndarray:
     ok = pixel_index >= 0
     out[ok] = ids[pixel_index[ok]]
     return out
-
-
-def _in_boxes(points_grasp: np.ndarray, centre: np.ndarray, half: np.ndarray) -> np.ndarray:
-    """points_grasp (n,M,3) in each grasp frame; centre/half (n,3) or (3,). Returns (n,M) bool."""
-    d = np.abs(points_grasp - centre[:, None, :] if centre.ndim == 2 else points_grasp - centre)
-    h = half[:, None, :] if half.ndim == 2 else half
-    return np.all(d <= h, axis=-1)
 
 
 @dataclass
@@ -60,55 +50,62 @@ def screen_candidates(grasps: GraspSet, points: np.ndarray, point_ids: np.ndarra
     points: (M,3) observed scene points, same frame as the grasp poses.  point_ids: (M,)
     instance id of each point (0 = background/table). approach_distance: how far back along
     the approach the fingers travel in (the pre-grasp offset), in metres.
+    Vectorised over (grasp, nearby point) pairs from one KD-tree query.
     """
+    from scipy.spatial import cKDTree
+
+    from ..candidates.local_frame import ball_pairs
+
     n = len(grasps)
-    target_fraction = np.zeros(n)
-    other_fraction = np.zeros(n)
-    finger_hits = np.zeros(n, bool)
+    empty = ScreeningResult(np.zeros(n), np.zeros(n), np.zeros(n, bool), np.zeros(n, bool))
     if n == 0 or len(points) == 0:
-        return ScreeningResult(target_fraction, other_fraction, finger_hits, np.zeros(n, bool))
+        return empty
     points = np.asarray(points, np.float64)
     point_ids = np.asarray(point_ids, np.int64)
-    labelled = point_ids > 0
-    uniq = np.unique(point_ids[labelled])
-    # One-hot over instances, for the per-instance counts of all candidates at once.
-    onehot = (point_ids[:, None] == uniq[None, :]).astype(np.float32)  # (M,U)
-    # Points near any grasp only: a cheap sphere prefilter.
-    reach = np.linalg.norm([gripper.palm_height, gripper.max_width + 2 * gripper.finger_thickness,
-                            gripper.finger_depth + approach_distance]) / 2 + approach_distance
-    for start in range(0, n, _CHUNK):
-        sl = slice(start, min(n, start + _CHUNK))
-        T = grasps.poses[sl]
-        near = np.any(np.linalg.norm(points[None, :, :] - T[:, None, :3, 3], axis=2) < reach, axis=0)
-        if not np.any(near):
-            continue
-        P = points[near]
-        # points in each grasp frame: R^T (p - t)
-        pg = np.einsum("nji,nmj->nmi", T[:, :3, :3], P[None, :, :] - T[:, None, :3, 3])
-        widths = grasps.widths[sl]
-        half_close = np.stack([np.full(len(widths), gripper.hand_height / 2), widths / 2,
-                               np.full(len(widths), gripper.finger_depth / 2)], axis=1)
-        inside = _in_boxes(pg, np.zeros(3), half_close).astype(np.float32)  # (n,m)
-        counts = inside @ onehot[near]  # (n,U): closing-region points per instance
-        total = inside.sum(axis=1)
-        tgt = grasps.instance_ids[sl]
-        col = np.searchsorted(uniq, tgt)
-        has = (col < len(uniq)) & (uniq[np.minimum(col, len(uniq) - 1)] == tgt)
-        on_target = np.where(has, counts[np.arange(len(tgt)), np.minimum(col, len(uniq) - 1)], 0.0)
-        others = counts.copy()
-        others[np.arange(len(tgt))[has], col[has]] = 0.0
-        safe_total = np.maximum(total, 1.0)
-        target_fraction[sl] = on_target / safe_total
-        other_fraction[sl] = others.max(axis=1, initial=0.0) / safe_total
-        # Finger sweep: each finger box at the opening width, stretched back along -z by the approach.
-        centres, half = gripper.finger_boxes(widths)
-        other_pt = (point_ids[near][None, :] > 0) & (point_ids[near][None, :] != tgt[:, None])
-        for f in range(2):
-            c = centres[:, f].copy()
-            h = half[:, f].copy()
-            c[:, 2] -= approach_distance / 2
-            h[:, 2] += approach_distance / 2
-            finger_hits[sl] |= np.any(_in_boxes(pg, c, h) & other_pt, axis=1)
+    tgt_all = grasps.instance_ids
+    R, t = grasps.poses[:, :3, :3], grasps.positions
+
+    def pairs_in_grasp_frames(mask: np.ndarray, radius: float):
+        """(grasp, point) pairs within `radius` among points[mask]: owner, point index, local coords."""
+        sub = np.flatnonzero(mask)
+        if len(sub) == 0:
+            return np.zeros(0, np.int64), sub, np.zeros((0, 3))
+        owner, j = ball_pairs(cKDTree(points[sub]), t, radius)
+        local = np.einsum("pij,pi->pj", R[owner], points[sub[j]] - t[owner])
+        return owner, sub[j], local
+
+    # Closing region: all points (table included, it is not the target either).
+    r_close = float(np.linalg.norm(gripper.closing_region_half_extents()))
+    owner, idx, local = pairs_in_grasp_frames(np.ones(len(points), bool), r_close)
+    w = grasps.widths[owner]
+    in_closing = ((np.abs(local[:, 0]) <= gripper.hand_height / 2) & (np.abs(local[:, 1]) <= w / 2)
+                  & (np.abs(local[:, 2]) <= gripper.finger_depth / 2))
+    pid = point_ids[idx]
+    target = tgt_all[owner]
+    total = np.bincount(owner[in_closing], minlength=n).astype(np.float64)
+    on_target = np.bincount(owner[in_closing & (pid == target)], minlength=n)
+    # Largest count on one other instance: count (grasp, instance) pairs, then max per grasp.
+    other = in_closing & (pid > 0) & (pid != target)
+    other_max = np.zeros(n)
+    if np.any(other):
+        pairs, counts = np.unique(np.stack([owner[other], pid[other]], axis=1), axis=0, return_counts=True)
+        np.maximum.at(other_max, pairs[:, 0], counts)
+    safe_total = np.maximum(total, 1.0)
+    target_fraction = on_target / safe_total
+    other_fraction = other_max / safe_total
+    # Finger sweep: each finger box at the opening, stretched back along -z over the approach;
+    # only labelled (object) points can make it fail, so only those are searched.
+    r_sweep = float(np.linalg.norm([gripper.hand_height / 2, gripper.max_width / 2 + gripper.finger_thickness,
+                                    gripper.finger_depth / 2 + approach_distance]))
+    owner, idx, local = pairs_in_grasp_frames(point_ids > 0, r_sweep)
+    other = point_ids[idx] != tgt_all[owner]
+    owner, local = owner[other], local[other]
+    centres, half = gripper.finger_boxes(grasps.widths[owner])  # (P,2,3)
+    z_lo = centres[:, :, 2] - half[:, :, 2] - approach_distance
+    z_hi = centres[:, :, 2] + half[:, :, 2]
+    in_finger = (np.all(np.abs(local[:, None, :2] - centres[:, :, :2]) <= half[:, :, :2], axis=2)
+                 & (local[:, None, 2] >= z_lo) & (local[:, None, 2] <= z_hi)).any(axis=1)
+    finger_hits = np.bincount(owner[in_finger], minlength=n) > 0
     keep = (target_fraction > cfg.iou_i) & (other_fraction < cfg.iou_j) & ~finger_hits
     return ScreeningResult(target_fraction, other_fraction, finger_hits, keep)
 
