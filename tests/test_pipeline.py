@@ -1,0 +1,108 @@
+"""The joined pipeline on a shipped scene, the detect command and the sim-trials loop."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mrgpd import io
+from mrgpd.cli import main
+from mrgpd.config import load_config
+from mrgpd.pipeline import GraspPipeline, GraspPlanner
+
+FIXTURE = Path(__file__).parent / "fixtures" / "scene_packed"
+FAST = ["segmentation.kind=oracle", "scoring.kind=antipodal", "candidates.num_samples=200"]
+
+
+@pytest.fixture(scope="module")
+def pipeline():
+    return GraspPipeline(load_config(None, FAST))
+
+
+def test_pipeline_gives_one_grasp_per_object_in_world_frame(pipeline):
+    frame = io.read_scene(FIXTURE)
+    r = pipeline.run(frame)
+    ids = sorted(int(i) for i in r.grasps.instance_ids)
+    assert ids == sorted(o.instance_id for o in frame.objects)
+    assert np.all(np.diff(r.grasps.scores) <= 0)
+    # Each chosen grasp's centre lies on or near its object's true position, above the table.
+    poses = {o.instance_id: o.T_world_object for o in frame.objects}
+    for i, p in zip(r.grasps.instance_ids, r.grasps.positions):
+        assert np.linalg.norm(p[:2] - poses[int(i)][:2, 3]) < 0.06 and p[2] > 0
+    assert set(r.timing_s) >= {"segmentation", "cloud", "candidates", "descriptors", "scoring", "screening",
+                               "total"}
+
+
+def test_target_and_order(pipeline):
+    frame = io.read_scene(FIXTURE)
+    labels = [o.label for o in frame.objects]
+    r = pipeline.run(frame, target="mug")
+    assert len(r.grasps) == labels.count("mug")
+    assert {o.label for o in r.objects} == {"mug"}
+    order = ["bottle", "prism"]
+    r = pipeline.run(frame, target=order)
+    got = [r.labels()[int(i)] for i in r.grasps.instance_ids]
+    assert got == sorted(got, key=order.index)
+
+
+def test_planner_api_camera_frame(pipeline):
+    frame = io.read_scene(FIXTURE)
+    planner = GraspPlanner(load_config(None, FAST))
+    world = planner.plan(frame)
+    camera = planner.plan(frame, frame_out="camera")
+    np.testing.assert_allclose(frame.T_world_camera @ camera.poses, world.poses, atol=1e-9)
+
+
+def test_detect_command_writes_contract_json(tmp_path):
+    out = tmp_path / "d.json"
+    args = ["detect", str(FIXTURE), "--json", str(out), "--masks", str(tmp_path / "m.png"),
+            "--vis", str(tmp_path / "v.png")]
+    for s in FAST:
+        args += ["--set", s]
+    assert main(args) == 0
+    doc = json.loads(out.read_text())
+    assert {"frame", "T_world_camera", "timing_s", "objects", "grasps"} <= set(doc)
+    assert len(doc["grasps"]) == len(doc["objects"]) == 4
+    g = doc["grasps"][0]
+    assert {"instance_id", "label", "position", "quaternion_xyzw", "width", "score"} <= set(g)
+    ids = io.decode_png((tmp_path / "m.png").read_bytes(), "m.png")
+    assert ids.dtype == np.uint16 and set(np.unique(ids)) == {0, 1, 2, 3, 4}
+    assert (tmp_path / "v.png").stat().st_size > 1000
+
+
+def test_detect_bad_input_exit_2(tmp_path, capsys):
+    assert main(["detect", str(tmp_path / "nope"), "--json", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err
+    assert "not found" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert main(["detect", str(FIXTURE), "--json", str(tmp_path / "x.json"), "--target", "spaceship",
+                 "--set", "segmentation.kind=oracle", "--set", "scoring.kind=antipodal"]) == 2
+    assert "unknown class 'spaceship'" in capsys.readouterr().err
+
+
+def test_detect_on_real_cloud_closes_across_the_can(tmp_path):
+    path = Path(__file__).resolve().parents[2] / "shared" / "real" / "krylon.pcd"
+    if not path.exists():
+        pytest.skip("shared real cloud not present")
+    out = tmp_path / "k.json"
+    assert main(["detect", str(path), "--json", str(out), "--all", "--set", "scoring.kind=antipodal",
+                 "--set", "candidates.num_samples=100"]) == 0
+    grasps = json.loads(out.read_text())["grasps"]
+    assert len(grasps) >= 20
+    widths = np.array([g["width"] for g in grasps])
+    assert np.median(widths) > 0.045  # across a 5.6 cm can, not along a chord at its rim
+
+
+def test_sim_trials_one_round(tmp_path):
+    out = tmp_path / "t.json"
+    args = ["sim-trials", "--scene-type", "packed", "--objects", "2", "--rounds", "1", "--seed", "0",
+            "--json", str(out), "--split", "test"]
+    for s in FAST:
+        args += ["--set", s]
+    assert main(args) == 0
+    doc = json.loads(out.read_text())
+    for key in ("rounds", "attempts", "successes", "objects_total", "objects_cleared", "success_rate",
+                "declutter_rate", "planning_time_s", "config"):
+        assert key in doc
+    assert doc["rounds"] == 1 and doc["objects_total"] == 2 and doc["attempts"] >= 1
+    lines = (tmp_path / "t.attempts.jsonl").read_text().splitlines()
+    assert len(lines) >= 1 and all("reason" in json.loads(x) for x in lines)
