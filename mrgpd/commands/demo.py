@@ -1,11 +1,16 @@
-"""`mrgpd demo` (what `make demo` runs, until the full pipeline lands): a packed scene, a
-ground-truth top-down grasp on each object computed from its mesh, executed in PyBullet and
-scored. Prints the success rate and writes a picture of the scene."""
+"""`mrgpd demo` (what `make demo` runs): a short clutter-removal trial with the shipped networks.
+
+One packed round of the test-split objects (no network trained on them): render the
+noisy view, segment with Mask R-CNN, sample, score and screen grasps, execute the best
+in PyBullet, repeat until the table is clear or two grasps fail in a row. Prints every
+attempt and the success rate, and writes a picture of the first view with its masks,
+labels and chosen grasps.
+"""
 from __future__ import annotations
 
-import json
 import time
-from pathlib import Path
+
+from .common import write_json
 
 
 def add_arguments(parser) -> None:
@@ -13,42 +18,40 @@ def add_arguments(parser) -> None:
     parser.add_argument("--objects", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--split", default="test", help="object split (default test)")
-    parser.add_argument("--vis", default="out/demo.png", help="picture of the scene with objects and grasps")
+    parser.add_argument("--segmenter", choices=("maskrcnn", "oracle", "geometric"), default=None)
+    parser.add_argument("--vis", default="out/demo.png", help="picture of the first view with masks and grasps")
     parser.add_argument("--json", default=None, metavar="PATH", help="write the results as JSON")
 
 
 def run(args, cfg) -> int:
-    import numpy as np
-
-    from ..sim import World, top_down_grasp
-    from ..types import GraspSet, InstanceMasks
+    from ..eval.trials import TrialSpec, run_round, summarize
+    from ..pipeline import GraspPipeline
     from ..vis import draw_scene, save_rgb
 
+    if args.segmenter:
+        cfg.segmentation.kind = args.segmenter
+    pipeline = GraspPipeline(cfg)
+    first = {}
+
+    def planner(frame):
+        result = pipeline.run(frame)
+        if not first:
+            first["picture"] = draw_scene(frame, result.masks, result.grasps, pipeline.gripper, result.labels())
+        return result.grasps
+
     t0 = time.perf_counter()
-    with World(cfg, args.seed) as world:
-        objects = world.reset_scene(args.scene_type, args.objects, args.split)
-        frame = world.render()
-        labels = {o.instance_id: o.label for o in objects}
-        planned = [top_down_grasp(world.object_mesh(o.instance_id), world.gripper) for o in objects]
-        grasps = GraspSet(np.array([T for T, _ in planned]).reshape(-1, 4, 4), [w for _, w in planned],
-                          np.ones(len(planned)), [o.instance_id for o in objects])
-        masks = InstanceMasks.from_id_image(frame.instances, labels)
-        save_rgb(args.vis, draw_scene(frame, masks, grasps, world.gripper, labels))
-        attempts = []
-        for o in objects:
-            # Re-plan on the object's current pose: earlier grasps may have nudged it.
-            T, width = top_down_grasp(world.object_mesh(o.instance_id), world.gripper)
-            outcome = world.execute_grasp(T, width)
-            attempts.append({"instance_id": o.instance_id, "label": o.label, **outcome.to_dict()})
-            print(f"  {o.instance_id}: {o.label:<10} {outcome.reason}")
-    successes = sum(a["success"] for a in attempts)
-    rate = successes / len(attempts) if attempts else 0.0
-    seconds = time.perf_counter() - t0
-    print(f"success rate {successes}/{len(attempts)} = {rate:.2f} ({args.scene_type}, {args.split} split, "
-          f"seed {args.seed}, {seconds:.1f} s); picture: {args.vis}")
+    spec = TrialSpec(args.scene_type, args.objects, args.split)
+    attempts = run_round(cfg, spec, args.seed, planner)
+    for a in attempts:
+        print(f"  attempt {a['attempt']}: {a['label'] or '-':<10} {a['reason']:<20} "
+              f"planning {a['planning_time_s']:.2f} s")
+    summary = summarize(attempts, 1, cfg)
+    if first:
+        save_rgb(args.vis, first["picture"])
+    print(f"success rate {summary['successes']}/{summary['attempts']} = {summary['success_rate']:.2f}, "
+          f"cleared {summary['objects_cleared']}/{summary['objects_total']} ({args.scene_type}, {args.split} "
+          f"split, seed {args.seed}, segmenter {cfg.segmentation.kind}, {time.perf_counter() - t0:.1f} s); "
+          f"picture: {args.vis}")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"attempts": attempts, "successes": successes,
-                                               "success_rate": rate, "seconds": seconds,
-                                               "config": cfg.to_dict()}, indent=1))
+        write_json(args.json, dict(summary, attempts_list=attempts))
     return 0
