@@ -15,6 +15,7 @@ import argparse
 import json
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -26,7 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from mrgpd.config import Config  # noqa: E402
 from mrgpd.geometry import CameraIntrinsics  # noqa: E402
 from mrgpd.io import read_scene  # noqa: E402
-from mrgpd.segmentation.maskrcnn import SHIPPED_WEIGHTS, MaskRCNNSegmenter, build_maskrcnn  # noqa: E402
+from mrgpd.segmentation.maskrcnn import (SHIPPED_WEIGHTS, MaskRCNNSegmenter, arch_from_config,  # noqa: E402
+                                        build_maskrcnn, save_weights)
 from mrgpd.types import RGBDFrame  # noqa: E402
 
 
@@ -43,18 +45,23 @@ def main() -> int:
     ap.add_argument("--weights", default=None, help="weights file (default: the shipped one, if present)")
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--max-detections", type=int, default=None,
+                    help="cap the masks per frame (an untrained net returns the cap; a trained one finds ~5 objects)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     frame = read_scene(args.scene) if args.scene else synthetic_frame()
     weights = Path(args.weights) if args.weights else (SHIPPED_WEIGHTS if SHIPPED_WEIGHTS.exists() else None)
     result = {"frame": f"{frame.shape[1]}x{frame.shape[0]}", "threads": args.threads, "runs": args.runs,
-              "weights": str(weights) if weights else "untrained (score_thresh 0)", "median_s": {}, "detections": {}}
+              "weights": str(weights) if weights else "untrained (score_thresh 0)",
+              "max_detections": args.max_detections, "median_s": {}, "detections": {}}
     model = names = None
     for precision in ("bf16", "fp32"):
         cfg = Config()
         cfg.runtime.precision = precision
         cfg.runtime.device = "cpu"
+        if args.max_detections is not None:
+            cfg.segmentation.max_detections = args.max_detections
         if weights:
             seg = MaskRCNNSegmenter(cfg, weights=weights)
         else:
@@ -64,7 +71,9 @@ def main() -> int:
                 with torch.random.fork_rng():
                     torch.manual_seed(0)
                     model = build_maskrcnn(len(names) + 1, cfg.segmentation)
-            seg = MaskRCNNSegmenter(cfg, model=model, class_names=names)
+            tmp = Path(tempfile.mkdtemp()) / "untrained.pt"  # load as shipped weights would be
+            save_weights(tmp, model, names, arch_from_config(cfg.segmentation))
+            seg = MaskRCNNSegmenter(cfg, weights=tmp)
         out = seg.segment(frame)  # warm-up (oneDNN kernel selection)
         times = []
         for _ in range(args.runs):

@@ -141,8 +141,11 @@ def test_segmenter_masks_at_input_resolution(tiny_model, precision):
 
 def test_segmenter_empty_result_and_bad_input(tiny_model):
     seg = MaskRCNNSegmenter(tiny_cfg(), model=tiny_model, class_names=CLASSES)
-    seg.model.roi_heads.score_thresh = 1.01  # nothing can pass
-    out = seg.segment(make_frame(96, 128))
+    old, seg.model.roi_heads.score_thresh = seg.model.roi_heads.score_thresh, 1.01  # nothing can pass
+    try:
+        out = seg.segment(make_frame(96, 128))
+    finally:
+        seg.model.roi_heads.score_thresh = old
     assert out.masks.shape == (0, 96, 128) and out.labels == []
     with pytest.raises(InputError, match="uint8"):
         seg.segment_batch([np.zeros((10, 10), np.float32)])
@@ -192,6 +195,10 @@ def test_train_resume_export_load(tmp_path):
     assert all(v.dtype == torch.float16 for v in raw["state_dict"].values() if v.is_floating_point())
     assert all(v.dtype == torch.float32 for v in load_weights(tmp_path / "w.pt")["state_dict"].values()
                if v.is_floating_point())
+    # export only, from the checkpoint, without data
+    only = train_segmentation(TrainOptions(steps=0, resume=str(tmp_path / "run" / "last.pt"),
+                                           export=str(tmp_path / "w2.pt"), out=str(tmp_path / "run2")), cfg)
+    assert only["step"] == 2 and (tmp_path / "w2.pt").exists()
     seg = MaskRCNNSegmenter(cfg, weights=tmp_path / "w.pt")
     assert seg.class_names == CLASSES and seg.segment(make_frame(96, 128)).masks.shape[1:] == (96, 128)
 
@@ -331,3 +338,19 @@ def test_shipped_weights_find_every_object():
     for m, label in zip(gt.masks, gt.labels):
         iou = (pred.masks & m).sum(axis=(1, 2)) / np.maximum((pred.masks | m).sum(axis=(1, 2)), 1)
         assert len(iou) and iou.max() > 0.7, f"{label} not found"
+
+
+def test_weights_file_inference_matches_the_training_model(tiny_model, tmp_path):
+    """Loaded weights keep conv/linear parameters in bf16 for speed; results must not change."""
+    from mrgpd.segmentation.maskrcnn import arch_from_config, save_weights
+
+    cfg = tiny_cfg(score_thresh=0.0)
+    save_weights(tmp_path / "w.pt", tiny_model, CLASSES, arch_from_config(cfg.segmentation))
+    loaded = MaskRCNNSegmenter(cfg, weights=tmp_path / "w.pt")
+    assert loaded.model.backbone.body.stem.conv.weight.dtype == torch.bfloat16
+    a = loaded.segment(make_frame(96, 128))
+    tiny_model.half().float()  # the same fp16 rounding as the file
+    b = MaskRCNNSegmenter(cfg, model=tiny_model, class_names=CLASSES).segment(make_frame(96, 128))
+    assert len(a) == len(b) > 0
+    np.testing.assert_allclose(a.scores, b.scores, atol=1e-6)
+    np.testing.assert_array_equal(a.masks, b.masks)

@@ -29,7 +29,7 @@ def add_arguments(p) -> None:
     p.add_argument("--classes", default=None, help="comma-separated class names (default: the object set's)")
     p.add_argument("--export", nargs="?", const="", default=None, metavar="PATH",
                    help="write fp16 weights at the end (default path: mrgpd/weights/maskrcnn_preact50.pt); "
-                        "with --resume and no further steps, only exports")
+                        "with --resume and --steps 0 (or not above the checkpoint's step), only exports")
     p.add_argument("--json", default=None, metavar="OUT", help="write the result summary as JSON")
 
 
@@ -40,7 +40,7 @@ def run(args, cfg) -> int:
     from ..segmentation.train import TrainOptions, train_segmentation, training_class_names
 
     for name in ("steps", "batch", "val_scenes", "val_every", "checkpoint_every"):
-        if getattr(args, name) <= 0 and not (name == "steps" and args.resume):
+        if getattr(args, name) <= 0 and not (name == "steps" and args.resume and getattr(args, name) == 0):
             raise InputError(f"--{name.replace('_', '-')}: must be positive, got {getattr(args, name)}")
     torch.set_num_threads(cfg.runtime.threads)
     opts = TrainOptions(

@@ -42,13 +42,19 @@ class Sample:
 class SceneFolderSource:
     """Recorded scene folders; `roots` are dataset folders (or scene folders).
 
-    Every object class must be in `class_names` (background excluded), or the scene's
-    objects.json is named in an `InputError`.
+    Scenes without ground truth (instances.png and objects.json) are left out and counted
+    in `skipped` (e.g. one still being written by `mrgpd record`). Every object class must
+    be in `class_names` (background excluded), or the scene's objects.json is named in an
+    `InputError`.
     """
 
     def __init__(self, roots: list[str | Path] | str | Path, class_names: list[str]) -> None:
         roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
-        self.scenes: list[Path] = [s for r in roots for s in list_scenes(r)]
+        scenes = [s for r in roots for s in list_scenes(r)]
+        self.scenes: list[Path] = [s for s in scenes if (s / "instances.png").exists() and (s / "objects.json").exists()]
+        self.skipped = len(scenes) - len(self.scenes)
+        if not self.scenes:
+            raise InputError(f"{roots[0]}: no scenes with ground truth (instances.png and objects.json)")
         self.class_names = list(class_names)
         self._index = {c: i + 1 for i, c in enumerate(self.class_names)}
 

@@ -149,6 +149,16 @@ def detections_to_masks(det: dict[str, torch.Tensor], class_names: list[str], ma
     return InstanceMasks(masks, np.arange(1, len(masks) + 1), labels, scores[order][keep])
 
 
+def store_matmul_weights_bf16(model: nn.Module) -> None:
+    """Keep conv and linear parameters in bf16 (norms stay fp32), for inference under bf16
+    autocast: autocast would otherwise re-cast all ~44 M weights on every call, which
+    costs about as much as the convolutions themselves on a CPU. Only for a model that is
+    not trained further."""
+    for m in model.modules():
+        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d, nn.Linear)):
+            m.to(torch.bfloat16)
+
+
 class MaskRCNNSegmenter:
     """Instance segmentation of a frame's colour image with our Mask R-CNN.
 
@@ -176,6 +186,8 @@ class MaskRCNNSegmenter:
             if missing or unexpected:
                 raise InputError(f"{path}: weights do not fit the network "
                                  f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+            if self.precision == "bf16":
+                store_matmul_weights_bf16(self.model)
         self.model.to(self.device).eval()
 
     @torch.inference_mode()

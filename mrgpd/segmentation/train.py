@@ -126,6 +126,10 @@ def training_class_names(opts: TrainOptions, cfg: Config) -> list[str]:
     return []
 
 
+def ds_size(sources: list) -> int:
+    return int(sum(len(s) for s in sources))
+
+
 def build_sources(opts: TrainOptions, class_names: list[str]) -> list:
     sources = []
     if opts.data:
@@ -190,6 +194,12 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
     out.mkdir(parents=True, exist_ok=True)
     device = resolve_device(cfg.runtime)
     ck = load_checkpoint(opts.resume) if opts.resume else None
+    if ck and opts.steps <= int(ck["step"]):  # nothing left to train: export only (no data needed)
+        result = {"step": int(ck["step"]), "checkpoint": str(opts.resume), "last_losses": {},
+                  "val": ck.get("last_val"), "seconds_per_step": 0.0, "class_names": ck["class_names"]}
+        if opts.export:
+            result["exported"] = str(export_weights(opts.resume, opts.export))
+        return result
     class_names = list(ck["class_names"]) if ck else list(opts.class_names or [])
     if not class_names:
         raise InputError("train-seg: no class names (give --classes, or data whose objects.json name classes)")
@@ -216,6 +226,8 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
             torch.set_rng_state(ck["torch_rng"])
         sources = build_sources(opts, class_names)
         val_scenes = validation_scenes(opts.val, opts.val_scenes) if opts.val else []
+        data_info = {"train_images": ds_size(sources), "skipped_scenes": sum(getattr(s, "skipped", 0) for s in sources),
+                     "val_scenes": len(val_scenes), "start_step": start}
         ds = SegmentationDataset(sources, cfg.segmentation.input_width, cfg.segmentation.input_height,
                                  augment=Augment(), seed=opts.seed, length=max(opts.steps, start) * opts.batch)
         loader = torch.utils.data.DataLoader(ds, batch_size=opts.batch, collate_fn=collate,
@@ -239,6 +251,7 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
             with open(log_path, "a") as f:
                 f.write(json.dumps(entry) + "\n")
 
+        log({"step": start, "data": data_info, "time": time.time()})
         bar = tqdm(total=opts.steps, initial=start, desc="train-seg", unit="step", disable=not progress,
                    dynamic_ncols=True)
         with _StopFlag() as flag:
