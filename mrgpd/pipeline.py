@@ -56,7 +56,7 @@ class GraspPipeline:
     def __init__(self, cfg: Config, segmenter=None, scorer=None, gripper: GripperGeometry | None = None,
                  known_classes: list[str] | None = None) -> None:
         from .candidates import generate_candidates
-        from .descriptors.grasp_images import grasp_images
+        from .descriptors.grasp_images import grasp_images_for
 
         self.cfg = cfg
         self.gripper = gripper or GripperGeometry.load(cfg.sim.gripper)
@@ -67,7 +67,7 @@ class GraspPipeline:
         self.scorer = scorer
         self.known_classes = known_classes
         self._generate = generate_candidates
-        self._images = grasp_images
+        self._images = grasp_images_for
 
     @property
     def segmenter(self):
@@ -85,7 +85,11 @@ class GraspPipeline:
                 raise InputError(f"target: unknown class '{t}' (known: {', '.join(self.known_classes)})")
 
     def _grasp_objects(self, scene: ObjectCloud, objects: list[ObjectCloud], masks: InstanceMasks | None,
-                       timing: dict, seed: int, viewpoint: np.ndarray | None) -> tuple[GraspSet, GraspSet]:
+                       timing: dict, seed: int, camera_world: np.ndarray,
+                       approach_viewpoint: np.ndarray | None) -> tuple[GraspSet, GraspSet]:
+        """Candidates on each object, their images and scores, then screening (or nearest-object
+        assignment). `camera_world` (3,) is where the view was taken from (occlusion channels);
+        `approach_viewpoint` limits approach directions to a cone around the line of sight (None: any)."""
         from .screening import assign_nearest_object, label_points, screen_candidates, select_best_per_target
 
         cfg = self.cfg
@@ -94,15 +98,15 @@ class GraspPipeline:
         # The sample budget is for the whole scene (as GPD's), shared among the objects.
         per_cfg = dataclasses.replace(cfg.candidates, num_samples=max(
             cfg.candidates.min_samples_per_object, cfg.candidates.num_samples // max(len(objects), 1)))
-        per_object = [self._generate(o, scene.points, self.gripper, per_cfg, rng, viewpoint) for o in objects]
+        per_object = [self._generate(o, scene.points, self.gripper, per_cfg, rng, approach_viewpoint)
+                      for o in objects]
         cands = GraspSet.concatenate(per_object, frame=scene.frame)
         timing["candidates"] = time.perf_counter() - t
 
         t = time.perf_counter()
         images = None
         if getattr(self.scorer, "needs_images", True):
-            images = self._images(scene.points, scene.normals, cands, self.gripper, cfg.descriptors.image_size,
-                                  cfg.descriptors.channels)
+            images = self._images(scene, cands, self.gripper, cfg.descriptors, camera_world)
         timing["descriptors"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -135,7 +139,8 @@ class GraspPipeline:
         objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
         timing["cloud"] = time.perf_counter() - t
         seed = self.cfg.candidates.seed if seed is None else seed
-        best, cands = self._grasp_objects(scene, objects, masks, timing, seed, frame.T_world_camera[:3, 3])
+        camera_world = np.asarray(frame.T_world_camera)[:3, 3]
+        best, cands = self._grasp_objects(scene, objects, masks, timing, seed, camera_world, camera_world)
         if target is not None and not isinstance(target, str):
             best = _order_by_targets(best, objects, list(target))
         timing["total"] = time.perf_counter() - t0
@@ -177,8 +182,9 @@ class GraspPipeline:
                                            scene.pixel_index[sel], 1.0, "world"))
         timing["cloud"] = time.perf_counter() - t0 - timing["segmentation"]
         seed = self.cfg.candidates.seed if seed is None else seed
-        viewpoint_world = None if viewpoint is None else T_world_camera[:3, 3]
-        best, cands = self._grasp_objects(scene, objects, None, timing, seed, viewpoint_world)
+        camera_world = T_world_camera[:3, 3]
+        best, cands = self._grasp_objects(scene, objects, None, timing, seed, camera_world,
+                                          None if viewpoint is None else camera_world)
         timing["total"] = time.perf_counter() - t0
         return PipelineResult(best, cands, objects, None, scene, timing)
 
