@@ -90,7 +90,8 @@ descriptors:
 scoring:
   kind: cnn
   weights: ''
-  batch_size: 512
+  batch_size: 128
+  cpu_threads: 1
 segmentation:
   kind: maskrcnn
   weights: ''

@@ -137,7 +137,10 @@ class ScoringConfig:
 
     kind: str = "cnn"                 # cnn | antipodal
     weights: str = ""                 # empty = the weights shipped in the package
-    batch_size: int = 512             # images per forward pass
+    batch_size: int = 128             # images per forward pass (larger: more memory, no faster on CPU)
+    # torch threads for the CNN on CPU while it scores (0 = leave torch's setting). On this
+    # 2-vCPU machine one thread is fastest (0.46 s vs 2.3 s for 1,748 images in bf16 with two).
+    cpu_threads: int = 1
     # kind=antipodal takes its friction cone and contact counts from the candidates section.
 
 

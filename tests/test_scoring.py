@@ -81,9 +81,10 @@ def test_shipped_weights_load_by_default_small_and_fp16():
     assert scorer.meta["heldout"]["accuracy"] > 0.7   # the training run's own held-out figure
 
 
-@pytest.mark.parametrize("precision", ["bf16", "fp32"])
-def test_shipped_weights_rank_an_antipodal_grasp_above_bad_ones(precision):
+@pytest.mark.parametrize("channels,precision", [(15, "bf16"), (15, "fp32"), (3, "bf16")])
+def test_shipped_weights_rank_an_antipodal_grasp_above_bad_ones(channels, precision):
     cfg = Config()
+    cfg.descriptors.channels = channels
     cfg.runtime.precision = precision
     grasps = grasp_set(good_grasp(), edge_grasp(), air_grasp())
     scores = load_scorer(cfg).score(fixture_images(cfg, grasps), grasps)

@@ -325,7 +325,7 @@ def test_metrics_perfect_missing_and_wrong_class():
 
 # ---- shipped weights ---------------------------------------------------------------------------
 
-SHIPPED_SCENE = FIXTURES / "scene_seg"
+SHIPPED_SCENE = FIXTURES / "scene_packed"  # test-split instances of the trained classes
 
 
 @pytest.mark.skipif(not SHIPPED_WEIGHTS.exists() or not SHIPPED_SCENE.exists(),

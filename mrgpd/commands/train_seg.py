@@ -42,6 +42,8 @@ def run(args, cfg) -> int:
     for name in ("steps", "batch", "val_scenes", "val_every", "checkpoint_every"):
         if getattr(args, name) <= 0 and not (name == "steps" and args.resume and getattr(args, name) == 0):
             raise InputError(f"--{name.replace('_', '-')}: must be positive, got {getattr(args, name)}")
+    if not args.resume and not args.data and not args.coco:
+        raise InputError("train-seg: give training data with --data DIR and/or --coco FILE.json --images DIR")
     torch.set_num_threads(cfg.runtime.threads)
     opts = TrainOptions(
         data=list(args.data), coco=args.coco, images=args.images, out=args.out, steps=args.steps,

@@ -43,6 +43,7 @@ from ..types import GraspSet
 
 NUM_VIEWS = 3
 CHANNELS_PER_VIEW = 5
+_HANDS_PER_CHUNK = 256
 # (row axis, column axis, depth axis) per view, indices into unit coords (a, c, h).
 VIEW_AXES = ((0, 1, 2), (2, 1, 0), (2, 0, 1))
 
@@ -146,14 +147,14 @@ def _check_inputs(points, normals, grasps: GraspSet) -> tuple[np.ndarray, np.nda
     return points[finite], normals[finite]
 
 
-def points_in_hand_boxes(points: np.ndarray, poses: np.ndarray, lower: np.ndarray,
-                         extent: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def points_in_hand_boxes(points: np.ndarray, poses: np.ndarray, lower: np.ndarray, extent: np.ndarray,
+                         tree: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every (hand, point) pair with the point inside that hand's box, for all hands at once.
 
     points: (M,3) metres; poses: (N,4,4) `T_frame_grasp` in the points' frame; the box is
     [lower, lower + extent) in grasp-frame (a, c, h) = (z, y, x) coordinates, metres.
     Returns hand index (K,), point index (K,) and the point's unit coordinates (K,3) float32
-    in the box, (a, c, h) order, each in [0, 1).
+    in the box, (a, c, h) order, each in [0, 1). `tree`: a cKDTree of `points`, if already built.
     """
     lower = np.asarray(lower, dtype=np.float64)
     extent = np.asarray(extent, dtype=np.float64)
@@ -166,7 +167,8 @@ def points_in_hand_boxes(points: np.ndarray, poses: np.ndarray, lower: np.ndarra
     radius = float(np.linalg.norm(extent / 2)) + 1e-6
     # One ball query between two KD-trees (box centres x cloud) gives every pair within
     # each box's bounding sphere as flat arrays.
-    pairs = cKDTree(centres).sparse_distance_matrix(cKDTree(points), radius, output_type="ndarray")
+    tree = cKDTree(points) if tree is None else tree
+    pairs = cKDTree(centres).sparse_distance_matrix(tree, radius, output_type="ndarray")
     g = pairs["i"].astype(np.int64)
     p = pairs["j"].astype(np.int64)
     del pairs
@@ -215,31 +217,34 @@ def grasp_images(points: np.ndarray, normals: np.ndarray, grasps: GraspSet, grip
     R_ach = grasps.poses[:, :3, :3][:, :, ::-1]       # (N,3,3) columns z, y, x = the a, c, h axes
     t = grasps.poses[:, :3, 3]
     lower = np.array([-gripper.finger_depth / 2, -width / 2, -half_h])   # volume corner, (a, c, h) metres
-    g, p, unit = points_in_hand_boxes(points, grasps.poses, lower, extent)
+    out = np.zeros((n, channels, S, S), np.uint8)
+    flat_out = out.reshape(-1)
+    views = (0,) if channels == 3 else range(NUM_VIEWS)
+    tree = cKDTree(points)
     ncols = normals.T.astype(np.float32)
     Rf = R_ach.astype(np.float32)
-    n_local = np.abs(np.stack([ncols[0, p] * Rf[g, 0, j] + ncols[1, p] * Rf[g, 1, j] + ncols[2, p] * Rf[g, 2, j]
-                               for j in range(3)], axis=1))   # |n_a|, |n_c|, |n_h|
-
-    cells = np.minimum((unit * S).astype(np.int64), S - 1)
-    views = (0,) if channels == 3 else range(NUM_VIEWS)
-    out = np.zeros((n, channels, S, S), np.uint8)
-    # uint8 channel values of each pair's point: |n_a|, |n_c|, |n_h| and, per depth axis, 1 - depth
-    # (near the viewer is bright; an occupied cell never reads 0).
-    q_normals = np.rint(n_local * 255).astype(np.uint8)
-    q_near = np.maximum(np.rint((1 - unit) * 255), 1).astype(np.uint8)
-    flat_out = out.reshape(-1)
-    for v in views:
-        ra, ca, da = VIEW_AXES[v]
-        pixel = (S - 1 - cells[:, ra]) * S + cells[:, ca]
-        base = (g * channels + CHANNELS_PER_VIEW * v) * (S * S) + pixel
-        # Each cell keeps the largest value of its points (one unbuffered max-scatter per channel):
-        # for the depth channel that is the point nearest the viewer, a height map.
-        for k in range(3):
-            np.maximum.at(flat_out, base + k * (S * S), q_normals[:, k])
-        if channels == 15:
-            np.maximum.at(flat_out, base + 3 * (S * S), q_near[:, da])
-    out = _dilate3_stack(out)
+    # Hands in chunks: the (hand, point) pairs of a chunk are the transient memory (tens of MB).
+    for s0 in range(0, n, _HANDS_PER_CHUNK):
+        g, p, unit = points_in_hand_boxes(points, grasps.poses[s0:s0 + _HANDS_PER_CHUNK], lower, extent, tree)
+        n_local = np.abs(np.stack([ncols[0, p] * Rf[s0 + g, 0, j] + ncols[1, p] * Rf[s0 + g, 1, j]
+                                   + ncols[2, p] * Rf[s0 + g, 2, j] for j in range(3)], axis=1))  # |n_a|, |n_c|, |n_h|
+        cells = np.minimum((unit * S).astype(np.int64), S - 1)
+        # uint8 channel values of each pair's point: |n_a|, |n_c|, |n_h| and, per depth axis, 1 - depth
+        # (near the viewer is bright; an occupied cell never reads 0).
+        q_normals = np.rint(n_local * 255).astype(np.uint8)
+        q_near = np.maximum(np.rint((1 - unit) * 255), 1).astype(np.uint8)
+        for v in views:
+            ra, ca, da = VIEW_AXES[v]
+            pixel = (S - 1 - cells[:, ra]) * S + cells[:, ca]
+            base = ((s0 + g) * channels + CHANNELS_PER_VIEW * v) * (S * S) + pixel
+            # Each cell keeps the largest value of its points (one unbuffered max-scatter per channel):
+            # for the depth channel that is the point nearest the viewer, a height map.
+            for k in range(3):
+                np.maximum.at(flat_out, base + k * (S * S), q_normals[:, k])
+            if channels == 15:
+                np.maximum.at(flat_out, base + 3 * (S * S), q_near[:, da])
+    for s0 in range(0, n, _HANDS_PER_CHUNK):   # in place, a chunk at a time: no second full-size array
+        out[s0:s0 + _HANDS_PER_CHUNK] = _dilate3_stack(out[s0:s0 + _HANDS_PER_CHUNK])
     if channels == 15:   # coarse blocks: painted after the dilation, which they do not need
         _occluded_channels(out, points, vp, R_ach, t, lower, extent, shadow_resolution,
                            np.deg2rad(shadow_pixel_deg))

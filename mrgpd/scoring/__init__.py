@@ -36,7 +36,8 @@ def load_scorer(cfg) -> Scorer:
         from .cnn import CNNScorer, default_weights_path
 
         path = cfg.scoring.weights or default_weights_path(cfg.descriptors.channels)
-        scorer = CNNScorer(path, cfg.runtime.precision, cfg.runtime.device, cfg.scoring.batch_size)
+        scorer = CNNScorer(path, cfg.runtime.precision, cfg.runtime.device, cfg.scoring.batch_size,
+                           cfg.scoring.cpu_threads)
         if scorer.channels != cfg.descriptors.channels or scorer.image_size != cfg.descriptors.image_size:
             raise InputError(f"{path}: weights are for {scorer.channels}-channel {scorer.image_size}px images, "
                              f"but descriptors.channels={cfg.descriptors.channels}, "

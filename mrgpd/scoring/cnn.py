@@ -129,12 +129,13 @@ class CNNScorer:
     """Scores grasp images with the LeNet-like network; batched, bf16 autocast on CPU or CUDA.
 
     precision: 'bf16' (autocast) or 'fp32'.  device: 'auto', 'cpu' or 'cuda'.
+    cpu_threads: torch threads while scoring on CPU (restored afterwards; 0 = leave as is).
     """
 
     needs_images = True
 
     def __init__(self, weights: str | Path, precision: str = "bf16", device: str = "auto",
-                 batch_size: int = 512) -> None:
+                 batch_size: int = 128, cpu_threads: int = 0) -> None:
         if precision not in ("bf16", "fp32"):
             raise InputError(f"runtime.precision: expected bf16 or fp32, got {precision!r}")
         if batch_size < 1:
@@ -146,6 +147,7 @@ class CNNScorer:
         self.meta = blob.get("meta", {})
         self.channels, self.image_size = self.net.channels, self.net.image_size
         self.precision, self.batch_size = precision, int(batch_size)
+        self.cpu_threads = int(cpu_threads)
 
     def score(self, images: np.ndarray | torch.Tensor, grasps=None, cloud=None) -> np.ndarray:
         """(N,) probabilities in [0, 1] for images (N, C, S, S), uint8 0..255 or float 0..1.
@@ -162,8 +164,16 @@ class CNNScorer:
             return np.zeros(0, np.float64)
         out = np.empty(n, np.float64)
         autocast = torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
-        with torch.inference_mode(), autocast:
-            for s in range(0, n, self.batch_size):
-                x = to_float_batch(images[s:s + self.batch_size], self.device, channels_last=True)
-                out[s:s + len(x)] = torch.sigmoid(self.net(x).float()).cpu().numpy()
+        threads = torch.get_num_threads()
+        set_threads = self.device.type == "cpu" and self.cpu_threads > 0 and self.cpu_threads != threads
+        if set_threads:
+            torch.set_num_threads(self.cpu_threads)
+        try:
+            with torch.inference_mode(), autocast:
+                for s in range(0, n, self.batch_size):
+                    x = to_float_batch(images[s:s + self.batch_size], self.device, channels_last=True)
+                    out[s:s + len(x)] = torch.sigmoid(self.net(x).float()).cpu().numpy()
+        finally:
+            if set_threads:
+                torch.set_num_threads(threads)
         return out

@@ -88,7 +88,7 @@ def load_checkpoint(path: str | Path) -> dict:
     if not path.exists():
         raise InputError(f"{path}: checkpoint not found")
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
+        ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         raise InputError(f"{path}: not a readable checkpoint ({type(e).__name__})") from None
     if isinstance(ck, dict) and ck.get("format") == CHECKPOINT_FORMAT:
