@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from .errors import InputError, NotBuiltError
@@ -54,7 +55,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _quiet_openmp() -> None:
+    """OpenMP threads spin while waiting by default; on a shared 2-core machine that made torch
+    20-70x slower. Must be set before torch loads, so here at the entry point (callers may override)."""
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
 def main(argv: list[str] | None = None) -> int:
+    _quiet_openmp()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not args.command:

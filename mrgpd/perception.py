@@ -40,21 +40,55 @@ def voxel_downsample(points: np.ndarray, voxel_size: float,
 
 
 def estimate_normals(points: np.ndarray, viewpoint: np.ndarray, radius: float, max_nn: int,
-                     outward_from_centroid: bool = False) -> np.ndarray:
-    """Unit normals (N,3) from local PCA (Open3D hybrid KD-tree search), flipped to face `viewpoint` (3,),
-    or, for a complete scan of one object, to point away from its centroid."""
-    import open3d as o3d
+                     outward_from_centroid: bool = False, workers: int = -1) -> np.ndarray:
+    """Unit normals (N,3) of (N,3) `points` (metres, any frame) by local PCA, flipped to face
+    `viewpoint` (3,, same frame), or, for a complete scan of one object, to point away from its centroid.
 
-    if len(points) == 0:
+    The neighbourhood of a point is its `max_nn` nearest points (itself included) within `radius` m,
+    Open3D's hybrid search; the normal is the eigenvector of the smallest eigenvalue of their
+    covariance. A point with fewer than 3 neighbours gets the unit vector towards `viewpoint`.
+    `workers`: threads for the neighbour search (-1: all cores).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    n = len(points)
+    viewpoint = np.asarray(viewpoint, dtype=np.float64)
+    if n == 0:
         return np.zeros((0, 3))
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
-    normals = np.asarray(pcd.normals, dtype=np.float64).copy()
-    # Orient by hand (vectorised, same rule as orient_normals_towards_camera_location).
+    from scipy.sparse import csr_matrix
+    from scipy.spatial import cKDTree
+
+    k = int(min(max(max_nn, 1), n))
+    dist, idx = cKDTree(points).query(points, k=k, distance_upper_bound=radius, workers=workers)
+    dist, idx = dist.reshape(n, k), idx.reshape(n, k)
+    valid = dist <= radius            # missing neighbours come back as inf (index n)
+    count = valid.sum(axis=1)
+    # Neighbourhood sums of the first and second moments as one sparse (N,N) x (N,9) product,
+    # about the cloud's centroid so the subtraction below keeps float64 precision.
+    x = points - points.mean(axis=0)
+    moments = np.empty((n, 9))
+    moments[:, :3] = x
+    moments[:, 3:6] = x * x[:, :1]               # xx xy xz
+    moments[:, 6:8] = x[:, 1:] * x[:, 1:2]       # yy yz
+    moments[:, 8] = x[:, 2] * x[:, 2]            # zz
+    adjacency = csr_matrix((np.ones(int(count.sum())), idx[valid], np.concatenate([[0], np.cumsum(count)])),
+                           shape=(n, n))
+    s = (adjacency @ moments) / np.maximum(count, 1)[:, None]
+    m = s[:, :3]
+    cov = np.empty((n, 3, 3))
+    cov[:, 0, :] = s[:, 3:6] - m[:, :1] * m
+    cov[:, 1, 1:] = s[:, 6:8] - m[:, 1:2] * m[:, 1:]
+    cov[:, 2, 2] = s[:, 8] - m[:, 2] * m[:, 2]
+    cov[:, 1, 0], cov[:, 2, 0], cov[:, 2, 1] = cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 2]
+    normals = np.linalg.eigh(cov)[1][:, :, 0]    # eigenvalues ascending: column 0 is the smallest
+    to_view = viewpoint - points
+    few = count < 3
+    if np.any(few):
+        norm = np.linalg.norm(to_view[few], axis=1, keepdims=True)
+        normals[few] = np.where(norm > 0, to_view[few] / np.maximum(norm, 1e-300), [0.0, 0.0, 1.0])
     if outward_from_centroid:
         flip = np.einsum("ij,ij->i", normals, points - points.mean(axis=0)) < 0
     else:
-        flip = np.einsum("ij,ij->i", normals, np.asarray(viewpoint, dtype=np.float64) - points) < 0
+        flip = np.einsum("ij,ij->i", normals, to_view) < 0
     normals[flip] *= -1
     return normals
 

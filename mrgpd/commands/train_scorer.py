@@ -35,7 +35,8 @@ def run(args, cfg) -> int:
     import numpy as np
     import torch
 
-    from ..scoring.cnn import default_weights_path, pick_device
+    from ..scoring.cnn import default_weights_path
+    from ..torch_utils import pick_device
     from ..scoring.dataset import load_shards
     from ..scoring.train import TrainSettings, train_scorer
     from .common import write_json

@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from ..errors import InputError
+from ..torch_utils import autocast, fp16_state, fp32_state, load_file, pick_device, save_atomic
 
 WEIGHTS_FORMAT = "mrgpd-scorer-1"
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
@@ -52,17 +53,6 @@ class LeNetScorerNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.classifier(self.features(x)).squeeze(1)
-
-
-def pick_device(device: str) -> torch.device:
-    """'auto' = CUDA when present, else CPU."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device not in ("cpu", "cuda"):
-        raise InputError(f"runtime.device: expected auto, cpu or cuda, got {device!r}")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise InputError("runtime.device: cuda asked for but no CUDA device is available")
-    return torch.device(device)
 
 
 def to_float_batch(images: np.ndarray | torch.Tensor, device: torch.device,
@@ -99,28 +89,16 @@ def fused_for_inference(net: LeNetScorerNet) -> nn.Module:
 
 def save_weights(path: str | Path, net: LeNetScorerNet, meta: dict[str, Any] | None = None) -> Path:
     """Write the network's weights in fp16 (the shipped format)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: (v.detach().cpu().half() if v.is_floating_point() else v.detach().cpu())
-             for k, v in net.state_dict().items()}
-    torch.save({"format": WEIGHTS_FORMAT, "arch": "lenet", "channels": net.channels,
-                "image_size": net.image_size, "state_dict": state, "meta": meta or {}}, path)
-    return path
+    return save_atomic({"format": WEIGHTS_FORMAT, "arch": "lenet", "channels": net.channels,
+                        "image_size": net.image_size, "state_dict": fp16_state(net.state_dict()),
+                        "meta": meta or {}}, path)
 
 
 def load_net(path: str | Path) -> tuple[LeNetScorerNet, dict]:
     """A network (fp32, eval mode) from a weights file; the file's dict is returned beside it."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"{path}: scorer weights not found (train them with `mrgpd train-scorer`)")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # a truncated or foreign file
-        raise InputError(f"{path}: not a scorer weights file ({type(e).__name__})") from None
-    if not isinstance(blob, dict) or blob.get("format") != WEIGHTS_FORMAT:
-        raise InputError(f"{path}: not a scorer weights file (format is not {WEIGHTS_FORMAT})")
+    blob = load_file(path, WEIGHTS_FORMAT, "scorer weights", "train them with `mrgpd train-scorer`")
     net = LeNetScorerNet(int(blob["channels"]), int(blob["image_size"]))
-    net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in blob["state_dict"].items()})
+    net.load_state_dict(fp32_state(blob["state_dict"]))
     net.eval()
     return net, blob
 
@@ -163,13 +141,12 @@ class CNNScorer:
         if n == 0:
             return np.zeros(0, np.float64)
         out = np.empty(n, np.float64)
-        autocast = torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
         threads = torch.get_num_threads()
         set_threads = self.device.type == "cpu" and self.cpu_threads > 0 and self.cpu_threads != threads
         if set_threads:
             torch.set_num_threads(self.cpu_threads)
         try:
-            with torch.inference_mode(), autocast:
+            with torch.inference_mode(), autocast(self.device, self.precision):
                 for s in range(0, n, self.batch_size):
                     x = to_float_batch(images[s:s + self.batch_size], self.device, channels_last=True)
                     out[s:s + len(x)] = torch.sigmoid(self.net(x).float()).cpu().numpy()

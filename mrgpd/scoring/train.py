@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from ..errors import InputError
+from ..torch_utils import autocast
 from .cnn import LeNetScorerNet, save_weights, to_float_batch
 
 
@@ -72,7 +73,7 @@ def predict(net: nn.Module, images: np.ndarray, idx: np.ndarray, device: torch.d
     """Probabilities for images[idx] (uint8)."""
     net.eval()
     out = np.empty(len(idx))
-    with torch.inference_mode(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+    with torch.inference_mode(), autocast(device, precision):
         for s in range(0, len(idx), batch_size):
             x = to_float_batch(images[idx[s:s + batch_size]], device, channels_last=True)
             out[s:s + len(x)] = torch.sigmoid(net(x).float()).cpu().numpy()
@@ -116,7 +117,6 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
     # Weight positives so both classes count alike (the as-placed labels are not balanced).
     loss_fn = nn.BCEWithLogitsLoss(pos_weight=torch.tensor((1 - pos_frac) / max(pos_frac, 1e-6), device=device))
     t0 = time.perf_counter()
-    autocast = dict(device_type=device.type, dtype=torch.bfloat16, enabled=settings.precision == "bf16")
     for epoch in range(start_epoch, settings.epochs):
         # Cosine schedule over the run's total epochs (computed, so a resumed run may extend it).
         for group in opt.param_groups:
@@ -128,7 +128,7 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
             idx = np.sort(order[s:s + settings.batch_size])
             x = to_float_batch(images[idx], device, channels_last=True)
             y = torch.from_numpy(labels[idx]).to(device)
-            with torch.autocast(**autocast):
+            with autocast(device, settings.precision):
                 logits = net(x)
             loss = loss_fn(logits.float(), y)
             opt.zero_grad(set_to_none=True)

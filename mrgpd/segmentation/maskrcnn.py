@@ -7,7 +7,6 @@ carry the class names and the architecture settings beside an fp16 state dict.
 """
 from __future__ import annotations
 
-import contextlib
 from pathlib import Path
 import numpy as np
 import torch
@@ -19,6 +18,7 @@ from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredic
 
 from ..config import Config, RuntimeConfig, SegmentationConfig
 from ..errors import InputError
+from ..torch_utils import autocast, fp16_state, fp32_state, load_file, pick_device, save_atomic
 from ..types import InstanceMasks, RGBDFrame
 from .backbone import PreActResNetFPN, norm_factory
 
@@ -74,50 +74,15 @@ def build_maskrcnn(num_classes: int, seg: SegmentationConfig, arch: dict | None 
 def save_weights(path: str | Path, model: nn.Module, class_names: list[str], arch: dict,
                  extra: dict | None = None) -> None:
     """Write an fp16 state dict with `class_names` (without background) and `arch` (atomically)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: (v.half() if v.is_floating_point() else v) for k, v in model.state_dict().items()}
-    payload = {"format": WEIGHTS_FORMAT, "class_names": list(class_names), "arch": dict(arch),
-               "state_dict": state, "extra": extra or {}}
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    tmp.replace(path)
+    save_atomic({"format": WEIGHTS_FORMAT, "class_names": list(class_names), "arch": dict(arch),
+                 "state_dict": fp16_state(model.state_dict()), "extra": extra or {}}, path)
 
 
 def load_weights(path: str | Path) -> dict:
     """Read a weights file: {'class_names', 'arch', 'state_dict' (fp32), 'extra'}."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"{path}: segmentation weights not found (train them with `mrgpd train-seg`)")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # a truncated or foreign file
-        raise InputError(f"{path}: not a readable weights file ({type(e).__name__})") from None
-    if not isinstance(payload, dict) or payload.get("format") != WEIGHTS_FORMAT:
-        raise InputError(f"{path}: not an mrgpd Mask R-CNN weights file (format field missing or different)")
-    payload["state_dict"] = {k: (v.float() if v.is_floating_point() else v) for k, v in payload["state_dict"].items()}
+    payload = load_file(path, WEIGHTS_FORMAT, "Mask R-CNN weights", "train them with `mrgpd train-seg`")
+    payload["state_dict"] = fp32_state(payload["state_dict"])
     return payload
-
-
-# ---- running ------------------------------------------------------------------------
-
-def resolve_device(runtime: RuntimeConfig) -> torch.device:
-    if runtime.device == "cuda" or (runtime.device == "auto" and torch.cuda.is_available()):
-        if not torch.cuda.is_available():
-            raise InputError("runtime.device: 'cuda' requested but no CUDA device is available")
-        return torch.device("cuda")
-    if runtime.device not in ("auto", "cpu"):
-        raise InputError(f"runtime.device: expected auto, cpu or cuda, got {runtime.device!r}")
-    return torch.device("cpu")
-
-
-def autocast_context(device: torch.device, precision: str):
-    """bf16 autocast on CPU or CUDA when `precision` is 'bf16'; nothing for 'fp32'."""
-    if precision == "bf16":
-        return torch.autocast(device.type, dtype=torch.bfloat16)
-    if precision == "fp32":
-        return contextlib.nullcontext()
-    raise InputError(f"runtime.precision: expected bf16 or fp32, got {precision!r}")
 
 
 def color_to_tensor(color: np.ndarray) -> torch.Tensor:
@@ -168,9 +133,9 @@ class MaskRCNNSegmenter:
     def __init__(self, cfg: Config, weights: str | Path | None = None, model: MaskRCNN | None = None,
                  class_names: list[str] | None = None) -> None:
         self.cfg = cfg
-        self.device = resolve_device(cfg.runtime)
+        self.device = pick_device(cfg.runtime.device)
         self.precision = cfg.runtime.precision
-        autocast_context(self.device, self.precision)  # validates the setting early
+        autocast(self.device, self.precision)  # validates the setting early
         seg = cfg.segmentation
         if model is not None:
             if class_names is None:
@@ -201,7 +166,7 @@ class MaskRCNNSegmenter:
             if c.ndim != 3 or c.shape[2] != 3 or c.dtype != np.uint8:
                 raise InputError(f"color: expected an (H,W,3) uint8 RGB image, got {c.dtype} {c.shape}")
             images.append(color_to_tensor(c).to(self.device))
-        with autocast_context(self.device, self.precision):
+        with autocast(self.device, self.precision):
             dets = self.model(images)
         seg = self.cfg.segmentation
         return [detections_to_masks(d, self.class_names, seg.mask_thresh, seg.exclusive_masks) for d in dets]

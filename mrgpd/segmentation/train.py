@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import signal
 import threading
 import time
@@ -34,8 +33,8 @@ from ..errors import InputError
 from ..io import list_scenes, read_scene
 from .datasets import (Augment, CocoSource, SceneFolderSource, SegmentationDataset, collate, object_set_class_names,
                        scene_class_names)
-from .maskrcnn import (WEIGHTS_FORMAT, MaskRCNNSegmenter, arch_from_config, autocast_context, build_maskrcnn,
-                       resolve_device, save_weights)
+from ..torch_utils import autocast, fp32_state, load_file, pick_device, save_atomic
+from .maskrcnn import WEIGHTS_FORMAT, MaskRCNNSegmenter, arch_from_config, build_maskrcnn, save_weights
 from .metrics import evaluate_segmentation
 from .oracle import OracleSegmenter
 
@@ -76,28 +75,14 @@ def lr_factor(step: int, warmup: int, total: int) -> float:
     return 0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * t))
 
 
-def _atomic_save(obj, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def load_checkpoint(path: str | Path) -> dict:
     """A training checkpoint or an exported weights file, as {'model', 'class_names', 'arch', 'step', ...}."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"{path}: checkpoint not found")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise InputError(f"{path}: not a readable checkpoint ({type(e).__name__})") from None
-    if isinstance(ck, dict) and ck.get("format") == CHECKPOINT_FORMAT:
+    ck = load_file(path, (CHECKPOINT_FORMAT, WEIGHTS_FORMAT), "segmentation checkpoint",
+                   "make one with `mrgpd train-seg`")
+    if ck["format"] == CHECKPOINT_FORMAT:
         return ck
-    if isinstance(ck, dict) and ck.get("format") == WEIGHTS_FORMAT:
-        state = {k: (v.float() if v.is_floating_point() else v) for k, v in ck["state_dict"].items()}
-        return {"model": state, "class_names": ck["class_names"], "arch": ck["arch"],
-                "step": int(ck.get("extra", {}).get("step", 0)), "optimizer": None}
-    raise InputError(f"{path}: not an mrgpd segmentation checkpoint or weights file")
+    return {"model": fp32_state(ck["state_dict"]), "class_names": ck["class_names"], "arch": ck["arch"],
+            "step": int(ck.get("extra", {}).get("step", 0)), "optimizer": None}
 
 
 def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
@@ -192,7 +177,7 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
 
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
-    device = resolve_device(cfg.runtime)
+    device = pick_device(cfg.runtime.device)
     ck = load_checkpoint(opts.resume) if opts.resume else None
     if ck and opts.steps <= int(ck["step"]):  # nothing left to train: export only (no data needed)
         result = {"step": int(ck["step"]), "checkpoint": str(opts.resume), "last_losses": {},
@@ -243,9 +228,9 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
         window_t, window_n = time.perf_counter(), 0
 
         def save() -> None:
-            _atomic_save({"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "optimizer": opt.state_dict(),
-                          "step": step, "class_names": class_names, "arch": arch, "last_val": last_val,
-                          "torch_rng": torch.get_rng_state(), "options": asdict(opts)}, ckpt_path)
+            save_atomic({"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                         "step": step, "class_names": class_names, "arch": arch, "last_val": last_val,
+                         "torch_rng": torch.get_rng_state(), "options": asdict(opts)}, ckpt_path)
 
         def log(entry: dict) -> None:
             with open(log_path, "a") as f:
@@ -259,7 +244,7 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
                 for images, targets in loader:
                     images = [im.to(device) for im in images]
                     targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
-                    with autocast_context(device, cfg.runtime.precision):
+                    with autocast(device, cfg.runtime.precision):
                         losses = model(images, targets)
                     loss = sum(v.float() for v in losses.values())
                     if not torch.isfinite(loss):

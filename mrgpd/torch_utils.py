@@ -1,0 +1,69 @@
+"""What the two networks share: device choice, bf16 autocast, fp16 weights files on disk."""
+from __future__ import annotations
+
+import contextlib
+import os
+from pathlib import Path
+
+import torch
+
+from .errors import InputError
+
+
+def pick_device(device: str) -> torch.device:
+    """runtime.device: 'auto' = CUDA when present, else CPU; 'cpu'; 'cuda' (an error without one)."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device not in ("cpu", "cuda"):
+        raise InputError(f"runtime.device: expected auto, cpu or cuda, got {device!r}")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("runtime.device: cuda asked for but no CUDA device is available")
+    return torch.device(device)
+
+
+def autocast(device: torch.device, precision: str):
+    """runtime.precision: 'bf16' = bf16 autocast (CPU or CUDA), 'fp32' = none."""
+    if precision == "bf16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    raise InputError(f"runtime.precision: expected bf16 or fp32, got {precision!r}")
+
+
+def fp16_state(state_dict: dict) -> dict:
+    """A state dict with floating tensors in fp16, on the CPU (the shipped format)."""
+    return {k: (v.detach().cpu().half() if v.is_floating_point() else v.detach().cpu())
+            for k, v in state_dict.items()}
+
+
+def fp32_state(state_dict: dict) -> dict:
+    """A state dict with floating tensors back in fp32."""
+    return {k: (v.float() if v.is_floating_point() else v) for k, v in state_dict.items()}
+
+
+def save_atomic(obj, path: str | Path) -> Path:
+    """torch.save through a temporary file and a rename: a crash never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_file(path: str | Path, fmt: str | tuple[str, ...], what: str, hint: str) -> dict:
+    """Load a torch file (weights_only) whose 'format' field is `fmt`; errors name the file.
+
+    what: e.g. 'scorer weights'; hint: how to make the file, e.g. 'train them with `mrgpd train-scorer`'.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: {what} not found ({hint})")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a truncated or foreign file
+        raise InputError(f"{path}: not a {what} file (unreadable: {type(e).__name__})") from None
+    formats = (fmt,) if isinstance(fmt, str) else fmt
+    if not isinstance(blob, dict) or blob.get("format") not in formats:
+        raise InputError(f"{path}: not an mrgpd {what} file (format is not {' or '.join(formats)})")
+    return blob
