@@ -39,6 +39,40 @@ def voxel_downsample(points: np.ndarray, voxel_size: float,
     return points[kept], (normals[kept] if normals is not None else None), kept
 
 
+def smallest_eigenvectors(cov: np.ndarray) -> np.ndarray:
+    """Unit eigenvector (N,3) of the smallest eigenvalue of each symmetric (N,3,3) matrix.
+
+    Closed form, vectorised (about 4x faster than `np.linalg.eigh` on a stack of 3x3s, which
+    calls LAPACK once per matrix): the smallest eigenvalue by the trigonometric solution of
+    the characteristic cubic, its eigenvector as the longest cross product of two rows of
+    (C - lambda I). Where that is ill-conditioned (two equal smallest eigenvalues, a zero
+    matrix) the rows go to `np.linalg.eigh`.
+    """
+    a, b, c = cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2]
+    d, e, f = cov[:, 0, 1], cov[:, 1, 2], cov[:, 0, 2]
+    q = (a + b + c) / 3.0
+    aq, bq, cq = a - q, b - q, c - q
+    p = np.sqrt((aq * aq + bq * bq + cq * cq + 2.0 * (d * d + e * e + f * f)) / 6.0)
+    det = aq * (bq * cq - e * e) - d * (d * cq - e * f) + f * (d * e - bq * f)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.clip(det / (2.0 * p ** 3), -1.0, 1.0)
+    lam = q + 2.0 * p * np.cos(np.arccos(np.nan_to_num(r)) / 3.0 + 2.0 * np.pi / 3.0)
+    r0 = np.stack([a - lam, d, f], axis=1)
+    r1 = np.stack([d, b - lam, e], axis=1)
+    r2 = np.stack([f, e, c - lam], axis=1)
+    cross = np.stack([np.cross(r0, r1), np.cross(r0, r2), np.cross(r1, r2)], axis=1)   # (N,3,3)
+    sq = np.einsum("nij,nij->ni", cross, cross)
+    best = np.argmax(sq, axis=1)
+    vec = np.take_along_axis(cross, best[:, None, None], axis=1)[:, 0]
+    length = np.sqrt(np.take_along_axis(sq, best[:, None], axis=1)[:, 0])
+    # The cross product's length scales as p^2; far below that the rows are (nearly) parallel.
+    bad = ~(length > 1e-6 * p * p) | ~np.isfinite(length)
+    out = vec / np.where(bad, 1.0, length)[:, None]
+    if np.any(bad):
+        out[bad] = np.linalg.eigh(cov[bad])[1][:, :, 0]
+    return out
+
+
 def estimate_normals(points: np.ndarray, viewpoint: np.ndarray, radius: float, max_nn: int,
                      outward_from_centroid: bool = False, workers: int = -1) -> np.ndarray:
     """Unit normals (N,3) of (N,3) `points` (metres, any frame) by local PCA, flipped to face
@@ -46,7 +80,7 @@ def estimate_normals(points: np.ndarray, viewpoint: np.ndarray, radius: float, m
 
     The neighbourhood of a point is its `max_nn` nearest points (itself included) within `radius` m,
     Open3D's hybrid search; the normal is the eigenvector of the smallest eigenvalue of their
-    covariance. A point with fewer than 3 neighbours gets the unit vector towards `viewpoint`.
+    covariance (`smallest_eigenvectors`). A point with fewer than 3 neighbours gets the unit vector towards `viewpoint`.
     `workers`: threads for the neighbour search (-1: all cores).
     """
     points = np.asarray(points, dtype=np.float64)
@@ -79,7 +113,7 @@ def estimate_normals(points: np.ndarray, viewpoint: np.ndarray, radius: float, m
     cov[:, 1, 1:] = s[:, 6:8] - m[:, 1:2] * m[:, 1:]
     cov[:, 2, 2] = s[:, 8] - m[:, 2] * m[:, 2]
     cov[:, 1, 0], cov[:, 2, 0], cov[:, 2, 1] = cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 2]
-    normals = np.linalg.eigh(cov)[1][:, :, 0]    # eigenvalues ascending: column 0 is the smallest
+    normals = smallest_eigenvectors(cov)
     to_view = viewpoint - points
     few = count < 3
     if np.any(few):
@@ -91,6 +125,57 @@ def estimate_normals(points: np.ndarray, viewpoint: np.ndarray, radius: float, m
         flip = np.einsum("ij,ij->i", normals, to_view) < 0
     normals[flip] *= -1
     return normals
+
+
+def fit_plane_ransac(points: np.ndarray, distance: float, rng: np.random.Generator, iterations: int = 256,
+                     up: np.ndarray | None = None, max_tilt_deg: float = 90.0,
+                     eval_points: int | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """RANSAC plane with the most inliers among (N,3) `points` (metres, any frame).
+
+    `iterations` random point triplets (from `rng`) give one plane each; every plane's inliers
+    (points within `distance` m) are counted at once, in chunks of points, on all points or on
+    `eval_points` of them drawn at random; the best plane is refitted by least squares (SVD) to
+    its inliers. With `up` (3,) only planes whose normal is within `max_tilt_deg` of it count,
+    and the normal returned points along `up`.
+
+    Returns (plane (4,) [a, b, c, d] with unit normal (a, b, c), distance n.p + d;
+    inliers (N,) bool of the refitted plane), or None when no plane can be formed.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    n_pts = len(points)
+    if n_pts < 3 or iterations < 1:
+        return None
+    tri = points[rng.integers(0, n_pts, size=(iterations, 3))]                  # (M,3,3)
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])           # (M,3)
+    norm = np.linalg.norm(normals, axis=1)
+    ok = norm > 1e-12                                                          # drop collinear triplets
+    if up is not None:
+        up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+        ok &= np.abs(normals @ up) >= np.cos(np.radians(max_tilt_deg)) * norm
+    if not ok.any():
+        return None
+    normals = normals[ok] / norm[ok, None]
+    d = -np.einsum("ij,ij->i", normals, tri[ok, 0])
+    sample = points
+    if eval_points is not None and n_pts > eval_points:
+        sample = points[rng.choice(n_pts, size=eval_points, replace=False)]
+    counts = np.zeros(len(normals), np.int64)
+    chunk = max(1, (1 << 20) // len(normals))   # about a million distances (8 MiB) at a time
+    for s in range(0, len(sample), chunk):
+        counts += np.count_nonzero(np.abs(sample[s:s + chunk] @ normals.T + d) < distance, axis=0)
+    best = int(np.argmax(counts))
+    normal, d0 = normals[best], float(d[best])
+    inliers = np.abs(points @ normal + d0) < distance
+    if np.count_nonzero(inliers) >= 3:
+        p_in = points[inliers]
+        centre = p_in.mean(axis=0)
+        refit = np.linalg.svd(p_in - centre, full_matrices=False)[2][2]
+        normal = refit if refit @ normal >= 0 else -refit
+        d0 = -float(normal @ centre)
+        inliers = np.abs(points @ normal + d0) < distance
+    if up is not None and normal @ up < 0:
+        normal, d0 = -normal, -d0
+    return np.concatenate([normal, [d0]]), inliers
 
 
 def points_to_cloud(points: np.ndarray, viewpoint: np.ndarray, cfg: PerceptionConfig, frame: str,

@@ -1,8 +1,10 @@
 import numpy as np
+import pytest
 
 from mrgpd.config import PerceptionConfig
 from mrgpd.geometry import CameraIntrinsics, look_at
-from mrgpd.perception import estimate_normals, object_clouds, scene_cloud, voxel_downsample
+from mrgpd.perception import (estimate_normals, fit_plane_ransac, object_clouds, scene_cloud,
+                               smallest_eigenvectors, voxel_downsample)
 from mrgpd.types import InstanceMasks, RGBDFrame
 
 
@@ -55,3 +57,82 @@ def test_normals_orient_towards_viewpoint():
     pts = np.c_[rng.uniform(-0.1, 0.1, (500, 2)), np.zeros(500)]
     n = estimate_normals(pts, np.array([0, 0, -1.0]), 0.03, 30)
     assert np.all(n[:, 2] < -0.99)
+
+
+def sphere_and_plane(rng):
+    """A 5 cm sphere centred 0.5 m in front of the origin and a plane patch behind it, with 0.3 mm noise."""
+    d = rng.normal(size=(3000, 3))
+    sphere = 0.05 * d / np.linalg.norm(d, axis=1, keepdims=True) + [0.0, 0.0, 0.5]
+    plane = np.c_[rng.uniform(-0.15, 0.15, (3000, 2)), np.full(3000, 0.6)]
+    pts = np.vstack([sphere, plane])
+    return pts + rng.normal(scale=0.0003, size=pts.shape), len(sphere)
+
+
+def test_normals_match_open3d_up_to_sign_on_sphere_and_plane():
+    o3d = pytest.importorskip("open3d")
+    pts, n_sphere = sphere_and_plane(np.random.default_rng(0))
+    ours = estimate_normals(pts, np.zeros(3), 0.015, 30)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.015, max_nn=30))
+    dot = np.abs(np.einsum("ij,ij->i", ours, np.asarray(pcd.normals)))
+    assert np.all(dot > 0.9999)
+    np.testing.assert_allclose(np.linalg.norm(ours, axis=1), 1.0, atol=1e-9)
+    # Oriented towards the viewpoint (the origin): the visible hemisphere and the plane face -z.
+    assert np.all(np.einsum("ij,ij->i", ours, -pts) > 0)
+    radial = (pts[:n_sphere] - [0.0, 0.0, 0.5]) / 0.05
+    assert np.median(np.abs(np.einsum("ij,ij->i", ours[:n_sphere], radial))) > 0.999
+
+
+def test_normals_outward_from_centroid_and_isolated_points():
+    pts, n_sphere = sphere_and_plane(np.random.default_rng(1))
+    sphere = pts[:n_sphere]
+    n = estimate_normals(sphere, np.zeros(3), 0.015, 30, outward_from_centroid=True)
+    assert np.all(np.einsum("ij,ij->i", n, sphere - sphere.mean(axis=0)) > 0)
+    # Points with fewer than 3 neighbours within the radius face the viewpoint.
+    lonely = np.array([[0.0, 0.0, 1.0], [0.3, 0.0, 1.0], [0.3, 0.001, 1.0]])
+    n = estimate_normals(lonely, np.array([0.0, 0.0, 0.0]), 0.015, 30)
+    np.testing.assert_allclose(n, -lonely / np.linalg.norm(lonely, axis=1, keepdims=True), atol=1e-12)
+    assert estimate_normals(np.zeros((0, 3)), np.zeros(3), 0.015, 30).shape == (0, 3)
+
+
+def test_smallest_eigenvectors_match_eigh_including_degenerate_matrices():
+    rng = np.random.default_rng(2)
+    a = rng.normal(size=(2000, 3, 3)) * rng.uniform(1e-4, 1.0, (2000, 1, 1))
+    cov = np.einsum("nij,nkj->nik", a, a)
+    cov[0] = np.diag([1.0, 1.0, 1.0])          # all three equal
+    cov[1] = np.diag([2.0, 1e-9, 1e-9])        # two equal smallest (a line)
+    cov[2] = 0.0
+    cov[3] = np.diag([3.0, 2.0, 1e-12])        # a perfect plane
+    v = smallest_eigenvectors(cov)
+    w, V = np.linalg.eigh(cov)
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-9)
+    # v is an eigenvector of the smallest eigenvalue: C v = w0 v (up to the spread of eigenvalues).
+    residual = np.linalg.norm(np.einsum("nij,nj->ni", cov, v) - w[:, :1] * v, axis=1)
+    assert np.all(residual <= 1e-7 * np.maximum(w[:, 2], 1e-300))
+    np.testing.assert_allclose(np.abs(v[3]), [0, 0, 1], atol=1e-12)
+
+
+def test_ransac_finds_a_known_plane_among_outliers():
+    rng = np.random.default_rng(3)
+    normal = np.array([0.2, -0.3, 0.9])
+    normal /= np.linalg.norm(normal)
+    u = np.cross(normal, [1.0, 0, 0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    st = rng.uniform(-0.3, 0.3, (3000, 2))
+    plane_pts = st[:, :1] * u + st[:, 1:] * v + 0.4 * normal + rng.normal(scale=0.001, size=(3000, 1)) * normal
+    outliers = rng.uniform(-0.3, 0.3, (2000, 3)) + 0.4 * normal + 0.1 * normal
+    pts = np.vstack([plane_pts, outliers])
+    plane, inliers = fit_plane_ransac(pts, 0.005, np.random.default_rng(0), up=normal)
+    assert plane @ np.r_[normal, 0] > 0.9999                       # along `up`
+    assert abs(plane[3] + 0.4) < 1e-3                            # n.p + d = 0 at 0.4 m along n
+    assert inliers[:3000].mean() > 0.99 and inliers[3000:].mean() < 0.05
+    # Reproducible from the seed; a subset scoring gives the same plane; tilt limits are honoured.
+    again, _ = fit_plane_ransac(pts, 0.005, np.random.default_rng(0), up=normal)
+    np.testing.assert_array_equal(plane, again)
+    sub, _ = fit_plane_ransac(pts, 0.005, np.random.default_rng(0), eval_points=500)
+    assert abs(abs(sub[:3] @ normal) - 1) < 1e-4
+    assert fit_plane_ransac(pts, 0.005, np.random.default_rng(0), up=u, max_tilt_deg=5.0)[0][:3] @ normal < 0.5
+    assert fit_plane_ransac(pts[:2], 0.005, np.random.default_rng(0)) is None
+    line = np.c_[np.linspace(0, 1, 50), np.zeros(50), np.zeros(50)]
+    assert fit_plane_ransac(line, 0.005, np.random.default_rng(0)) is None   # collinear: no plane

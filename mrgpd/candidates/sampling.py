@@ -9,6 +9,10 @@ import numpy as np
 
 from ..config import CandidatesConfig
 from ..errors import InputError
+from ..perception import fit_plane_ransac
+
+TABLE_RANSAC_ITERATIONS = 200    # random triplets; the table holds most points, so few suffice
+TABLE_RANSAC_EVAL_POINTS = 5000  # hypotheses are scored on this many random points (the refit uses all)
 
 
 def check_points(points: np.ndarray, name: str) -> np.ndarray:
@@ -27,28 +31,23 @@ def find_table_plane(points: np.ndarray, cfg: CandidatesConfig, rng: np.random.G
     """The dominant plane of a scene cloud if it looks like a table, else None.
 
     points: (N,3) metres, any frame.  viewpoint: (3,) camera position in that frame, or None.
-    RANSAC by Open3D (its generator seeded from `rng`), then a least-squares refit on the
+    RANSAC (`perception.fit_plane_ransac`, seeded from `rng`) with a least-squares refit on the
     inliers. It is a table only if it holds cfg.table_min_fraction of the points and the
     off-plane points lie on one side of it (objects stand on tables; a plane cut through a
     curved object has points on both sides). The normal is turned towards `viewpoint`, or
     towards the off-plane points when no viewpoint is given.
     """
-    import open3d as o3d
-
     n = len(points)
     if n < 50:
         return None
-    # Open3D's RANSAC draws from its own engine; seed it from ours so runs repeat.
-    o3d.utility.random.seed(int(rng.integers(0, 2**31 - 1)))
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    _, inliers = pcd.segment_plane(distance_threshold=cfg.table_distance, ransac_n=3, num_iterations=200)
-    inliers = np.asarray(inliers, dtype=np.int64)
-    if len(inliers) < cfg.table_min_fraction * n:
+    fit = fit_plane_ransac(points, cfg.table_distance, rng, iterations=TABLE_RANSAC_ITERATIONS,
+                           eval_points=TABLE_RANSAC_EVAL_POINTS)
+    if fit is None:
         return None
-    p_in = points[inliers]
-    centre = p_in.mean(axis=0)
-    normal = np.linalg.svd(p_in - centre, full_matrices=False)[2][2]
-    d = -normal @ centre
+    plane, inliers = fit
+    if np.count_nonzero(inliers) < cfg.table_min_fraction * n:
+        return None
+    normal, d = plane[:3], plane[3]
     dist = points @ normal + d
     # A table's inliers hug the plane (sensor noise); a band cut out of a curved object
     # fills the whole +-distance slab.

@@ -98,6 +98,9 @@ def _viewer_basis(points: np.ndarray, viewpoint: np.ndarray) -> np.ndarray:
     return np.stack([right, down, forward])
 
 
+MAX_TAN = 4.0  # tangent of the largest off-axis angle the z-buffer covers
+
+
 class _ZBuffer:
     """Nearest observed depth per angular bin, as seen from `viewpoint` (tangent-plane pinhole)."""
 
@@ -109,6 +112,12 @@ class _ZBuffer:
         front = q[:, 2] > 1e-6
         q = q[front]
         uv = q[:, :2] / q[:, 2:3]
+        # Keep a bounded field of view (about 76 degrees off axis): a viewpoint inside the cloud
+        # (a complete scan) would otherwise spread points over an unbounded tangent plane.
+        in_view = np.all(np.abs(uv) < MAX_TAN, axis=1)
+        q, uv = q[in_view], uv[in_view]
+        if len(q) == 0:
+            q, uv = np.array([[0.0, 0.0, np.inf]]), np.zeros((1, 2))
         self.lo = uv.min(axis=0) - 2 * pixel_rad
         ij = np.floor((uv - self.lo) / pixel_rad).astype(np.int64)
         self.shape = (int(ij[:, 0].max()) + 3, int(ij[:, 1].max()) + 3)

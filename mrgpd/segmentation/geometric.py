@@ -6,9 +6,9 @@ lies above it is clustered with Open3D's DBSCAN (Euclidean clustering with a den
 floor). Clustering runs on voxel centroids, not raw points, so its cost does not grow
 with the image resolution; every point inherits its voxel's cluster.
 
-The RANSAC is ours (numpy, vectorised over hypotheses) rather than Open3D's
-`segment_plane`, because Open3D's draws from a global, unseeded generator and our
-results must be reproducible from a seed.
+The RANSAC is ours (`perception.fit_plane_ransac`, numpy, vectorised over hypotheses)
+rather than Open3D's `segment_plane`, because Open3D's draws from a global, unseeded
+generator and our results must be reproducible from a seed.
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ import numpy as np
 
 from ..config import Config, SegmentationConfig
 from ..geometry import transform_points
-from ..perception import crop_workspace, depth_to_points
+from ..perception import crop_workspace, depth_to_points, fit_plane_ransac
 from ..types import InstanceMasks, RGBDFrame
 
 RANSAC_HYPOTHESES = 256
@@ -26,43 +26,20 @@ MAX_TABLE_TILT_DEG = 25.0       # with a known up direction, the table is within
 
 def fit_table_plane(points: np.ndarray, distance: float, rng: np.random.Generator,
                     up: np.ndarray | None = None) -> tuple[np.ndarray, float] | None:
-    """RANSAC plane n.p + d = 0 with the most inliers among (N,3) `points`.
+    """RANSAC plane n.p + d = 0 with the most inliers among (N,3) `points` (`fit_plane_ransac`).
 
     With `up` (3,) the plane's normal must lie within MAX_TABLE_TILT_DEG of it, and the
     normal is returned pointing along `up`; otherwise it points towards the origin (the
     camera, for camera-frame clouds). Returns (n (3,), d) or None when no plane is found.
     """
-    n_pts = len(points)
-    if n_pts < 3:
+    fit = fit_plane_ransac(points, distance, rng, RANSAC_HYPOTHESES, up, MAX_TABLE_TILT_DEG, RANSAC_EVAL_POINTS)
+    if fit is None:
         return None
-    tri = points[rng.integers(0, n_pts, size=(RANSAC_HYPOTHESES, 3))]          # (M,3,3)
-    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])           # (M,3)
-    norm = np.linalg.norm(normals, axis=1)
-    ok = norm > 1e-12
-    if up is not None:
-        up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
-        ok &= np.abs(normals @ up) > np.cos(np.radians(MAX_TABLE_TILT_DEG)) * np.maximum(norm, 1e-12)
-    if not ok.any():
-        return None
-    normals = normals[ok] / norm[ok, None]
-    d = -np.einsum("ij,ij->i", normals, tri[ok, 0])
-    sample = points[rng.choice(n_pts, size=min(n_pts, RANSAC_EVAL_POINTS), replace=False)]
-    counts = (np.abs(sample @ normals.T + d) < distance).sum(axis=0)           # (M,)
-    best = int(np.argmax(counts))
-    n, d0 = normals[best], d[best]
-    # Least-squares refinement on all inliers of the best hypothesis.
-    inliers = points[np.abs(points @ n + d0) < distance]
-    if len(inliers) >= 3:
-        centroid = inliers.mean(axis=0)
-        _, _, vt = np.linalg.svd(inliers - centroid, full_matrices=False)
-        n_ref = vt[2]
-        if np.dot(n_ref, n) < 0:
-            n_ref = -n_ref
-        n, d0 = n_ref, -float(n_ref @ centroid)
-    # Orient the normal up, or (camera frame) so that the origin lies on its positive side.
-    if (np.dot(n, up) < 0) if up is not None else (d0 < 0):
+    n, d0 = fit[0][:3], float(fit[0][3])
+    # Without an up direction (camera frame), the origin lies on the normal's positive side.
+    if up is None and d0 < 0:
         n, d0 = -n, -d0
-    return n, float(d0)
+    return n, d0
 
 
 def cluster_cloud(points: np.ndarray, cfg: SegmentationConfig, up: np.ndarray | None = None,
