@@ -53,8 +53,7 @@ def _targets_filter(objects: list[ObjectCloud], target) -> list[ObjectCloud]:
 class GraspPipeline:
     """Composes the stages; `run(frame)` for RGB-D input, `run_cloud(points)` for a point cloud."""
 
-    def __init__(self, cfg: Config, segmenter=None, scorer=None, gripper: GripperGeometry | None = None,
-                 known_classes: list[str] | None = None) -> None:
+    def __init__(self, cfg: Config, segmenter=None, scorer=None, gripper: GripperGeometry | None = None) -> None:
         from .candidates import generate_candidates
         from .descriptors.grasp_images import grasp_images_for
 
@@ -65,7 +64,6 @@ class GraspPipeline:
             scorer = load_scorer(cfg)
         self._segmenter = segmenter  # built on first RGB-D input: point clouds do not need it
         self.scorer = scorer
-        self.known_classes = known_classes
         self._generate = generate_candidates
         self._images = grasp_images_for
 
@@ -77,12 +75,22 @@ class GraspPipeline:
         return self._segmenter
 
     # ---- stages ---------------------------------------------------------------------
+    def known_classes(self) -> list[str] | None:
+        """Classes a target may name: the segmenter's (Mask R-CNN's from its weights file; the
+        geometric segmenter's only label is 'object'); None where the segmenter does not say
+        (the oracle), and then an absent class simply yields no grasps."""
+        if self.cfg.segmentation.kind == "geometric":
+            return ["object"]
+        names = getattr(self.segmenter, "class_names", None)
+        return None if names is None else list(names)
+
     def _check_target(self, target) -> None:
-        if target is None or self.known_classes is None:
+        known = None if target is None else self.known_classes()
+        if known is None:
             return
         for t in [target] if isinstance(target, str) else target:
-            if t not in self.known_classes:
-                raise InputError(f"target: unknown class '{t}' (known: {', '.join(self.known_classes)})")
+            if t not in known:
+                raise InputError(f"target: unknown class '{t}' (known: {', '.join(known)})")
 
     def _grasp_objects(self, scene: ObjectCloud, objects: list[ObjectCloud], masks: InstanceMasks | None,
                        timing: dict, seed: int, camera_world: np.ndarray,

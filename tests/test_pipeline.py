@@ -75,7 +75,7 @@ def test_detect_bad_input_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "not found" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert main(["detect", str(FIXTURE), "--json", str(tmp_path / "x.json"), "--target", "spaceship",
-                 "--set", "segmentation.kind=oracle", "--set", "scoring.kind=antipodal"]) == 2
+                 "--set", "segmentation.kind=geometric", "--set", "scoring.kind=antipodal"]) == 2
     assert "unknown class 'spaceship'" in capsys.readouterr().err
 
 

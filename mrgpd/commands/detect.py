@@ -44,7 +44,7 @@ def run(args, cfg) -> int:
         frame = None
     else:
         frame = io.read_scene(path)
-        pipeline = GraspPipeline(cfg, known_classes=getattr_classes(cfg))
+        pipeline = GraspPipeline(cfg)
         result = pipeline.run(frame, target)
         T_world_camera = frame.T_world_camera
     doc = detect_document(result, T_world_camera, args.frame, args.all)
@@ -61,14 +61,3 @@ def run(args, cfg) -> int:
     n = len(doc["grasps"])
     print(f"{path}: {len(result.objects)} objects, {n} grasps, {doc['timing_s']['total']:.2f} s -> {args.json}")
     return 0
-
-
-def getattr_classes(cfg):
-    """Class names a --target may name: those of the segmenter's object set (None = no check)."""
-    if cfg.segmentation.kind == "geometric":
-        return ["object"]
-    try:
-        from ..sim.objects import class_names
-        return list(class_names(cfg)) + ["object"]
-    except (ImportError, AttributeError):
-        return None

@@ -151,7 +151,3 @@ def load_object_set(path: str = "") -> ObjectSet:
     """The object set at `path` (config `sim.object_set`), cached."""
     return ObjectSet(path or None)
 
-
-def class_names(cfg) -> list[str]:
-    """The named classes of the object set in `cfg.sim.object_set` (without 'object')."""
-    return load_object_set(cfg.sim.object_set).classes
