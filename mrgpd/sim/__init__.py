@@ -3,8 +3,8 @@
 Importing this package does not start PyBullet; `World(cfg, seed)` does.
 """
 from .execution import execute_grasp, top_down_grasp
-from .objects import ObjectSet, ObjectSpec, class_names, load_object_set, mesh_ref, resolve_mesh
+from .objects import ObjectSet, ObjectSpec, load_object_set, mesh_ref, resolve_mesh
 from .world import SCENE_TYPES, World
 
-__all__ = ["World", "SCENE_TYPES", "ObjectSet", "ObjectSpec", "class_names", "load_object_set", "mesh_ref", "resolve_mesh",
+__all__ = ["World", "SCENE_TYPES", "ObjectSet", "ObjectSpec", "load_object_set", "mesh_ref", "resolve_mesh",
            "execute_grasp", "top_down_grasp"]
