@@ -51,3 +51,11 @@ def test_evaluate_command_json(tmp_path):
     for k in ("top1_success", "ap", "collision_free"):
         assert 0.0 <= g[k] <= 1.0
     assert "total" in doc["timing_s"]
+
+
+def test_evaluate_segmentation_only(tmp_path):
+    out = tmp_path / "s.json"
+    assert main(["evaluate", str(FIXTURE.parent), "--json", str(out), "--segmentation-only",
+                 "--set", "segmentation.kind=oracle"]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["segmentation"]["mask_ap"] == 1.0 and doc["grasps"]["top1_success"] is None

@@ -11,6 +11,7 @@ def add_arguments(p) -> None:
     p.add_argument("--segmenter", choices=("maskrcnn", "oracle", "geometric"), default=None)
     p.add_argument("--no-screening", action="store_true")
     p.add_argument("--limit", type=int, default=0, help="evaluate only the first N scenes")
+    p.add_argument("--segmentation-only", action="store_true", help="segmentation metrics only, no grasps")
 
 
 def run(args, cfg) -> int:
@@ -29,7 +30,8 @@ def run(args, cfg) -> int:
         scenes = scenes[:args.limit]
     pipeline = GraspPipeline(cfg)
     bar = tqdm(total=len(scenes), desc="scenes", unit="scene")
-    doc = evaluate_scenes(scenes, cfg, pipeline, args.vis, progress=lambda: bar.update(1))
+    doc = evaluate_scenes(scenes, cfg, pipeline, args.vis, progress=lambda: bar.update(1),
+                          grasps=not args.segmentation_only)
     bar.close()
     doc["config"] = cfg.to_dict()
     write_json(args.json, doc)

@@ -12,9 +12,12 @@ true poses (never on the partial view):
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from ..config import Config
+from ..errors import InputError
 from ..types import GraspSet, InstanceMasks
 
 FRICTION_COEFFICIENTS = (0.2, 0.4, 0.6, 0.8, 1.0, 1.2)
@@ -73,8 +76,11 @@ class GraspJudge:
         return float(np.mean(aps))
 
 
-def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=None) -> dict:
-    """The evaluate JSON (CONTRACTS section 5) over recorded scene folders."""
+def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=None,
+                    grasps: bool = True) -> dict:
+    """The evaluate JSON (CONTRACTS section 5) over recorded scene folders.
+
+    grasps=False evaluates the segmentation alone (no grasp stage, no ground-truth meshes)."""
     from .. import io
     from ..segmentation.metrics import evaluate_segmentation
     from .ground_truth import scene_ground_truth
@@ -87,6 +93,20 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
     class_names: set[str] = set()
     for path in scene_paths:
         frame = io.read_scene(path)
+        if not grasps:
+            if frame.instances is None:
+                raise InputError(f"{path}: no instances.png, so no segmentation ground truth to evaluate against")
+            t = time.perf_counter()
+            masks = pipeline.segmenter.segment(frame)
+            timings.setdefault("segmentation", []).append(time.perf_counter() - t)
+            labels = {o.instance_id: o.label for o in frame.objects}
+            gts.append(InstanceMasks.from_id_image(frame.instances, labels))
+            preds.append(masks)
+            class_names.update(labels.values())
+            per_scene.append({"scene": str(path), "objects": len(frame.objects), "found": len(masks)})
+            if progress:
+                progress()
+            continue
         result = pipeline.run(frame)
         for k, v in result.timing_s.items():
             timings.setdefault(k, []).append(v)
