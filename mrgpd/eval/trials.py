@@ -68,9 +68,12 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
                 break
             T_world_grasp, width = grasps.poses[0], float(grasps.widths[0])
             outcome = world.execute_grasp(T_world_grasp, width)
-            target_id = int(grasps.instance_ids[0])
-            rec.update(success=bool(outcome.success), reason=outcome.reason, instance_id=target_id,
-                       label=labels.get(target_id, ""), held_instance_id=int(outcome.instance_id),
+            # The planner's instance ids are its own (a segmenter's numbering); the label is
+            # the simulator's name of the object actually lifted, when one was.
+            held = int(outcome.instance_id)
+            rec.update(success=bool(outcome.success), reason=outcome.reason,
+                       instance_id=int(grasps.instance_ids[0]), label=labels.get(held, ""),
+                       held_instance_id=held,
                        score=float(grasps.scores[0]), width=width,
                        position=T_world_grasp[:3, 3].tolist())
             attempts.append(rec)
