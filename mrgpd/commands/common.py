@@ -9,6 +9,20 @@ import numpy as np
 from ..config import Config
 
 
+def add_pipeline_arguments(p) -> None:
+    """--segmenter and --no-screening: the stage choices detect, evaluate, sim-trials and demo share."""
+    p.add_argument("--segmenter", choices=("maskrcnn", "oracle", "geometric"), default=None,
+                   help="segmentation.kind for this run (default from the config: maskrcnn)")
+    p.add_argument("--no-screening", action="store_true", help="assign grasps to the nearest object instead")
+
+
+def apply_pipeline_arguments(args, cfg: Config) -> None:
+    if args.segmenter:
+        cfg.segmentation.kind = args.segmenter
+    if args.no_screening:
+        cfg.screening.enabled = False
+
+
 def parse_targets(text: str | None):
     """'mug' -> 'mug'; 'mug,bowl' -> ['mug', 'bowl'] (a grasping order); None -> None."""
     if not text:

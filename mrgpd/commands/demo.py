@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 
-from .common import write_json
+from .common import add_pipeline_arguments, apply_pipeline_arguments, write_json
 
 
 def add_arguments(parser) -> None:
@@ -18,7 +18,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--objects", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--split", default="test", help="object split (default test)")
-    parser.add_argument("--segmenter", choices=("maskrcnn", "oracle", "geometric"), default=None)
+    add_pipeline_arguments(parser)
     parser.add_argument("--vis", default="out/demo.png", help="picture of the first view with masks and grasps")
     parser.add_argument("--json", default=None, metavar="PATH", help="write the results as JSON")
 
@@ -28,8 +28,7 @@ def run(args, cfg) -> int:
     from ..pipeline import GraspPipeline
     from ..vis import draw_scene, save_rgb
 
-    if args.segmenter:
-        cfg.segmentation.kind = args.segmenter
+    apply_pipeline_arguments(args, cfg)
     pipeline = GraspPipeline(cfg)
     first = {}
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .common import detect_document, parse_targets, write_json
+from .common import add_pipeline_arguments, apply_pipeline_arguments, detect_document, parse_targets, write_json
 
 
 def add_arguments(p) -> None:
@@ -17,18 +17,14 @@ def add_arguments(p) -> None:
     p.add_argument("--masks", default=None, help="write the predicted instance ids as a 16-bit PNG")
     p.add_argument("--all", action="store_true", help="every screened candidate, not only the best per target")
     p.add_argument("--frame", choices=("world", "camera"), default="world", help="frame of the output poses")
-    p.add_argument("--segmenter", choices=("maskrcnn", "oracle", "geometric"), default=None)
-    p.add_argument("--no-screening", action="store_true", help="assign grasps to the nearest object instead")
+    add_pipeline_arguments(p)
 
 
 def run(args, cfg) -> int:
     from .. import io
     from ..pipeline import GraspPipeline
 
-    if args.segmenter:
-        cfg.segmentation.kind = args.segmenter
-    if args.no_screening:
-        cfg.screening.enabled = False
+    apply_pipeline_arguments(args, cfg)
     path = Path(args.input)
     target = parse_targets(args.target)
     if io.is_cloud_path(path):

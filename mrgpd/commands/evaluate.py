@@ -1,15 +1,14 @@
 """`mrgpd evaluate DATASET --json OUT [--vis DIR]`: offline evaluation over recorded scenes."""
 from __future__ import annotations
 
-from .common import write_json
+from .common import add_pipeline_arguments, apply_pipeline_arguments, write_json
 
 
 def add_arguments(p) -> None:
     p.add_argument("dataset", help="a folder of recorded scene folders (or one scene folder)")
     p.add_argument("--json", required=True)
     p.add_argument("--vis", default=None, help="write one picture per scene into this folder")
-    p.add_argument("--segmenter", choices=("maskrcnn", "oracle", "geometric"), default=None)
-    p.add_argument("--no-screening", action="store_true")
+    add_pipeline_arguments(p)
     p.add_argument("--limit", type=int, default=0, help="evaluate only the first N scenes")
     p.add_argument("--segmentation-only", action="store_true", help="segmentation metrics only, no grasps")
 
@@ -21,10 +20,7 @@ def run(args, cfg) -> int:
     from ..eval.offline import evaluate_scenes
     from ..pipeline import GraspPipeline
 
-    if args.segmenter:
-        cfg.segmentation.kind = args.segmenter
-    if args.no_screening:
-        cfg.screening.enabled = False
+    apply_pipeline_arguments(args, cfg)
     scenes = io.list_scenes(args.dataset)
     if args.limit > 0:
         scenes = scenes[:args.limit]

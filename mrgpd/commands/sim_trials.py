@@ -5,7 +5,7 @@ import json
 from pathlib import Path
 
 from ..errors import InputError
-from .common import parse_targets, sidecar_path, write_json
+from .common import add_pipeline_arguments, apply_pipeline_arguments, parse_targets, sidecar_path, write_json
 
 
 def add_arguments(p) -> None:
@@ -15,8 +15,7 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", required=True)
     p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--segmenter", choices=("maskrcnn", "oracle", "geometric"), default=None)
-    p.add_argument("--no-screening", action="store_true")
+    add_pipeline_arguments(p)
     p.add_argument("--split", choices=("train", "test", "unseen"), default="test")
     p.add_argument("--target", default=None, help="a class, or a comma list giving the grasping order")
 
@@ -28,10 +27,7 @@ def run(args, cfg) -> int:
 
     if args.rounds < 1 or args.objects < 1 or args.workers < 1:
         raise InputError("--rounds, --objects and --workers must be at least 1")
-    if args.segmenter:
-        cfg.segmentation.kind = args.segmenter
-    if args.no_screening:
-        cfg.screening.enabled = False
+    apply_pipeline_arguments(args, cfg)
     spec = TrialSpec(args.scene_type, args.objects, args.split, target=parse_targets(args.target))
     bar = tqdm(total=args.rounds, desc="rounds", unit="round")
     attempts = run_trials(cfg, spec, args.rounds, args.seed, args.workers, progress=lambda _: bar.update(1))
