@@ -95,8 +95,8 @@ class GraspPipeline:
     def _grasp_objects(self, scene: ObjectCloud, objects: list[ObjectCloud], masks: InstanceMasks | None,
                        timing: dict, seed: int, camera_world: np.ndarray,
                        approach_viewpoint: np.ndarray | None) -> tuple[GraspSet, GraspSet]:
-        """Candidates on each object, their images and scores, then screening (or nearest-object
-        assignment). `camera_world` (3,) is where the view was taken from (occlusion channels);
+        """Candidates on each object, screening (or nearest-object assignment), images and scores
+        of the survivors, then the best per target. `camera_world` (3,) is where the view was taken from (occlusion channels);
         `approach_viewpoint` limits approach directions to a cone around the line of sight (None: any)."""
         from .screening import assign_nearest_object, label_points, screen_candidates, select_best_per_target
 
@@ -111,6 +111,17 @@ class GraspPipeline:
         cands = GraspSet.concatenate(per_object, frame=scene.frame)
         timing["candidates"] = time.perf_counter() - t
 
+        # Screening first: it needs no scores, and the candidates it drops need no images.
+        t = time.perf_counter()
+        if cfg.screening.enabled and masks is not None:
+            ids = label_points(scene.pixel_index, masks)
+            res = screen_candidates(cands, scene.points, ids, self.gripper, cfg.screening, cfg.sim.pregrasp_offset)
+            cands = cands[res.keep]
+        else:
+            # The ablation (and point clouds without masks): nearest-object assignment.
+            cands = assign_nearest_object(cands, objects)
+        timing["screening"] = time.perf_counter() - t
+
         t = time.perf_counter()
         images = None
         if getattr(self.scorer, "needs_images", True):
@@ -123,15 +134,8 @@ class GraspPipeline:
         timing["scoring"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        if cfg.screening.enabled and masks is not None:
-            ids = label_points(scene.pixel_index, masks)
-            res = screen_candidates(cands, scene.points, ids, self.gripper, cfg.screening, cfg.sim.pregrasp_offset)
-            cands = cands[res.keep]
-        else:
-            # The ablation (and point clouds without masks): nearest-object assignment.
-            cands = assign_nearest_object(cands, objects)
-        best = select_best_per_target(cands)
-        timing["screening"] = time.perf_counter() - t
+        best = select_best_per_target(cands)  # the best-scored survivor per target
+        timing["screening"] += time.perf_counter() - t
         return best, cands.sorted_by_score()
 
     def run(self, frame: RGBDFrame, target=None, seed: int | None = None) -> PipelineResult:
