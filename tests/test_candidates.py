@@ -206,3 +206,32 @@ def test_bad_and_tiny_clouds(gripper):
     # No hand at all on an empty batch of poses.
     assert SceneCollider(tiny).collision_free(np.zeros((0, 4, 4)), gripper).shape == (0,)
     assert antipodal_test(np.zeros((0, 4, 4)), tiny, np.tile([0, 0, 1.0], (2, 1)), gripper).antipodal.shape == (0,)
+
+
+def test_top_down_approaches_are_admitted_beside_the_view_cone():
+    from mrgpd.candidates.hand_search import hand_frames, hypothesis_rotations
+    from mrgpd.candidates.local_frame import LocalFrames
+
+    # A box face turned to the camera; rotating about its horizontal axis sweeps the approach
+    # from horizontal (t = 0) to straight down (t = -90 deg). The line of sight is ~43 deg
+    # below horizontal, so a 30 deg view cone alone never reaches straight down.
+    one = lambda v: np.array([v], dtype=np.float64)  # noqa: E731
+    frames = LocalFrames(one([0, 0, 0.03]), one([0, -1.0, 0]), one([0, 0, -1.0]), one([1.0, 0, 0]),
+                         np.array([True]), np.array([0]), np.array([False]))
+    table_plane = np.array([0, 0, 1.0, 0])
+    down = np.array([0, 0, -1.0])
+
+    def approach_angles_to_down(topdown):
+        hf = hand_frames(frames, 8, VIEWPOINT, 30.0, table_plane, topdown)
+        Z = hypothesis_rotations(hf)[..., 2][hf.angle_ok]
+        return np.degrees(np.arccos(np.clip(Z @ down, -1, 1)))
+
+    assert approach_angles_to_down(0.0).min() > 15.0
+    with_top = approach_angles_to_down(10.0)
+    assert with_top.min() <= 10.0 and len(with_top) == 8
+    # every angle lies in one of the two cones
+    hf = hand_frames(frames, 8, VIEWPOINT, 30.0, table_plane, 10.0)
+    Z = hypothesis_rotations(hf)[..., 2][hf.angle_ok]
+    sight = (frames.origins[0] - VIEWPOINT) / np.linalg.norm(frames.origins[0] - VIEWPOINT)
+    to_sight = np.degrees(np.arccos(np.clip(Z @ sight, -1, 1)))
+    assert np.all((to_sight <= 30.0 + 1e-6) | (with_top <= 10.0 + 1e-6))

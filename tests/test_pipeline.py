@@ -104,5 +104,7 @@ def test_sim_trials_one_round(tmp_path):
                 "declutter_rate", "planning_time_s", "config"):
         assert key in doc
     assert doc["rounds"] == 1 and doc["objects_total"] == 2 and doc["attempts"] >= 1
+    sim = doc["config"]["sim"]  # the recorded config is the one that ran, not the defaults
+    assert (sim["scene_type"], sim["objects"], sim["split"]) == ("packed", 2, "test")
     lines = (tmp_path / "t.attempts.jsonl").read_text().splitlines()
     assert len(lines) >= 1 and all("reason" in json.loads(x) for x in lines)

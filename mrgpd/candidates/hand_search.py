@@ -73,8 +73,27 @@ class HandFrames:
                             ("origins", "normal", "binormal", "axis", "angles", "angle_ok", "sample")))
 
 
+def _cone_interval(n, b, direction, cone_deg):
+    """Angles t in [-90, 90] deg whose approach Z(t) = -(cos t n + sin t b) lies within
+    `cone_deg` of `direction` (R,3, unit): (lo, hi, reach), each (R,).
+
+    The cosine of Z(t) with the direction is A cos(t - t*), so the cone is
+    |t - t*| <= arccos(cos(cone) / A); `reach` is False where no angle qualifies.
+    """
+    nv, bv = np.einsum("ij,ij->i", n, direction), np.einsum("ij,ij->i", b, direction)
+    A = np.hypot(nv, bv)
+    t_star = np.arctan2(-bv, -nv)
+    cos_c = np.cos(np.deg2rad(cone_deg))
+    half = np.arccos(np.clip(cos_c / np.maximum(A, 1e-12), -1.0, 1.0))
+    lo = np.maximum(t_star - half, -np.pi / 2)
+    hi = np.minimum(t_star + half, np.pi / 2)
+    reach = (A > cos_c) & (hi > lo)
+    return np.where(reach, lo, 0.0), np.where(reach, hi, 0.0), reach
+
+
 def hand_frames(frames: LocalFrames, num_orientations: int, viewpoint: np.ndarray | None = None,
-                approach_cone_deg: float = 180.0) -> HandFrames:
+                approach_cone_deg: float = 180.0, table_plane: np.ndarray | None = None,
+                topdown_cone_deg: float = 0.0) -> HandFrames:
     """Rotations to try at each sample.
 
     Curved samples: num_orientations angles about the curvature axis. Flat samples (see
@@ -83,7 +102,10 @@ def hand_frames(frames: LocalFrames, num_orientations: int, viewpoint: np.ndarra
     degrees from the inward normal. With one, they are spread evenly over the part of that
     range whose approach lies within `approach_cone_deg` of the camera's line of sight to
     the sample: a hand approaching from where the camera could not see would push its
-    fingers into unseen geometry. Rows with no such angle are dropped.
+    fingers into unseen geometry. With a `table_plane` (normal towards the camera) the
+    angles whose approach lies within `topdown_cone_deg` of straight down onto the table are
+    admitted too (the union of the two ranges): an oblique camera would otherwise rule out
+    the top-down grasps that clutter needs most. Rows with no such angle are dropped.
     """
     O = num_orientations
     flat = frames.flat
@@ -101,20 +123,27 @@ def hand_frames(frames: LocalFrames, num_orientations: int, viewpoint: np.ndarra
         lo = np.full(len(rows), -np.pi / 2)
         angles = lo[:, None] + k * (np.pi / count[:, None])
     else:
-        # Approach Z(t) = -(cos t n + sin t b); its cosine with the line of sight v is
-        # A cos(t - t*), so the cone is |t - t*| <= arccos(cos(cone) / A).
         v = frames.origins[rows] - np.asarray(viewpoint, dtype=np.float64)
         v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
-        nv, bv = np.einsum("ij,ij->i", n, v), np.einsum("ij,ij->i", b, v)
-        A = np.hypot(nv, bv)
-        t_star = np.arctan2(-bv, -nv)
-        cos_c = np.cos(np.deg2rad(approach_cone_deg))
-        half = np.arccos(np.clip(cos_c / np.maximum(A, 1e-12), -1.0, 1.0))
-        lo = np.maximum(t_star - half, -np.pi / 2)
-        hi = np.minimum(t_star + half, np.pi / 2)
-        reach = (A > cos_c) & (hi > lo)
-        angles = lo[:, None] + (k + 0.5) * ((hi - lo) / count)[:, None]
-        ok &= reach[:, None]
+        lo1, hi1, reach1 = _cone_interval(n, b, v, approach_cone_deg)
+        if table_plane is not None and topdown_cone_deg > 0.0:
+            down = np.broadcast_to(-np.asarray(table_plane[:3], dtype=np.float64), n.shape)
+            lo2, hi2, reach2 = _cone_interval(n, b, down, topdown_cone_deg)
+        else:
+            lo2 = hi2 = np.zeros(len(rows))
+            reach2 = np.zeros(len(rows), bool)
+        # Union of [lo1, hi1] and [lo2, hi2] as a first interval and a disjoint remainder;
+        # the angles are spread evenly over their total length.
+        first_is_1 = ~reach2 | (reach1 & (lo1 <= lo2))
+        a_lo, a_hi = np.where(first_is_1, lo1, lo2), np.where(first_is_1, hi1, hi2)
+        b_lo, b_hi = np.where(first_is_1, lo2, lo1), np.where(first_is_1, hi2, hi1)
+        both = reach1 & reach2
+        a_hi = np.where(both & (b_lo <= a_hi), np.maximum(a_hi, b_hi), a_hi)
+        b_len = np.where(both & (b_lo > a_hi), b_hi - b_lo, 0.0)
+        a_len = a_hi - a_lo
+        s = (k + 0.5) * ((a_len + b_len) / count)[:, None]
+        angles = np.where(s < a_len[:, None], a_lo[:, None] + s, b_lo[:, None] + (s - a_len[:, None]))
+        ok &= (reach1 | reach2)[:, None]
     keep = ok.any(axis=1) & frames.valid[rows]
     return HandFrames(frames.origins[rows], n, b, a, angles, ok, rows).subset(keep)
 
@@ -173,7 +202,8 @@ def hand_search(frames: LocalFrames, points: np.ndarray, gripper: GripperGeometr
     viewpoint: (3,) camera position, for the approach cone (see hand_frames), or None.
     Returns at most one hand per (frame, orientation), like GPD.
     """
-    hf = hand_frames(frames, cfg.num_orientations, viewpoint, cfg.approach_cone_deg)
+    hf = hand_frames(frames, cfg.num_orientations, viewpoint, cfg.approach_cone_deg, table_plane,
+                     cfg.topdown_cone_deg)
     if len(hf) == 0 or len(points) == 0:
         return HandSearchResult.empty()
     tree = cKDTree(points) if tree is None else tree

@@ -36,7 +36,7 @@ def run(args, cfg) -> int:
         result = pipeline.run(frame)
         if not first:
             first["picture"] = draw_scene(frame, result.masks, result.grasps, pipeline.gripper, result.labels())
-        return result.grasps
+        return result
 
     t0 = time.perf_counter()
     spec = TrialSpec(args.scene_type, args.objects, args.split)

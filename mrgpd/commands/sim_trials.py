@@ -28,6 +28,8 @@ def run(args, cfg) -> int:
     if args.rounds < 1 or args.objects < 1 or args.workers < 1:
         raise InputError("--rounds, --objects and --workers must be at least 1")
     apply_pipeline_arguments(args, cfg)
+    # The config written with the results must be the one that ran.
+    cfg.sim.scene_type, cfg.sim.objects, cfg.sim.split = args.scene_type, args.objects, args.split
     spec = TrialSpec(args.scene_type, args.objects, args.split, target=parse_targets(args.target))
     bar = tqdm(total=args.rounds, desc="rounds", unit="round")
     attempts = run_trials(cfg, spec, args.rounds, args.seed, args.workers, progress=lambda _: bar.update(1))

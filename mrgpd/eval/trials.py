@@ -6,8 +6,8 @@ The round stops when the table is clear, the planner finds nothing, or after
 `max_consecutive_failures` failures in a row. Success rate = successes / attempts,
 declutter rate = objects removed / objects placed.
 
-The loop takes any planner callable `planner(frame) -> GraspSet` (world frame,
-best first), so GPD-without-screening, the oracle segmenter and future planners
+The loop takes any planner callable `planner(frame) -> PipelineResult` (its
+`grasps` in the world frame, best first, and its `timing_s` per stage), so GPD-without-screening, the oracle segmenter and future planners
 all run through the same loop.
 """
 from __future__ import annotations
@@ -20,9 +20,9 @@ from typing import Callable
 import numpy as np
 
 from ..config import Config
-from ..types import GraspSet, RGBDFrame
+from ..types import RGBDFrame
 
-Planner = Callable[[RGBDFrame], GraspSet]
+Planner = Callable[[RGBDFrame], "PipelineResult"]  # noqa: F821 (mrgpd.pipeline, imported lazily)
 
 
 @dataclass
@@ -58,10 +58,12 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
         while world.objects() and failures < spec.max_consecutive_failures and k < 3 * num_placed:
             frame = world.render()
             t = time.perf_counter()
-            grasps = planner(frame)
+            result = planner(frame)
             planning_time = time.perf_counter() - t
+            grasps = result.grasps
             rec = {"round": round_index, "seed": seed, "attempt": k, "objects_placed": num_placed,
-                   "objects_left": len(world.objects()), "planning_time_s": planning_time}
+                   "objects_left": len(world.objects()), "planning_time_s": planning_time,
+                   "stage_times_s": {k_: round(float(v), 4) for k_, v in result.timing_s.items()}}
             if len(grasps) == 0:
                 rec.update(success=False, reason="no_grasp", instance_id=0, label="", score=None, width=None)
                 attempts.append(rec)
@@ -97,6 +99,7 @@ def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
     objects_total = sum(r["objects_placed"] for r in by_round.values())
     objects_cleared = sum(r["objects_cleared_in_round"] for r in by_round.values())
     times = np.array([r["planning_time_s"] for r in attempts], dtype=np.float64)
+    stages = sorted({k for r in attempts for k in r.get("stage_times_s", {})})
     reasons: dict[str, int] = {}
     for r in attempts:
         reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
@@ -110,6 +113,8 @@ def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
         "declutter_rate": objects_cleared / objects_total if objects_total else 0.0,
         "planning_time_s": {"median": float(np.median(times)) if len(times) else None,
                             "p95": float(np.percentile(times, 95)) if len(times) else None},
+        "stage_time_s_median": {k: float(np.median([r["stage_times_s"].get(k, 0.0) for r in attempts]))
+                                for k in stages},
         "outcomes": reasons,
         "config": cfg.to_dict(),
     }
@@ -123,7 +128,7 @@ def _pipeline_planner(cfg: Config, target) -> Planner:
     from ..pipeline import GraspPipeline
 
     pipeline = GraspPipeline(cfg)
-    return lambda frame: pipeline.run(frame, target).grasps
+    return lambda frame: pipeline.run(frame, target)
 
 
 def _init_worker(cfg: Config, spec: TrialSpec, threads: int) -> None:

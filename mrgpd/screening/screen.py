@@ -93,19 +93,30 @@ def screen_candidates(grasps: GraspSet, points: np.ndarray, point_ids: np.ndarra
     safe_total = np.maximum(total, 1.0)
     target_fraction = on_target / safe_total
     other_fraction = other_max / safe_total
-    # Finger sweep: each finger box at the opening, stretched back along -z over the approach;
-    # only labelled (object) points can make it fail, so only those are searched.
-    r_sweep = float(np.linalg.norm([gripper.hand_height / 2, gripper.max_width / 2 + gripper.finger_thickness,
-                                    gripper.finger_depth / 2 + approach_distance]))
-    owner, idx, local = pairs_in_grasp_frames(point_ids > 0, r_sweep)
-    other = point_ids[idx] != tgt_all[owner]
-    owner, local = owner[other], local[other]
-    centres, half = gripper.finger_boxes(grasps.widths[owner])  # (P,2,3)
-    z_lo = centres[:, :, 2] - half[:, :, 2] - approach_distance
-    z_hi = centres[:, :, 2] + half[:, :, 2]
-    in_finger = (np.all(np.abs(local[:, None, :2] - centres[:, :, :2]) <= half[:, :, :2], axis=2)
-                 & (local[:, None, 2] >= z_lo) & (local[:, None, 2] <= z_hi)).any(axis=1)
-    finger_hits = np.bincount(owner[in_finger], minlength=n) > 0
+    # Finger sweep: each finger box at the opening, stretched back along -z over the approach.
+    # Only points of instances other than the grasp's target can make it fail, so each target
+    # gets one tree of those points, queried with a ball around each stretched finger box.
+    centres, half = gripper.finger_boxes(grasps.widths)            # (n,2,3) in grasp frames
+    centres = centres.copy()
+    centres[:, :, 2] -= approach_distance / 2
+    half = half.copy()
+    half[:, :, 2] += approach_distance / 2
+    r_sweep = float(np.linalg.norm(half[0, 0])) if n else 0.0
+    centres_world = t[:, None, :] + np.einsum("nij,nkj->nki", R, centres)  # (n,2,3)
+    finger_hits = np.zeros(n, bool)
+    objects = point_ids > 0
+    for u in np.unique(tgt_all):
+        others = np.flatnonzero(objects & (point_ids != u))
+        if len(others) == 0:
+            continue
+        g = np.flatnonzero(tgt_all == u)
+        q, j = ball_pairs(cKDTree(points[others]), centres_world[g].reshape(-1, 3), r_sweep)
+        if len(q) == 0:
+            continue
+        grasp, finger = g[q // 2], q % 2
+        local = np.einsum("pji,pj->pi", R[grasp], points[others[j]] - t[grasp])  # R^T (p - t)
+        inside = np.all(np.abs(local - centres[grasp, finger]) <= half[grasp, finger], axis=1)
+        finger_hits[grasp[inside]] = True
     keep = (target_fraction > cfg.iou_i) & (other_fraction < cfg.iou_j) & ~finger_hits
     return ScreeningResult(target_fraction, other_fraction, finger_hits, keep)
 
