@@ -62,7 +62,8 @@ candidates:
   num_samples: 500
   num_orientations: 8
   num_finger_placements: 10
-  approach_cone_deg: 60.0
+  approach_cone_deg: 55.0
+  topdown_cone_deg: 20.0
   frame_radius: 0.01
   axis_radius: 0.04
   init_bite: 0.01

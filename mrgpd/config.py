@@ -96,8 +96,8 @@ class CandidatesConfig:
     num_samples: int = 500
     num_orientations: int = 8         # hand rotations about the curvature axis (within the approach cone)
     num_finger_placements: int = 10   # hand offsets along the closing direction
-    approach_cone_deg: float = 60.0   # approaches within this angle of the camera's line of sight (180: GPD's fan)
-    topdown_cone_deg: float = 0.0     # ... or within this angle of straight down onto the table (0: off)
+    approach_cone_deg: float = 55.0   # approaches within this angle of the camera's line of sight (180: GPD's fan)
+    topdown_cone_deg: float = 20.0    # ... or within this angle of straight down onto the table (0: off)
     frame_radius: float = 0.01        # m, neighbourhood of a sample for its local frame
     axis_radius: float = 0.04         # m, wider neighbourhood that picks the hand axis on flat patches
     init_bite: float = 0.01           # m, fingertips this far past the sample before the push
