@@ -1,8 +1,8 @@
 """GPD's hand search (candidate/hand_search + finger_hand), vectorised.
 
 For every sample frame and every rotation about its curvature axis (see hand_frames:
-GPD's fan, narrowed to approaches the camera could see along, and split between two
-axes on flat patches), the open hand is
+GPD's fan, narrowed to approaches the camera could see along or that come straight
+down onto the table, and split between two axes on flat patches), the open hand is
 slid across the closing direction (finger placements) with its fingertips
 `init_bite` past the sample; a placement is kept when its fingers and palm are free
 of points, then the hand is pushed forward along the approach in `approach_step`
