@@ -69,6 +69,7 @@ candidates:
   init_bite: 0.01
   approach_step: 0.005
   min_points_closing: 40
+  min_grasp_depth: 0.02
   point_radius: 0.0015
   table_remove: true
   table_distance: 0.005

@@ -235,3 +235,16 @@ def test_top_down_approaches_are_admitted_beside_the_view_cone():
     sight = (frames.origins[0] - VIEWPOINT) / np.linalg.norm(frames.origins[0] - VIEWPOINT)
     to_sight = np.degrees(np.arccos(np.clip(Z @ sight, -1, 1)))
     assert np.all((to_sight <= 30.0 + 1e-6) | (with_top <= 10.0 + 1e-6))
+
+
+def test_closing_points_reach_min_grasp_depth_into_the_hand(gripper):
+    p, n = seen(*box_surface())
+    shallow = candidates_on(p, n, gripper, min_grasp_depth=0.0)
+    deep = candidates_on(p, n, gripper, min_grasp_depth=0.03)
+    assert 0 < len(deep) < len(shallow)
+    tips = gripper.finger_depth / 2  # fingertips at +finger_depth/2 along the approach (z)
+    for T, w in zip(deep.poses, deep.widths):
+        local = (p - T[:3, 3]) @ T[:3, :3]
+        inside = ((np.abs(local[:, 0]) <= gripper.hand_height / 2) & (np.abs(local[:, 1]) <= w / 2 + 1e-3)
+                  & (np.abs(local[:, 2]) <= tips))
+        assert inside.any() and tips - local[inside, 2].min() >= 0.03 - 0.004  # one push step of slack

@@ -7,7 +7,9 @@ slid across the closing direction (finger placements) with its fingertips
 `init_bite` past the sample; a placement is kept when its fingers and palm are free
 of points, then the hand is pushed forward along the approach in `approach_step`
 steps until a finger or the palm would touch a point or the table, and the closing
-region between the fingers must hold at least `min_points_closing` points. The
+region between the fingers must hold at least `min_points_closing` points, reaching
+at least `min_grasp_depth` in from the fingertips (a fingertip pinch of an edge slips,
+and the sensor's depth error can take the whole edge out of the hand). The
 width is the extent of those points along the closing direction; the hand is
 re-centred on them when its fingers stay free there.
 
@@ -314,6 +316,7 @@ def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_
     n_close = np.zeros((H, P), np.int64)
     y_lo = np.full((H, P), _INF)
     y_hi = np.full((H, P), -_INF)
+    z_lo = np.full((H, P), _INF)  # the closing point nearest the palm: how deep the object sits in the hand
     if len(slab):
         st, rows = _segments(seg[slab])
         ys, zs = yy[slab][None, :], zz[slab][None, :]
@@ -325,8 +328,10 @@ def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_
         n_close[rows] = np.add.reduceat(close.astype(np.float32), st, axis=1).T.astype(np.int64)
         y_lo[rows] = np.minimum.reduceat(np.where(close, ys, _INF), st, axis=1).T
         y_hi[rows] = np.maximum.reduceat(np.where(close, ys, -_INF), st, axis=1).T
+        z_lo[rows] = np.minimum.reduceat(np.where(close, zs, _INF), st, axis=1).T
         del close
     ok &= n_close >= cfg.min_points_closing
+    ok &= (t_fin - z_lo) >= cfg.min_grasp_depth
     if not np.any(ok):
         return None
 
