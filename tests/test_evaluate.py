@@ -59,3 +59,7 @@ def test_evaluate_segmentation_only(tmp_path):
                  "--set", "segmentation.kind=oracle"]) == 0
     doc = json.loads(out.read_text())
     assert doc["segmentation"]["mask_ap"] == 1.0 and doc["grasps"]["top1_success"] is None
+    # several datasets are pooled
+    assert main(["evaluate", str(FIXTURE.parent), str(FIXTURE), "--json", str(out), "--segmentation-only",
+                 "--set", "segmentation.kind=oracle"]) == 0
+    assert json.loads(out.read_text())["scenes"] == 2

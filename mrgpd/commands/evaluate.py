@@ -1,15 +1,15 @@
-"""`mrgpd evaluate DATASET --json OUT [--vis DIR]`: offline evaluation over recorded scenes."""
+"""`mrgpd evaluate DATASET [DATASET ...] --json OUT [--vis DIR]`: offline evaluation over recorded scenes."""
 from __future__ import annotations
 
 from .common import add_pipeline_arguments, apply_pipeline_arguments, write_json
 
 
 def add_arguments(p) -> None:
-    p.add_argument("dataset", help="a folder of recorded scene folders (or one scene folder)")
+    p.add_argument("dataset", nargs="+", help="folders of recorded scene folders (or scene folders), pooled")
     p.add_argument("--json", required=True)
     p.add_argument("--vis", default=None, help="write one picture per scene into this folder")
     add_pipeline_arguments(p)
-    p.add_argument("--limit", type=int, default=0, help="evaluate only the first N scenes")
+    p.add_argument("--limit", type=int, default=0, help="evaluate only the first N scenes of each dataset")
     p.add_argument("--segmentation-only", action="store_true", help="segmentation metrics only, no grasps")
 
 
@@ -21,9 +21,10 @@ def run(args, cfg) -> int:
     from ..pipeline import GraspPipeline
 
     apply_pipeline_arguments(args, cfg)
-    scenes = io.list_scenes(args.dataset)
-    if args.limit > 0:
-        scenes = scenes[:args.limit]
+    scenes = []
+    for dataset in args.dataset:  # --limit applies to each dataset, so pooled sets stay balanced
+        found = io.list_scenes(dataset)
+        scenes += found[:args.limit] if args.limit > 0 else found
     pipeline = GraspPipeline(cfg)
     bar = tqdm(total=len(scenes), desc="scenes", unit="scene")
     doc = evaluate_scenes(scenes, cfg, pipeline, args.vis, progress=lambda: bar.update(1),
