@@ -70,6 +70,7 @@ candidates:
   approach_step: 0.005
   min_points_closing: 40
   min_grasp_depth: 0.02
+  approach_distance: 0.05
   point_radius: 0.0015
   table_remove: true
   table_distance: 0.005

@@ -115,7 +115,8 @@ class GraspPipeline:
         t = time.perf_counter()
         if cfg.screening.enabled and masks is not None:
             ids = label_points(scene.pixel_index, masks)
-            res = screen_candidates(cands, scene.points, ids, self.gripper, cfg.screening, cfg.sim.pregrasp_offset)
+            res = screen_candidates(cands, scene.points, ids, self.gripper, cfg.screening,
+                                    cfg.candidates.approach_distance)
             cands = cands[res.keep]
         else:
             # The ablation (and point clouds without masks): nearest-object assignment.

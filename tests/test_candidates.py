@@ -248,3 +248,24 @@ def test_closing_points_reach_min_grasp_depth_into_the_hand(gripper):
         inside = ((np.abs(local[:, 0]) <= gripper.hand_height / 2) & (np.abs(local[:, 1]) <= w / 2 + 1e-3)
                   & (np.abs(local[:, 2]) <= tips))
         assert inside.any() and tips - local[inside, 2].min() >= 0.03 - 0.004  # one push step of slack
+
+
+def test_approach_path_must_be_free(gripper):
+    # A top-down hand whose grasp pose is free, with a ball 3 cm above the palm: the hand
+    # coming down from 5 cm back sweeps through it, from 2 cm back it does not.
+    z = np.array([0.0, 0.0, -1.0])
+    R = np.stack([np.cross([1.0, 0, 0], z), [1.0, 0, 0], z], axis=1)
+    pose = make_transform(R, [0.0, 0.0, 0.10])
+    palm_top = 0.10 + gripper.finger_depth / 2 + gripper.palm_depth
+    ball = np.array([[0.0, 0.0, palm_top + 0.03]])
+    collider = SceneCollider(ball, None, point_radius=0.0015)
+    assert collider.collision_free(pose[None], gripper).tolist() == [True]
+    assert collider.approach_free(pose[None], gripper, 0.05).tolist() == [False]
+    assert collider.approach_free(pose[None], gripper, 0.02).tolist() == [True]
+
+
+def test_planner_approach_matches_the_executor_default():
+    from mrgpd.config import Config
+
+    cfg = Config()  # the planner checks the path the simulated robot takes
+    assert cfg.candidates.approach_distance == cfg.sim.pregrasp_offset

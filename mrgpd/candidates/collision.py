@@ -96,6 +96,26 @@ class SceneCollider:
             free[idx_free[undecided[fcl_hit]]] = False
         return free
 
+    def approach_free(self, poses: np.ndarray, gripper: GripperGeometry, distance: float) -> np.ndarray:
+        """(N,) True where the open hand is free at `poses` and all along its approach from
+        `distance` metres back (-z of each pose), as a robot brings it in.
+
+        The path is checked at poses stepped back by at most the shortest box (the palm)
+        along z, so the boxes at the steps cover the whole swept volume."""
+        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+        free = self.collision_free(poses, gripper)
+        if distance <= 0.0:
+            return free
+        step = min(gripper.palm_depth, gripper.finger_depth)
+        for d in np.linspace(0.0, distance, int(np.ceil(distance / step)) + 1)[1:]:
+            idx = np.flatnonzero(free)
+            if len(idx) == 0:
+                break
+            back = poses[idx].copy()
+            back[:, :3, 3] -= d * back[:, :3, 2]
+            free[idx] = self.collision_free(back, gripper)
+        return free
+
     def _prefilter(self, poses, gripper, width):
         """Point centres inside a box -> hit (N,); pairs (grasp, point) within point_radius of a
         box but with no centre inside (the undecided ones). One ball query per box kind."""

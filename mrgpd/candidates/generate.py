@@ -73,7 +73,8 @@ def prepare_candidates(cloud: ObjectCloud, scene_points: np.ndarray | None, cfg:
 def search_candidates(inp: CandidateInput, gripper: GripperGeometry, cfg: CandidatesConfig,
                       workers: int = 1) -> GraspSet:
     """Frames at the samples, hand search against the obstacles, then the FCL check against
-    the whole scene. Returns collision-free grasps (scores 0) in `inp.frame`."""
+    the whole scene, at the grasp and along the approach (cfg.approach_distance). Returns
+    collision-free grasps (scores 0) in `inp.frame`."""
     if len(inp.sample_index) == 0:
         return GraspSet.empty(inp.frame)
     tree = cKDTree(inp.points)
@@ -84,7 +85,7 @@ def search_candidates(inp: CandidateInput, gripper: GripperGeometry, cfg: Candid
     if len(hands) == 0:
         return GraspSet.empty(inp.frame)
     collider = SceneCollider(inp.scene_points, inp.table_plane, cfg.point_radius, cfg.table_distance, workers)
-    free = collider.collision_free(hands.poses, gripper)
+    free = collider.approach_free(hands.poses, gripper, cfg.approach_distance)
     n = int(free.sum())
     return GraspSet(hands.poses[free], hands.widths[free], np.zeros(n), np.full(n, inp.instance_id, np.int64),
                     inp.frame)
