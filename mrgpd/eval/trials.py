@@ -70,11 +70,14 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
                 break
             T_world_grasp, width = grasps.poses[0], float(grasps.widths[0])
             outcome = world.execute_grasp(T_world_grasp, width)
-            # The planner's instance ids are its own (a segmenter's numbering); the label is
-            # the simulator's name of the object actually lifted, when one was.
+            # The planner's instance ids are its own (a segmenter's numbering); `label` is
+            # the simulator's name of the object actually lifted, when one was, and
+            # `planned_label` the class the planner took its target for.
             held = int(outcome.instance_id)
+            planned = {o.instance_id: o.label for o in result.objects}
             rec.update(success=bool(outcome.success), reason=outcome.reason,
                        instance_id=int(grasps.instance_ids[0]), label=labels.get(held, ""),
+                       planned_label=planned.get(int(grasps.instance_ids[0]), ""),
                        held_instance_id=held,
                        score=float(grasps.scores[0]), width=width,
                        position=T_world_grasp[:3, 3].tolist())
