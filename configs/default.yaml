@@ -58,6 +58,7 @@ perception:
   normal_radius: 0.015
   normal_max_nn: 30
   min_object_points: 30
+  table_height: null
 candidates:
   num_samples: 500
   num_orientations: 8

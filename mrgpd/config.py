@@ -87,6 +87,10 @@ class PerceptionConfig:
     normal_radius: float = 0.015      # m, Open3D hybrid search radius
     normal_max_nn: int = 30
     min_object_points: int = 30       # object clouds with fewer points are dropped
+    # World z (m) of the table top when the set-up knows it: each depth image is then scaled so
+    # that the table it shows lies there, which undoes a whole-image depth scale error (the
+    # benchmark's Gamma noise). None: off, depth is taken as measured.
+    table_height: float | None = None
 
 
 @dataclass
@@ -209,6 +213,11 @@ class Config:
 
 def _coerce(value: Any, tp: Any, where: str) -> Any:
     """Check `value` against the annotated type `tp`, converting int to float where harmless."""
+    options = typing.get_args(tp)
+    if options and type(None) in options:  # `X | None`: null, or an X
+        if value is None:
+            return None
+        return _coerce(value, next(a for a in options if a is not type(None)), where)
     if tp in (float, "float"):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f"{where}: expected a number, got {value!r}")

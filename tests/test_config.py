@@ -18,6 +18,9 @@ def test_typed_overrides():
     cfg = load_config(None, ["candidates.num_samples=200", "screening.enabled=false", "camera.fx=600"])
     assert cfg.candidates.num_samples == 200 and cfg.screening.enabled is False
     assert isinstance(cfg.camera.fx, float) and cfg.camera.fx == 600.0
+    # an optional number: null, or a number
+    assert load_config(None, ["perception.table_height=0"]).perception.table_height == 0.0
+    assert load_config(None, ["perception.table_height=null"]).perception.table_height is None
 
 
 @pytest.mark.parametrize("override, match", [
@@ -27,6 +30,7 @@ def test_typed_overrides():
     ("candidates.nosuch=1", "unknown key 'nosuch'"),
     ("candidates.num_samples", "KEY=VALUE"),
     ("candidates.num_samples=__import__('os')", "integer"),
+    ("perception.table_height=low", "number"),
 ])
 def test_bad_overrides(override, match):
     with pytest.raises(InputError, match=match):
