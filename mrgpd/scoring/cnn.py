@@ -56,15 +56,17 @@ class LeNetScorerNet(nn.Module):
 
 
 def to_float_batch(images: np.ndarray | torch.Tensor, device: torch.device,
-                   channels_last: bool = False) -> torch.Tensor:
-    """uint8 (0..255) or float (0..1) images to a float32 tensor on `device` (optionally NHWC in memory)."""
+                   channels_last: bool = False, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """uint8 (0..255) or float (0..1) images to a `dtype` tensor on `device` (optionally NHWC in
+    memory). Under bf16 autocast pass dtype=torch.bfloat16: the first convolution would cast
+    to it anyway, and writing half the bytes is faster (same scores)."""
     t = torch.from_numpy(np.ascontiguousarray(images)) if isinstance(images, np.ndarray) else images
     t = t.to(device, non_blocking=True)
     if channels_last:   # reorder while still 1 byte per value
         t = t.contiguous(memory_format=torch.channels_last)
     if t.dtype == torch.uint8:
-        return t.float().mul_(1.0 / 255.0)
-    return t.float()
+        return t.to(dtype).mul_(1.0 / 255.0)
+    return t.to(dtype)
 
 
 def fused_for_inference(net: LeNetScorerNet) -> nn.Module:
@@ -148,7 +150,8 @@ class CNNScorer:
         try:
             with torch.inference_mode(), autocast(self.device, self.precision):
                 for s in range(0, n, self.batch_size):
-                    x = to_float_batch(images[s:s + self.batch_size], self.device, channels_last=True)
+                    x = to_float_batch(images[s:s + self.batch_size], self.device, channels_last=True,
+                                       dtype=torch.bfloat16 if self.precision == "bf16" else torch.float32)
                     out[s:s + len(x)] = torch.sigmoid(self.net(x).float()).cpu().numpy()
         finally:
             if set_threads:
