@@ -57,7 +57,10 @@ class GraspPipeline:
         from .candidates import generate_candidates
         from .descriptors.grasp_images import grasp_images_for
 
+        import torch
+
         self.cfg = cfg
+        torch.set_num_threads(max(1, cfg.runtime.threads))  # runtime.threads, for every user of the pipeline
         self.gripper = gripper or GripperGeometry.load(cfg.sim.gripper)
         if scorer is None:
             from .scoring import load_scorer

@@ -12,6 +12,7 @@ all run through the same loop.
 """
 from __future__ import annotations
 
+import copy
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -135,9 +136,8 @@ def _pipeline_planner(cfg: Config, target) -> Planner:
 
 
 def _init_worker(cfg: Config, spec: TrialSpec, threads: int) -> None:
-    import torch
-
-    torch.set_num_threads(max(1, threads))
+    cfg = copy.deepcopy(cfg)
+    cfg.runtime.threads = max(1, threads)  # this worker's share; the pipeline applies it
     _WORKER["cfg"], _WORKER["spec"] = cfg, spec
     _WORKER["planner"] = _pipeline_planner(cfg, spec.target)
 
