@@ -331,9 +331,9 @@ SHIPPED_SCENE = FIXTURES / "scene_packed"  # test-split instances of the trained
 @pytest.mark.skipif(not SHIPPED_WEIGHTS.exists() or not SHIPPED_SCENE.exists(),
                     reason="shipped segmentation weights or test scene not present yet")
 # Known failure, kept strict so it turns red the day the network passes and the mark must go:
-# the shipped weights are an early checkpoint (1,409 steps from scratch on the CPU; held-out
-# packed AP50 0.56, pile 0.16), far from the targets.
-@pytest.mark.xfail(strict=True, reason="shipped Mask R-CNN is an early checkpoint (step 1409), not yet accurate")
+# the shipped weights are still an early checkpoint (2,772 steps from scratch on the CPU;
+# held-out packed AP50 0.72, pile 0.27), far from the targets.
+@pytest.mark.xfail(strict=True, reason="shipped Mask R-CNN is an early checkpoint (step 2772), not yet accurate")
 def test_shipped_weights_find_every_object():
     frame = io.read_scene(SHIPPED_SCENE)
     cfg = Config()
