@@ -17,7 +17,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -34,17 +33,15 @@ def main() -> int:
     a = ap.parse_args()
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-    import torch
-
     from mrgpd import io
     from mrgpd.config import load_config
+    from mrgpd.eval.offline import timing_summary
     from mrgpd.pipeline import GraspPipeline
 
     cfg = load_config(None, a.overrides)
     if a.segmenter:
         cfg.segmentation.kind = a.segmenter
-    cfg.runtime.threads = a.threads
-    torch.set_num_threads(a.threads)
+    cfg.runtime.threads = a.threads  # the pipeline applies it
     scenes = [p for d in a.dataset for p in io.list_scenes(d)[:a.limit]]
     if not scenes:
         print("no scenes found", file=sys.stderr)
@@ -62,8 +59,7 @@ def main() -> int:
     load = max(load0, os.getloadavg()[0])
     doc = {"scenes": len(scenes), "segmenter": cfg.segmentation.kind, "threads": a.threads,
            "load_average": load, "wall_s": wall,
-           "timing_s": {k: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
-                        for k, v in times.items()}}
+           "timing_s": timing_summary(times)}
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(doc, indent=1))
     print(f"{len(scenes)} scenes, segmenter {cfg.segmentation.kind}, {a.threads} threads, load average {load:.1f}")

@@ -76,6 +76,11 @@ class GraspJudge:
         return float(np.mean(aps))
 
 
+def timing_summary(timings: dict[str, list[float]]) -> dict:
+    """{stage: {"median", "p95"}} in seconds, from each stage's list of per-frame times."""
+    return {k: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))} for k, v in timings.items()}
+
+
 def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=None,
                     grasps: bool = True) -> dict:
     """The evaluate JSON (CONTRACTS section 5) over recorded scene folders.
@@ -145,7 +150,6 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
             "collision_free": float(np.mean(chosen_free)) if chosen_free else None,
             "collision_free_candidates": float(np.mean(cand_free)) if cand_free else None,
         },
-        "timing_s": {k: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
-                     for k, v in timings.items()},
+        "timing_s": timing_summary(timings),
         "per_scene": per_scene,
     }

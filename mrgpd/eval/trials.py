@@ -7,8 +7,9 @@ The round stops when the table is clear, the planner finds nothing, or after
 declutter rate = objects removed / objects placed.
 
 The loop takes any planner callable `planner(frame) -> PipelineResult` (its
-`grasps` in the world frame, best first, and its `timing_s` per stage), so GPD-without-screening, the oracle segmenter and future planners
-all run through the same loop.
+`grasps` in the world frame, best first, and its `timing_s` per stage), so
+GPD-without-screening, the oracle segmenter and future planners all run through
+the same loop.
 """
 from __future__ import annotations
 
@@ -74,11 +75,11 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
             # The planner's instance ids are its own (a segmenter's numbering); `label` is
             # the simulator's name of the object actually lifted, when one was, and
             # `planned_label` the class the planner took its target for.
-            held = int(outcome.instance_id)
+            held, target_id = int(outcome.instance_id), int(grasps.instance_ids[0])
             planned = {o.instance_id: o.label for o in result.objects}
             rec.update(success=bool(outcome.success), reason=outcome.reason,
-                       instance_id=int(grasps.instance_ids[0]), label=labels.get(held, ""),
-                       planned_label=planned.get(int(grasps.instance_ids[0]), ""),
+                       instance_id=target_id, label=labels.get(held, ""),
+                       planned_label=planned.get(target_id, ""),
                        held_instance_id=held,
                        score=float(grasps.scores[0]), width=width,
                        position=T_world_grasp[:3, 3].tolist())
@@ -103,7 +104,7 @@ def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
     objects_total = sum(r["objects_placed"] for r in by_round.values())
     objects_cleared = sum(r["objects_cleared_in_round"] for r in by_round.values())
     times = np.array([r["planning_time_s"] for r in attempts], dtype=np.float64)
-    stages = sorted({k for r in attempts for k in r.get("stage_times_s", {})})
+    stages = sorted({k for r in attempts for k in r["stage_times_s"]})
     reasons: dict[str, int] = {}
     for r in attempts:
         reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1

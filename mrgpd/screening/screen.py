@@ -101,7 +101,7 @@ def screen_candidates(grasps: GraspSet, points: np.ndarray, point_ids: np.ndarra
     centres[:, :, 2] -= approach_distance / 2
     half = half.copy()
     half[:, :, 2] += approach_distance / 2
-    r_sweep = float(np.linalg.norm(half[0, 0])) if n else 0.0
+    r_sweep = float(np.linalg.norm(half[0, 0]))  # the same for every finger
     centres_world = t[:, None, :] + np.einsum("nij,nkj->nki", R, centres)  # (n,2,3)
     finger_hits = np.zeros(n, bool)
     objects = point_ids > 0
