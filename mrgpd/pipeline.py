@@ -7,7 +7,6 @@ screening off). `GraspPlanner` is the small public API a motion planner uses.
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -54,7 +53,7 @@ class GraspPipeline:
     """Composes the stages; `run(frame)` for RGB-D input, `run_cloud(points)` for a point cloud."""
 
     def __init__(self, cfg: Config, segmenter=None, scorer=None, gripper: GripperGeometry | None = None) -> None:
-        from .candidates import generate_candidates
+        from .candidates import scene_candidates
         from .descriptors.grasp_images import grasp_images_for
 
         import torch
@@ -67,7 +66,7 @@ class GraspPipeline:
             scorer = load_scorer(cfg)
         self._segmenter = segmenter  # built on first RGB-D input: point clouds do not need it
         self.scorer = scorer
-        self._generate = generate_candidates
+        self._candidates = scene_candidates
         self._images = grasp_images_for
 
     @property
@@ -105,13 +104,8 @@ class GraspPipeline:
 
         cfg = self.cfg
         t = time.perf_counter()
-        rng = np.random.default_rng(seed)
-        # The sample budget is for the whole scene (as GPD's), shared among the objects.
-        per_cfg = dataclasses.replace(cfg.candidates, num_samples=max(
-            cfg.candidates.min_samples_per_object, cfg.candidates.num_samples // max(len(objects), 1)))
-        per_object = [self._generate(o, scene.points, self.gripper, per_cfg, rng, approach_viewpoint)
-                      for o in objects]
-        cands = GraspSet.concatenate(per_object, frame=scene.frame)
+        cands = self._candidates(objects, scene.points, self.gripper, cfg.candidates, seed, approach_viewpoint,
+                                 threads=cfg.runtime.threads, frame=scene.frame)
         timing["candidates"] = time.perf_counter() - t
 
         # Screening first: it needs no scores, and the candidates it drops need no images.
@@ -119,7 +113,7 @@ class GraspPipeline:
         if cfg.screening.enabled and masks is not None:
             ids = label_points(scene.pixel_index, masks)
             res = screen_candidates(cands, scene.points, ids, self.gripper, cfg.screening,
-                                    cfg.candidates.approach_distance)
+                                    cfg.candidates.approach_distance, threads=cfg.runtime.threads)
             cands = cands[res.keep]
         else:
             # The ablation (and point clouds without masks): nearest-object assignment.
@@ -129,7 +123,8 @@ class GraspPipeline:
         t = time.perf_counter()
         images = None
         if getattr(self.scorer, "needs_images", True):
-            images = self._images(scene, cands, self.gripper, cfg.descriptors, camera_world)
+            images = self._images(scene, cands, self.gripper, cfg.descriptors, camera_world,
+                                  threads=cfg.runtime.threads)
         timing["descriptors"] = time.perf_counter() - t
 
         t = time.perf_counter()

@@ -2,11 +2,13 @@
 collision (python-fcl) and the antipodal test."""
 from .antipodal import AntipodalResult, antipodal_test
 from .collision import SceneCollider, hand_boxes
-from .generate import CandidateInput, generate_candidates, prepare_candidates, search_candidates
+from .generate import (CandidateInput, SceneGeometry, generate_candidates, prepare_candidates, scene_candidates,
+                       scene_geometry, search_candidates)
 from .hand_search import HandSearchResult, hand_search
 from .local_frame import LocalFrames, local_frames
 from .sampling import find_table_plane, sample_indices
 
 __all__ = ["AntipodalResult", "antipodal_test", "SceneCollider", "hand_boxes", "CandidateInput",
-           "generate_candidates", "prepare_candidates", "search_candidates", "HandSearchResult", "hand_search",
+           "generate_candidates", "prepare_candidates", "search_candidates", "scene_candidates",
+           "scene_geometry", "SceneGeometry", "HandSearchResult", "hand_search",
            "LocalFrames", "local_frames", "find_table_plane", "sample_indices"]

@@ -1,12 +1,17 @@
 """GPD's candidate generation end to end: sample -> local frames -> hand search ->
 collision against the whole observed scene.
 
-`prepare_candidates` is GPD's preprocessing of the sampled cloud (table plane,
-samples) and `search_candidates` its candidate generation (frames, hand search,
-push, collision); `generate_candidates` runs both. The bench times them apart.
+`scene_geometry` is what every object of a scene shares (the table plane, the points
+above it as the hand search's obstacles with their KD-tree, the FCL collider);
+`prepare_candidates` is GPD's preprocessing of one cloud (table removed, samples) and
+`search_candidates` its candidate generation (frames, hand search, push, collision).
+`scene_candidates` runs them for every object of a scene, the objects in parallel
+threads, each from its own seeded stream; `generate_candidates` for one cloud. The
+bench times the steps apart.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,6 +20,7 @@ from scipy.spatial import cKDTree
 from ..config import CandidatesConfig
 from ..errors import InputError
 from ..gripper import GripperGeometry
+from ..parallel import map_in_threads
 from ..types import GraspSet, ObjectCloud
 from .collision import SceneCollider
 from .hand_search import hand_search
@@ -23,34 +29,60 @@ from .sampling import above_plane, check_points, find_table_plane, sample_indice
 
 
 @dataclass
+class SceneGeometry:
+    """The observed scene as every object's candidate search meets it (one frame, metres).
+
+    points: (K,3) the whole observed scene.  table_plane: (4,) or None (sampling.find_table_plane).
+    obstacles: (M,3) the points above the table, what the hand search pushes against, with
+    `obstacle_tree` their KD-tree.  collider: the FCL check against points and table.
+    """
+
+    points: np.ndarray
+    table_plane: np.ndarray | None
+    obstacles: np.ndarray
+    obstacle_tree: cKDTree
+    collider: SceneCollider
+
+
+def scene_geometry(scene_points: np.ndarray, cfg: CandidatesConfig, rng: np.random.Generator,
+                   viewpoint: np.ndarray | None = None, workers: int = 1) -> SceneGeometry:
+    """Find the table (cfg.table_remove; RANSAC seeded from `rng`) and build the obstacle tree and
+    the collider of `scene_points` (K,3). viewpoint: (3,) camera position in that frame, or None.
+    Raises InputError for NaN points."""
+    scene = check_points(scene_points, "scene_points")
+    vp = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
+    plane = find_table_plane(scene, cfg, rng, vp) if cfg.table_remove else None
+    obstacles = scene[above_plane(scene, plane, cfg.table_distance)]
+    collider = SceneCollider(scene, plane, cfg.point_radius, cfg.table_distance, workers)
+    return SceneGeometry(scene, plane, obstacles, cKDTree(obstacles), collider)
+
+
+@dataclass
 class CandidateInput:
     """What the hand search works on, all in the cloud's frame (metres).
 
     points/normals: (N,3) the sampled cloud (table removed). sample_index: (S,) into points.
-    obstacles: (M,3) scene points above the table (the hand search's contacts).
-    scene_points: (K,3) the whole observed scene, for the FCL check.
-    table_plane: (4,) or None.  viewpoint: (3,) camera position or None.  frame, instance_id: from the input cloud.
+    scene: the shared scene geometry (obstacles, table plane, collider).
+    viewpoint: (3,) camera position or None.  frame, instance_id: from the input cloud.
     """
 
     points: np.ndarray
     normals: np.ndarray
     sample_index: np.ndarray
-    obstacles: np.ndarray
-    scene_points: np.ndarray
-    table_plane: np.ndarray | None
+    scene: SceneGeometry
     viewpoint: np.ndarray | None
     frame: str
     instance_id: int
 
 
-def prepare_candidates(cloud: ObjectCloud, scene_points: np.ndarray | None, cfg: CandidatesConfig,
+def prepare_candidates(cloud: ObjectCloud, scene: SceneGeometry | None, cfg: CandidatesConfig,
                        rng: np.random.Generator, viewpoint: np.ndarray | None = None) -> CandidateInput:
-    """Validate, find the table (cfg.table_remove), drop it, draw cfg.num_samples samples.
+    """Validate, drop the table's points, draw cfg.num_samples samples from `rng`.
 
     cloud: the cloud to sample on (one object, or a whole scene with instance_id 0), with
-    normals facing the camera. scene_points: (K,3) the whole observed scene in the same
-    frame (None: the cloud itself). viewpoint: (3,) camera position in that frame, if known.
-    Raises InputError for NaN points or missing normals.
+    normals facing the camera. scene: `scene_geometry` of the whole observed scene in the
+    same frame (None: of the cloud itself, its table found from `rng`). viewpoint: (3,)
+    camera position in that frame, if known. Raises InputError for NaN points or missing normals.
     """
     points = check_points(cloud.points, "cloud.points")
     if cloud.normals is None:
@@ -58,34 +90,32 @@ def prepare_candidates(cloud: ObjectCloud, scene_points: np.ndarray | None, cfg:
     normals = np.asarray(cloud.normals, dtype=np.float64)
     if normals.shape != points.shape or not np.all(np.isfinite(normals)):
         raise InputError(f"cloud.normals: expected {points.shape} finite values, got shape {normals.shape}")
-    scene = points if scene_points is None else check_points(scene_points, "scene_points")
-    plane = find_table_plane(scene, cfg, rng, viewpoint) if cfg.table_remove else None
-    keep = above_plane(points, plane, cfg.table_distance)
+    if scene is None:
+        scene = scene_geometry(points, cfg, rng, viewpoint)
+    keep = above_plane(points, scene.table_plane, cfg.table_distance)
     points, normals = points[keep], normals[keep]
-    obstacles = scene[above_plane(scene, plane, cfg.table_distance)]
-    if len(obstacles) == 0:
-        obstacles = points
     idx = sample_indices(len(points), cfg.num_samples, rng)
     vp = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
-    return CandidateInput(points, normals, idx, obstacles, scene, plane, vp, cloud.frame, int(cloud.instance_id))
+    return CandidateInput(points, normals, idx, scene, vp, cloud.frame, int(cloud.instance_id))
 
 
 def search_candidates(inp: CandidateInput, gripper: GripperGeometry, cfg: CandidatesConfig,
                       workers: int = 1) -> GraspSet:
-    """Frames at the samples, hand search against the obstacles, then the FCL check against
-    the whole scene, at the grasp and along the approach (cfg.approach_distance). Returns
-    collision-free grasps (scores 0) in `inp.frame`."""
+    """Frames at the samples, hand search against the scene's obstacles, then the FCL check
+    against the whole scene, at the grasp and along the approach (cfg.approach_distance).
+    Returns collision-free grasps (scores 0) in `inp.frame`."""
     if len(inp.sample_index) == 0:
         return GraspSet.empty(inp.frame)
-    tree = cKDTree(inp.points)
     frames = local_frames(inp.points, inp.normals, inp.sample_index, cfg.frame_radius, cfg.axis_radius,
-                          tree=tree, workers=workers)
-    hands = hand_search(frames, inp.obstacles, gripper, cfg, table_plane=inp.table_plane, viewpoint=inp.viewpoint,
-                        workers=workers)
+                          tree=cKDTree(inp.points), workers=workers)
+    scene = inp.scene
+    # An object alone on no table (nothing above the plane): its own points are the obstacles.
+    obstacles, tree = (scene.obstacles, scene.obstacle_tree) if len(scene.obstacles) else (inp.points, None)
+    hands = hand_search(frames, obstacles, gripper, cfg, tree=tree, table_plane=scene.table_plane,
+                        viewpoint=inp.viewpoint, workers=workers)
     if len(hands) == 0:
         return GraspSet.empty(inp.frame)
-    collider = SceneCollider(inp.scene_points, inp.table_plane, cfg.point_radius, cfg.table_distance, workers)
-    free = collider.approach_free(hands.poses, gripper, cfg.approach_distance)
+    free = scene.collider.approach_free(hands.poses, gripper, cfg.approach_distance)
     n = int(free.sum())
     return GraspSet(hands.poses[free], hands.widths[free], np.zeros(n), np.full(n, inp.instance_id, np.int64),
                     inp.frame)
@@ -94,6 +124,33 @@ def search_candidates(inp: CandidateInput, gripper: GripperGeometry, cfg: Candid
 def generate_candidates(cloud: ObjectCloud, scene_points: np.ndarray | None, gripper: GripperGeometry,
                         cfg: CandidatesConfig, rng: np.random.Generator, viewpoint: np.ndarray | None = None,
                         workers: int = 1) -> GraspSet:
-    """Collision-free grasp candidates on `cloud` (see prepare_candidates for the inputs),
-    poses `T_frame_grasp` in the cloud's frame, instance_ids = cloud.instance_id, scores 0."""
-    return search_candidates(prepare_candidates(cloud, scene_points, cfg, rng, viewpoint), gripper, cfg, workers)
+    """Collision-free grasp candidates on one `cloud` against `scene_points` (K,3) (None: the
+    cloud itself), poses `T_frame_grasp` in the cloud's frame, instance_ids = cloud.instance_id,
+    scores 0. The table is found from `rng`, then the samples drawn from it."""
+    scene = scene_geometry(cloud.points if scene_points is None else scene_points, cfg, rng, viewpoint, workers)
+    return search_candidates(prepare_candidates(cloud, scene, cfg, rng, viewpoint), gripper, cfg, workers)
+
+
+def scene_candidates(objects: list[ObjectCloud], scene_points: np.ndarray, gripper: GripperGeometry,
+                     cfg: CandidatesConfig, seed: int, viewpoint: np.ndarray | None = None,
+                     threads: int = 1, frame: str = "world") -> GraspSet:
+    """Candidates on every object of one scene, against the whole scene (K,3), in `frame`.
+
+    The sample budget cfg.num_samples is the scene's (as GPD's), shared among the objects, at
+    least cfg.min_samples_per_object each. The table is found once; each object draws its
+    samples from its own stream of `seed` (SeedSequence children), so the result does not
+    depend on `threads`, the number of objects searched at once (numpy and the KD-tree
+    release the GIL).
+    """
+    if not objects:
+        return GraspSet.empty(frame)
+    streams = [np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(len(objects) + 1)]
+    scene = scene_geometry(scene_points, cfg, streams[0], viewpoint)
+    per_cfg = dataclasses.replace(cfg, num_samples=max(cfg.min_samples_per_object,
+                                                       cfg.num_samples // len(objects)))
+
+    def one(k: int) -> GraspSet:
+        inp = prepare_candidates(objects[k], scene, per_cfg, streams[k + 1], viewpoint)
+        return search_candidates(inp, gripper, per_cfg)
+
+    return GraspSet.concatenate(map_in_threads(one, len(objects), threads), frame=frame)

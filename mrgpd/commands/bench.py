@@ -104,7 +104,7 @@ def run_once(points_camera: np.ndarray, cfg, gripper, scorer, threads: int, seed
     clock = _Clock(times, cpu)
     with clock("preprocess"):
         cloud = points_to_cloud(points_camera, viewpoint, cfg.perception, "camera")
-        inp = prepare_candidates(cloud, cloud.points, cfg.candidates, np.random.default_rng(seed), viewpoint)
+        inp = prepare_candidates(cloud, None, cfg.candidates, np.random.default_rng(seed), viewpoint)
     with clock("candidates"):
         grasps = search_candidates(inp, gripper, cfg.candidates, workers=threads)
     with clock("descriptors"):

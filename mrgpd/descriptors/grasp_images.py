@@ -296,15 +296,25 @@ def _occluded_channels(out: np.ndarray, points: np.ndarray, viewpoint: np.ndarra
         out[:, CHANNELS_PER_VIEW * v + 4] = coarse[:, idx[::-1]][:, :, idx]   # rows drawn bottom-up
 
 
-def grasp_images_for(cloud, grasps: GraspSet, gripper: GripperGeometry, cfg, viewpoint: np.ndarray | None
-                     ) -> np.ndarray:
+def grasp_images_for(cloud, grasps: GraspSet, gripper: GripperGeometry, cfg, viewpoint: np.ndarray | None,
+                     threads: int = 1) -> np.ndarray:
     """`grasp_images` of `grasps` on an `ObjectCloud` (the observed scene, in the grasps' frame)
     with every setting from a `DescriptorsConfig`; the pipeline's and the training data's one call.
 
     viewpoint: (3,) the camera position in the cloud's frame (`T_world_camera[:3, 3]` for world
-    clouds; None only for camera-frame clouds).
+    clouds; None only for camera-frame clouds). threads: the grasps split into that many parts
+    imaged side by side (each image depends on its grasp alone: the same images).
     """
-    return grasp_images(cloud.points, cloud.normals, grasps, gripper, cfg.image_size, cfg.channels,
-                        viewpoint=viewpoint, volume_depth=cfg.volume_depth, volume_width=cfg.volume_width,
-                        volume_half_height=cfg.volume_half_height, shadow_resolution=cfg.shadow_resolution,
-                        shadow_pixel_deg=cfg.shadow_pixel_deg, dtype=cfg.dtype)
+    from ..parallel import map_in_threads, split_ranges
+
+    parts = split_ranges(len(grasps), threads)
+
+    def part(k: int) -> np.ndarray:
+        a, b = parts[k]
+        return grasp_images(cloud.points, cloud.normals, grasps[a:b], gripper, cfg.image_size, cfg.channels,
+                            viewpoint=viewpoint, volume_depth=cfg.volume_depth, volume_width=cfg.volume_width,
+                            volume_half_height=cfg.volume_half_height, shadow_resolution=cfg.shadow_resolution,
+                            shadow_pixel_deg=cfg.shadow_pixel_deg, dtype=cfg.dtype)
+
+    images = map_in_threads(part, len(parts), threads)
+    return images[0] if len(images) == 1 else np.concatenate(images)

@@ -2,7 +2,7 @@
 
 One scene (train split only) -> one rendered partial view -> the pipeline's own
 clouds (scene cloud, per-object clouds from the simulator's instance masks) ->
-`generate_candidates` -> grasp images, exactly as at inference. Each candidate is
+`scene_candidates` -> grasp images, exactly as at inference. Each candidate is
 labelled on the ground truth: the world's true meshes sampled densely into points
 with outward normals, scaled about the camera by the view's global depth-noise
 factor so they register with what the camera saw (GIGA's noise scales a whole depth
@@ -107,10 +107,10 @@ def make_scene(cfg: Config, seed: int, index: int):
 def scene_samples(cfg: Config, seed: int, index: int, per_class: int = 40, max_candidates: int = 600,
                   execute_per_class: int = 1) -> SceneSamples:
     """Generate, image, label and balance the candidates of one scene; execute a few physically."""
-    from ..candidates import generate_candidates
+    from ..candidates import scene_candidates
     from ..descriptors import grasp_images_for
     from ..perception import object_clouds, scene_cloud
-    from ..types import GraspSet, InstanceMasks
+    from ..types import InstanceMasks
 
     d = cfg.descriptors
     empty = SceneSamples(index, np.zeros((0, d.channels, d.image_size, d.image_size), np.uint8),
@@ -126,8 +126,8 @@ def scene_samples(cfg: Config, seed: int, index: int, per_class: int = 40, max_c
         scene = scene_cloud(frame, cfg.perception)
         masks = InstanceMasks.from_id_image(frame.instances)
         objects = object_clouds(frame, masks, cfg.perception, scene)
-        cands = GraspSet.concatenate([generate_candidates(o, scene.points, world.gripper, cfg.candidates, rng,
-                                                          viewpoint=viewpoint) for o in objects], frame="world")
+        cands = scene_candidates(objects, scene.points, world.gripper, cfg.candidates, int(rng.integers(2 ** 31)),
+                                 viewpoint, frame="world")
         n_cands = len(cands)
         if n_cands == 0:
             return empty

@@ -44,14 +44,29 @@ class ScreeningResult:
 
 
 def screen_candidates(grasps: GraspSet, points: np.ndarray, point_ids: np.ndarray, gripper: GripperGeometry,
-                      cfg: ScreeningConfig, approach_distance: float = 0.05) -> ScreeningResult:
+                      cfg: ScreeningConfig, approach_distance: float = 0.05, threads: int = 1) -> ScreeningResult:
     """Judge each grasp against its target `grasps.instance_ids` with labelled points.
 
     points: (M,3) observed scene points, same frame as the grasp poses.  point_ids: (M,)
     instance id of each point (0 = background/table). approach_distance: how far back along
     the approach the fingers travel in (the pre-grasp offset), in metres.
-    Vectorised over (grasp, nearby point) pairs from one KD-tree query.
+    Vectorised over (grasp, nearby point) pairs from one KD-tree query; `threads` parts of
+    the grasps are judged side by side (each verdict depends on its grasp alone).
     """
+    from ..parallel import map_in_threads, split_ranges
+
+    parts = split_ranges(len(grasps), threads)
+    results = map_in_threads(lambda k: _screen(grasps[parts[k][0]:parts[k][1]], points, point_ids, gripper, cfg,
+                                               approach_distance), len(parts), threads)
+    if len(results) == 1:
+        return results[0]
+    return ScreeningResult(*(np.concatenate([getattr(r, f) for r in results]) for f in
+                             ("target_fraction", "other_fraction", "finger_hits_other", "keep")))
+
+
+def _screen(grasps: GraspSet, points: np.ndarray, point_ids: np.ndarray, gripper: GripperGeometry,
+            cfg: ScreeningConfig, approach_distance: float) -> ScreeningResult:
+    """screen_candidates on one part of the grasps."""
     from scipy.spatial import cKDTree
 
     from ..candidates.local_frame import ball_pairs
