@@ -33,6 +33,22 @@ def test_pipeline_gives_one_grasp_per_object_in_world_frame(pipeline):
                                "total"}
 
 
+def test_threads_change_the_speed_not_the_grasps():
+    """Objects, screening parts and image parts run side by side with runtime.threads, each from
+    its own seeded stream: every candidate, score and chosen grasp is the same at 1 and 2 threads."""
+    frame = io.read_scene(FIXTURE)
+    runs = []
+    for threads in (1, 2):
+        cfg = load_config(None, ["segmentation.kind=oracle", "candidates.num_samples=300",
+                                 f"runtime.threads={threads}"])
+        runs.append(GraspPipeline(cfg).run(frame))
+    one, two = runs
+    assert len(one.candidates) >= 128  # enough for screening and images to split in two
+    for a, b in ((one.candidates, two.candidates), (one.grasps, two.grasps)):
+        assert np.array_equal(a.poses, b.poses) and np.array_equal(a.instance_ids, b.instance_ids)
+        assert np.allclose(a.scores, b.scores, atol=1e-6)
+
+
 def test_target_and_order(pipeline):
     frame = io.read_scene(FIXTURE)
     labels = [o.label for o in frame.objects]
