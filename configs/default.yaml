@@ -107,6 +107,7 @@ segmentation:
   nms_thresh: 0.5
   max_detections: 50
   exclusive_masks: true
+  min_exclusive_fraction: 0.5
   rpn_pre_nms_top_n: 500
   rpn_post_nms_top_n: 200
   box_batch_size_per_image: 256

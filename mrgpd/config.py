@@ -164,6 +164,7 @@ class SegmentationConfig:
     nms_thresh: float = 0.5           # per-class box NMS of the detections
     max_detections: int = 50
     exclusive_masks: bool = True      # each pixel to the best-scored mask only
+    min_exclusive_fraction: float = 0.5  # drop a mask keeping less of its pixels (a duplicate)
     rpn_pre_nms_top_n: int = 500      # proposals per level before NMS, at inference
     rpn_post_nms_top_n: int = 200     # proposals kept after NMS, at inference
     box_batch_size_per_image: int = 256  # sampled RoIs per training image

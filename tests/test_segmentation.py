@@ -358,3 +358,22 @@ def test_weights_file_inference_matches_the_training_model(tiny_model, tmp_path)
     assert len(a) == len(b) > 0
     np.testing.assert_allclose(a.scores, b.scores, atol=1e-6)
     np.testing.assert_array_equal(a.masks, b.masks)
+
+
+def test_second_detection_of_one_object_is_dropped_and_a_neighbour_kept():
+    from mrgpd.segmentation.maskrcnn import detections_to_masks
+
+    probs = torch.zeros(3, 1, 20, 20)
+    probs[0, 0, 2:12, 2:12] = 0.9     # a bottle
+    probs[1, 0, 3:12, 2:12] = 0.8     # the same bottle again, as a can: 90 % under the first
+    probs[2, 0, 10:18, 10:18] = 0.7   # a real neighbour, overlapping the bottle's corner
+    det = {"scores": torch.tensor([0.95, 0.9, 0.6]), "labels": torch.tensor([1, 2, 2]), "masks": probs}
+    m = detections_to_masks(det, ["bottle", "can"], 0.5, exclusive=True, min_exclusive_fraction=0.5)
+    assert m.labels == ["bottle", "can"] and len(m) == 2
+    assert m.masks[0].sum() == 100 and m.masks[1].sum() == 64 - 4  # the corner stays the bottle's
+    assert not np.any(m.masks[0] & m.masks[1])
+    kept_all = detections_to_masks(det, ["bottle", "can"], 0.5, exclusive=True, min_exclusive_fraction=0.0)
+    assert len(kept_all) == 2  # the duplicate's 0 own pixels: dropped either way
+    probs[1, 0, 12:14, 2:12] = 0.8    # now 20 of its 110 pixels are its own
+    assert len(detections_to_masks(det, ["bottle", "can"], 0.5, True, 0.0)) == 3
+    assert len(detections_to_masks(det, ["bottle", "can"], 0.5, True, 0.5)) == 2

@@ -91,22 +91,34 @@ def color_to_tensor(color: np.ndarray) -> torch.Tensor:
 
 
 def detections_to_masks(det: dict[str, torch.Tensor], class_names: list[str], mask_thresh: float,
-                        exclusive: bool) -> InstanceMasks:
+                        exclusive: bool, min_exclusive_fraction: float = 0.0) -> InstanceMasks:
     """One torchvision detection dict (masks (K,1,H,W) probabilities at input size) to InstanceMasks.
 
     Instance ids are 1..K in descending score. With `exclusive`, each pixel goes to the
-    best-scored mask that claims it, so masks never overlap (screening labels points by pixel).
+    best-scored mask that claims it, so masks never overlap (screening labels points by pixel),
+    and a mask left with less than `min_exclusive_fraction` of its own pixels is dropped: it
+    was a second detection of an object already taken (torchvision's NMS is per class, so
+    one bottle can come back as a bottle and as a can).
     """
     scores = det["scores"].float().cpu().numpy()
     order = np.argsort(-scores, kind="stable")
     probs = det["masks"][:, 0].float().cpu().numpy()[order]
     H, W = probs.shape[1:]
     masks = probs > mask_thresh
+    keep = np.ones(len(masks), bool)
     if exclusive and len(masks) > 1:
-        first = masks.argmax(axis=0)  # the best-scored mask claiming each pixel (0 if none)
-        masks &= np.arange(len(masks))[:, None, None] == first[None]
+        area = masks.sum(axis=(1, 2))
+        # Best first, each mask keeps the pixels no better kept mask holds; a duplicate is
+        # dropped whole, so its pixels stay free for the masks below it.
+        taken = np.zeros(masks.shape[1:], bool)
+        for k in range(len(masks)):
+            masks[k] &= ~taken
+            if masks[k].sum() < min_exclusive_fraction * max(area[k], 1):
+                keep[k] = False
+                continue
+            taken |= masks[k]
     labels_idx = det["labels"].cpu().numpy()[order]
-    keep = masks.any(axis=(1, 2))
+    keep &= masks.any(axis=(1, 2))
     labels = [class_names[int(i) - 1] if 0 < int(i) <= len(class_names) else "object" for i in labels_idx[keep]]
     masks = masks[keep]
     if len(masks) == 0:
@@ -169,7 +181,8 @@ class MaskRCNNSegmenter:
         with autocast(self.device, self.precision):
             dets = self.model(images)
         seg = self.cfg.segmentation
-        return [detections_to_masks(d, self.class_names, seg.mask_thresh, seg.exclusive_masks) for d in dets]
+        return [detections_to_masks(d, self.class_names, seg.mask_thresh, seg.exclusive_masks,
+                                    seg.min_exclusive_fraction) for d in dets]
 
     def segment(self, frame: RGBDFrame) -> InstanceMasks:
         return self.segment_batch([frame.color])[0]
