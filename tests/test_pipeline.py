@@ -124,3 +124,18 @@ def test_sim_trials_one_round(tmp_path):
     assert (sim["scene_type"], sim["objects"], sim["split"]) == ("packed", 2, "test")
     lines = (tmp_path / "t.attempts.jsonl").read_text().splitlines()
     assert len(lines) >= 1 and all("reason" in json.loads(x) for x in lines)
+
+
+def test_bench_grasp_stage_on_a_shipped_view(tmp_path):
+    """`mrgpd bench grasp-stage` runs end to end on a camera-frame cloud and reports its stages."""
+    from mrgpd.perception import depth_to_points
+
+    points_camera, _ = depth_to_points(io.read_scene(FIXTURE))
+    cloud = tmp_path / "view.pcd"
+    io.write_cloud(cloud, points_camera[points_camera[:, 2] < 1.0])
+    out = tmp_path / "b.json"
+    assert main(["bench", "grasp-stage", "--cloud", str(cloud), "--samples", "80", "--repeats", "1",
+                 "--json", str(out), "--set", "scoring.kind=antipodal"]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["candidates"] > 0 and doc["counts"]["table_plane"] is not None
+    assert set(doc["timing_s"]) >= {"preprocess", "candidates", "descriptors", "scoring", "total"}

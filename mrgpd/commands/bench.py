@@ -191,7 +191,7 @@ def run(args, cfg) -> int:
         "timing_runs_s": [{k: round(v, 4) for k, v in r["times"].items() if k != "cpu"} for r in runs],
         "counts": {"points_read": int(len(points)), "points_voxel": int(len(last["cloud"])),
                    "points_above_table": int(len(last["input"].points)),
-                   "table_plane": None if last["input"].table_plane is None else last["input"].table_plane.tolist(),
+                   "table_plane": None if last["input"].scene.table_plane is None else last["input"].scene.table_plane.tolist(),
                    "hypotheses": int(len(last["input"].sample_index) * cfg.candidates.num_orientations)},
         "scorer": scorer_name,
         "threads": threads,
