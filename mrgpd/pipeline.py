@@ -8,6 +8,7 @@ screening off). `GraspPlanner` is the small public API a motion planner uses.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -142,11 +143,20 @@ class GraspPipeline:
         self._check_target(target)
         timing: dict = {}
         t0 = time.perf_counter()
-        t = t0
-        masks = self.segmenter.segment(frame)
-        timing["segmentation"] = time.perf_counter() - t
-        t = time.perf_counter()
-        scene = scene_cloud(frame, self.cfg.perception)
+        if self.cfg.runtime.threads > 1:
+            # The scene cloud needs no masks: it is made (numpy and Open3D, mostly one core) while
+            # the Mask R-CNN runs; "cloud" is then what is left of it after the masks, plus the crops.
+            with ThreadPoolExecutor(max_workers=1) as pool:
+                scene_future = pool.submit(scene_cloud, frame, self.cfg.perception)
+                masks = self.segmenter.segment(frame)
+                timing["segmentation"] = time.perf_counter() - t0
+                t = time.perf_counter()
+                scene = scene_future.result()
+        else:
+            masks = self.segmenter.segment(frame)
+            timing["segmentation"] = time.perf_counter() - t0
+            t = time.perf_counter()
+            scene = scene_cloud(frame, self.cfg.perception)
         objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
         timing["cloud"] = time.perf_counter() - t
         seed = self.cfg.candidates.seed if seed is None else seed

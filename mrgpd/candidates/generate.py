@@ -103,6 +103,7 @@ def search_candidates(inp: CandidateInput, gripper: GripperGeometry, cfg: Candid
                       workers: int = 1) -> GraspSet:
     """Frames at the samples, hand search against the scene's obstacles, then the FCL check
     against the whole scene, at the grasp and along the approach (cfg.approach_distance).
+    workers: KD-tree query threads.
     Returns collision-free grasps (scores 0) in `inp.frame`."""
     if len(inp.sample_index) == 0:
         return GraspSet.empty(inp.frame)
@@ -149,8 +150,14 @@ def scene_candidates(objects: list[ObjectCloud], scene_points: np.ndarray, gripp
     per_cfg = dataclasses.replace(cfg, num_samples=max(cfg.min_samples_per_object,
                                                        cfg.num_samples // len(objects)))
 
-    def one(k: int) -> GraspSet:
+    # Largest objects first, so that the threads finish together; the result is in object order.
+    order = np.argsort([-len(o.points) for o in objects], kind="stable")
+
+    def one(j: int) -> GraspSet:
+        k = int(order[j])
         inp = prepare_candidates(objects[k], scene, per_cfg, streams[k + 1], viewpoint)
         return search_candidates(inp, gripper, per_cfg)
 
-    return GraspSet.concatenate(map_in_threads(one, len(objects), threads), frame=frame)
+    parts = map_in_threads(one, len(objects), threads)
+    by_object = [parts[j] for j in np.argsort(order)]
+    return GraspSet.concatenate(by_object, frame=frame)

@@ -37,7 +37,7 @@ def load_scorer(cfg) -> Scorer:
 
         path = cfg.scoring.weights or default_weights_path(cfg.descriptors.channels)
         scorer = CNNScorer(path, cfg.runtime.precision, cfg.runtime.device, cfg.scoring.batch_size,
-                           cfg.scoring.cpu_threads)
+                           cfg.scoring.cpu_threads, parallel=cfg.runtime.threads)
         if scorer.channels != cfg.descriptors.channels or scorer.image_size != cfg.descriptors.image_size:
             raise InputError(f"{path}: weights are for {scorer.channels}-channel {scorer.image_size}px images, "
                              f"but descriptors.channels={cfg.descriptors.channels}, "

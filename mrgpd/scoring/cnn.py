@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from ..errors import InputError
+from ..parallel import map_in_threads
 from ..torch_utils import autocast, fp16_state, fp32_state, load_file, pick_device, save_atomic
 
 WEIGHTS_FORMAT = "mrgpd-scorer-1"
@@ -110,12 +111,14 @@ class CNNScorer:
 
     precision: 'bf16' (autocast) or 'fp32'.  device: 'auto', 'cpu' or 'cuda'.
     cpu_threads: torch threads while scoring on CPU (restored afterwards; 0 = leave as is).
+    parallel: CPU batches scored side by side in this many Python threads (torch releases
+    the GIL), each batch the same as when scored alone: the same scores.
     """
 
     needs_images = True
 
     def __init__(self, weights: str | Path, precision: str = "bf16", device: str = "auto",
-                 batch_size: int = 128, cpu_threads: int = 0) -> None:
+                 batch_size: int = 128, cpu_threads: int = 0, parallel: int = 1) -> None:
         if precision not in ("bf16", "fp32"):
             raise InputError(f"runtime.precision: expected bf16 or fp32, got {precision!r}")
         if batch_size < 1:
@@ -128,6 +131,7 @@ class CNNScorer:
         self.channels, self.image_size = self.net.channels, self.net.image_size
         self.precision, self.batch_size = precision, int(batch_size)
         self.cpu_threads = int(cpu_threads)
+        self.parallel = max(1, int(parallel))
 
     def score(self, images: np.ndarray | torch.Tensor, grasps=None, cloud=None) -> np.ndarray:
         """(N,) probabilities in [0, 1] for images (N, C, S, S), uint8 0..255 or float 0..1.
@@ -145,14 +149,20 @@ class CNNScorer:
         out = np.empty(n, np.float64)
         threads = torch.get_num_threads()
         set_threads = self.device.type == "cpu" and self.cpu_threads > 0 and self.cpu_threads != threads
+        dtype = torch.bfloat16 if self.precision == "bf16" else torch.float32
+        starts = range(0, n, self.batch_size)
+
+        def batch(k: int) -> None:
+            s = starts[k]
+            # inference mode and autocast are per thread: entered in each
+            with torch.inference_mode(), autocast(self.device, self.precision):
+                x = to_float_batch(images[s:s + self.batch_size], self.device, channels_last=True, dtype=dtype)
+                out[s:s + len(x)] = torch.sigmoid(self.net(x).float()).cpu().numpy()
+
         if set_threads:
             torch.set_num_threads(self.cpu_threads)
         try:
-            with torch.inference_mode(), autocast(self.device, self.precision):
-                for s in range(0, n, self.batch_size):
-                    x = to_float_batch(images[s:s + self.batch_size], self.device, channels_last=True,
-                                       dtype=torch.bfloat16 if self.precision == "bf16" else torch.float32)
-                    out[s:s + len(x)] = torch.sigmoid(self.net(x).float()).cpu().numpy()
+            map_in_threads(batch, len(starts), self.parallel if self.device.type == "cpu" else 1)
         finally:
             if set_threads:
                 torch.set_num_threads(threads)

@@ -107,16 +107,22 @@ def detections_to_masks(det: dict[str, torch.Tensor], class_names: list[str], ma
     masks = probs > mask_thresh
     keep = np.ones(len(masks), bool)
     if exclusive and len(masks) > 1:
-        area = masks.sum(axis=(1, 2))
         # Best first, each mask keeps the pixels no better kept mask holds; a duplicate is
-        # dropped whole, so its pixels stay free for the masks below it.
-        taken = np.zeros(masks.shape[1:], bool)
-        for k in range(len(masks)):
-            masks[k] &= ~taken
-            if masks[k].sum() < min_exclusive_fraction * max(area[k], 1):
+        # dropped whole, so its pixels stay free for the masks below it. Worked on the pixels
+        # some mask claims (a small part of the image).
+        claimed = np.flatnonzero(masks.any(axis=0))
+        flat = masks.reshape(len(masks), -1)
+        sub = flat[:, claimed]
+        area = sub.sum(axis=1)
+        taken = np.zeros(len(claimed), bool)
+        for k in range(len(sub)):
+            sub[k] &= ~taken
+            if sub[k].sum() < min_exclusive_fraction * max(area[k], 1):
                 keep[k] = False
                 continue
-            taken |= masks[k]
+            taken |= sub[k]
+        flat[:, claimed] = sub
+        masks = flat.reshape(masks.shape)
     labels_idx = det["labels"].cpu().numpy()[order]
     keep &= masks.any(axis=(1, 2))
     labels = [class_names[int(i) - 1] if 0 < int(i) <= len(class_names) else "object" for i in labels_idx[keep]]
