@@ -33,15 +33,22 @@ class SceneGeometry:
     """The observed scene as every object's candidate search meets it (one frame, metres).
 
     points: (K,3) the whole observed scene.  table_plane: (4,) or None (sampling.find_table_plane).
-    obstacles: (M,3) the points above the table, what the hand search pushes against, with
-    `obstacle_tree` their KD-tree.  collider: the FCL check against points and table.
+    collider: the FCL check against points and table. Its points, those above the table, are
+    also what the hand search pushes against (`obstacles`, with its KD-tree `obstacle_tree`).
     """
 
     points: np.ndarray
     table_plane: np.ndarray | None
-    obstacles: np.ndarray
-    obstacle_tree: cKDTree
     collider: SceneCollider
+
+    @property
+    def obstacles(self) -> np.ndarray:
+        """(M,3) the scene points more than cfg.table_distance above the table."""
+        return self.collider.points
+
+    @property
+    def obstacle_tree(self) -> cKDTree | None:
+        return self.collider.tree
 
 
 def scene_geometry(scene_points: np.ndarray, cfg: CandidatesConfig, rng: np.random.Generator,
@@ -52,9 +59,8 @@ def scene_geometry(scene_points: np.ndarray, cfg: CandidatesConfig, rng: np.rand
     scene = check_points(scene_points, "scene_points")
     vp = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
     plane = find_table_plane(scene, cfg, rng, vp) if cfg.table_remove else None
-    obstacles = scene[above_plane(scene, plane, cfg.table_distance)]
-    collider = SceneCollider(scene, plane, cfg.point_radius, cfg.table_distance, workers)
-    return SceneGeometry(scene, plane, obstacles, cKDTree(obstacles), collider)
+    # The collider keeps the points above the table, with their KD-tree: the obstacles too.
+    return SceneGeometry(scene, plane, SceneCollider(scene, plane, cfg.point_radius, cfg.table_distance, workers))
 
 
 @dataclass
