@@ -53,45 +53,47 @@ def screen_candidates(grasps: GraspSet, points: np.ndarray, point_ids: np.ndarra
     Vectorised over (grasp, nearby point) pairs from one KD-tree query; `threads` parts of
     the grasps are judged side by side (each verdict depends on its grasp alone).
     """
+    from scipy.spatial import cKDTree
+
     from ..parallel import map_in_threads, split_ranges
 
-    parts = split_ranges(len(grasps), threads)
-    results = map_in_threads(lambda k: _screen(grasps[parts[k][0]:parts[k][1]], points, point_ids, gripper, cfg,
-                                               approach_distance), len(parts), threads)
+    n = len(grasps)
+    if n == 0 or len(points) == 0:
+        return ScreeningResult(np.zeros(n), np.zeros(n), np.zeros(n, bool), np.zeros(n, bool))
+    points = np.asarray(points, np.float64)
+    point_ids = np.asarray(point_ids, np.int64)
+    # The trees belong to the scene, built once for all parts: all points (closing region) and,
+    # per target, the points of the other instances (finger sweep).
+    scene_tree = cKDTree(points)
+    objects = point_ids > 0
+    sweep_trees = {}
+    for u in np.unique(grasps.instance_ids):
+        others = np.flatnonzero(objects & (point_ids != u))
+        if len(others):
+            sweep_trees[int(u)] = (others, cKDTree(points[others]))
+    parts = split_ranges(n, threads)
+    results = map_in_threads(lambda k: _screen(grasps[parts[k][0]:parts[k][1]], points, point_ids, scene_tree,
+                                               sweep_trees, gripper, cfg, approach_distance), len(parts), threads)
     if len(results) == 1:
         return results[0]
     return ScreeningResult(*(np.concatenate([getattr(r, f) for r in results]) for f in
                              ("target_fraction", "other_fraction", "finger_hits_other", "keep")))
 
 
-def _screen(grasps: GraspSet, points: np.ndarray, point_ids: np.ndarray, gripper: GripperGeometry,
-            cfg: ScreeningConfig, approach_distance: float) -> ScreeningResult:
-    """screen_candidates on one part of the grasps."""
-    from scipy.spatial import cKDTree
-
+def _screen(grasps: GraspSet, points: np.ndarray, point_ids: np.ndarray, scene_tree, sweep_trees: dict,
+            gripper: GripperGeometry, cfg: ScreeningConfig, approach_distance: float) -> ScreeningResult:
+    """screen_candidates on one part of the grasps; `scene_tree` holds all `points`,
+    `sweep_trees[u]` = (indices, tree) of the points of instances other than target u."""
     from ..candidates.local_frame import ball_pairs
 
     n = len(grasps)
-    empty = ScreeningResult(np.zeros(n), np.zeros(n), np.zeros(n, bool), np.zeros(n, bool))
-    if n == 0 or len(points) == 0:
-        return empty
-    points = np.asarray(points, np.float64)
-    point_ids = np.asarray(point_ids, np.int64)
     tgt_all = grasps.instance_ids
     R, t = grasps.poses[:, :3, :3], grasps.positions
 
-    def pairs_in_grasp_frames(mask: np.ndarray, radius: float):
-        """(grasp, point) pairs within `radius` among points[mask]: owner, point index, local coords."""
-        sub = np.flatnonzero(mask)
-        if len(sub) == 0:
-            return np.zeros(0, np.int64), sub, np.zeros((0, 3))
-        owner, j = ball_pairs(cKDTree(points[sub]), t, radius)
-        local = np.einsum("pij,pi->pj", R[owner], points[sub[j]] - t[owner])
-        return owner, sub[j], local
-
     # Closing region: all points (table included, it is not the target either).
     r_close = float(np.linalg.norm(gripper.closing_region_half_extents()))
-    owner, idx, local = pairs_in_grasp_frames(np.ones(len(points), bool), r_close)
+    owner, idx = ball_pairs(scene_tree, t, r_close)
+    local = np.einsum("pij,pi->pj", R[owner], points[idx] - t[owner])
     w = grasps.widths[owner]
     in_closing = ((np.abs(local[:, 0]) <= gripper.hand_height / 2) & (np.abs(local[:, 1]) <= w / 2)
                   & (np.abs(local[:, 2]) <= gripper.finger_depth / 2))
@@ -119,13 +121,12 @@ def _screen(grasps: GraspSet, points: np.ndarray, point_ids: np.ndarray, gripper
     r_sweep = float(np.linalg.norm(half[0, 0]))  # the same for every finger
     centres_world = t[:, None, :] + np.einsum("nij,nkj->nki", R, centres)  # (n,2,3)
     finger_hits = np.zeros(n, bool)
-    objects = point_ids > 0
     for u in np.unique(tgt_all):
-        others = np.flatnonzero(objects & (point_ids != u))
-        if len(others) == 0:
+        if int(u) not in sweep_trees:
             continue
+        others, tree = sweep_trees[int(u)]
         g = np.flatnonzero(tgt_all == u)
-        q, j = ball_pairs(cKDTree(points[others]), centres_world[g].reshape(-1, 3), r_sweep)
+        q, j = ball_pairs(tree, centres_world[g].reshape(-1, 3), r_sweep)
         if len(q) == 0:
             continue
         grasp, finger = g[q // 2], q % 2
