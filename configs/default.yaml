@@ -38,6 +38,8 @@ sim:
   hand_speed: 0.1
   hand_step: 0.002
   open_margin: 0.02
+  approach_contact: stop
+  contact_backoff: 0.003
   solver_iterations: 150
   object_friction: 0.8
   table_friction: 0.6

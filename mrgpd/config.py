@@ -68,6 +68,10 @@ class SimConfig:
     hand_speed: float = 0.10          # m/s of the free-floating hand
     hand_step: float = 0.002          # m between waypoints of a hand motion
     open_margin: float = 0.02         # m, fingers open to the grasp width plus this (capped at max)
+    # What a contact on the approach does: "stop" halts the hand and closes there (the VGN/GIGA
+    # clutter-removal rule, allow_contact=True); "strict" fails on the table or when blocked.
+    approach_contact: str = "stop"
+    contact_backoff: float = 0.003    # m, "stop" backs the halted hand off this far before closing
     solver_iterations: int = 150
     object_friction: float = 0.8
     table_friction: float = 0.6

@@ -134,6 +134,30 @@ def test_grasp_through_the_table_is_a_collision(world):
     assert len(world.objects()) == 1
 
 
+@pytest.mark.parametrize("rule, success, reason", [("stop", True, "success"), ("strict", False, "collision_approach")])
+def test_too_deep_grasp_follows_the_approach_contact_rule(rule, success, reason):
+    """A grasp planned 2 cm too deep (fingertips into the table): the benchmark's rule halts the
+    hand at the contact and closes there; the strict rule calls it a blocked approach."""
+    cfg = _cfg()
+    cfg.sim.approach_contact = rule
+    with World(cfg, seed=0) as w:
+        iid = _lone(w, "box")
+        T, width = top_down_grasp(w.object_mesh(iid), w.gripper)
+        T[:3, 3] += 0.02 * T[:3, 2]
+        outcome = w.execute_grasp(T, width)
+    assert (outcome.success, outcome.reason) == (success, reason)
+    if success:
+        assert outcome.instance_id == iid
+
+
+def test_unknown_approach_contact_rule_is_an_input_error(world):
+    from mrgpd.errors import InputError
+
+    world.cfg.sim.approach_contact = "maybe"
+    with pytest.raises(InputError, match="sim.approach_contact"):
+        world.execute_grasp(np.eye(4), 0.05)
+
+
 def test_bad_grasp_pose_is_an_input_error(world):
     from mrgpd.errors import InputError
 

@@ -4,8 +4,12 @@ and ground-truth top-down grasps computed from an object's mesh.
 A trial (`execute_grasp`):
  1. the hand appears at the pre-grasp pose, `sim.pregrasp_offset` back along the approach, its
     pads opened to the grasp width plus `sim.open_margin`: any contact there -> collision_pregrasp;
- 2. it moves along the approach to the grasp pose; touching the table, or being blocked short of
-    the pose by more than 1 cm -> collision_approach (pushing objects on the way is allowed);
+ 2. it moves along the approach to the grasp pose. `sim.approach_contact` says what a contact on
+    the way does: "stop" (default, the benchmark's rule: VGN/GIGA clutter removal executes with
+    `allow_contact=True`) halts the hand at its first contact, backs it off `sim.contact_backoff`
+    and closes the fingers there, as a
+    force-guarded move would; "strict" lets the hand push objects but fails on touching the
+    table or on being blocked short of the pose by more than 1 cm -> collision_approach;
  3. the fingers close with the gripper's force; no object touching a finger -> no_contact;
  4. the hand lifts `sim.lift_height`, back along the approach, or straight up when the approach
     is more than `sim.lift_vertical_above_deg` from vertical;
@@ -23,11 +27,13 @@ from ..geometry import is_rigid, make_transform
 from ..gripper import GripperGeometry
 from ..types import Outcome
 
+APPROACH_CONTACT_RULES = ("stop", "strict")
 _BLOCKED_TOL = 0.01  # m, the hand counts as blocked when it ends this far from its target
 
 
-def _move(world, T_from: np.ndarray, T_to: np.ndarray, stop_on_table: bool) -> bool:
-    """Drive the hand in a straight line; returns False when it touched the table (if asked)."""
+def _move(world, T_from: np.ndarray, T_to: np.ndarray, stop_on: str) -> bool:
+    """Drive the hand in a straight line, halting at the first contact with the table
+    (`stop_on="table"`) or with anything (`"any"`), never (`"none"`); False when it halted."""
     s = world.cfg.sim
     dist = float(np.linalg.norm(T_to[:3, 3] - T_from[:3, 3]))
     n = max(1, int(np.ceil(dist / s.hand_step)))
@@ -37,8 +43,10 @@ def _move(world, T_from: np.ndarray, T_to: np.ndarray, stop_on_table: bool) -> b
         T[:3, 3] = T_from[:3, 3] + (T_to[:3, 3] - T_from[:3, 3]) * (i / n)
         world.hand.set_target(T)
         world.step(steps_per_waypoint)
-        if stop_on_table and any(body == world.table for body, _ in world.hand.contacts()):
-            return False
+        if stop_on != "none":
+            touching = world.hand.contacts()
+            if touching and (stop_on == "any" or any(body == world.table for body, _ in touching)):
+                return False
     world.step(steps_per_waypoint * 3)  # let the constraint catch up with the last waypoint
     return True
 
@@ -63,6 +71,9 @@ def execute_grasp(world, T_world_grasp: np.ndarray, width: float) -> Outcome:
     if T_world_grasp.shape != (4, 4) or not np.all(np.isfinite(T_world_grasp)) or not is_rigid(T_world_grasp):
         raise InputError("T_world_grasp: expected a finite rigid 4x4 transform")
     s, g = world.cfg.sim, world.gripper
+    if s.approach_contact not in APPROACH_CONTACT_RULES:
+        raise InputError(f"sim.approach_contact: expected one of {'|'.join(APPROACH_CONTACT_RULES)}, "
+                         f"got {s.approach_contact!r}")
     width = float(width) if np.isfinite(width) else g.max_width
     opening = float(np.clip(width + s.open_margin, g.min_width, g.max_width))
     T_pre = T_world_grasp.copy()
@@ -85,10 +96,19 @@ def _trial(world, T_pre: np.ndarray, T_world_grasp: np.ndarray) -> Outcome:
     world.client.performCollisionDetection()
     if hand.contacts():
         return Outcome(False, "collision_pregrasp")
-    if not _move(world, T_pre, T_world_grasp, stop_on_table=True):
-        return Outcome(False, "collision_approach")
-    if np.linalg.norm(hand.pose()[:3, 3] - T_world_grasp[:3, 3]) > _BLOCKED_TOL:
-        return Outcome(False, "collision_approach")
+    if s.approach_contact == "stop":
+        if not _move(world, T_pre, T_world_grasp, stop_on="any"):
+            # Halted on a contact: back off a little, as a guarded move does, so that the fingers
+            # are not held by friction on what the hand touched, and close there.
+            T_halt = hand.pose()
+            T_back = T_halt.copy()
+            T_back[:3, 3] -= s.contact_backoff * approach
+            _move(world, T_halt, T_back, stop_on="none")
+    else:
+        if not _move(world, T_pre, T_world_grasp, stop_on="table"):
+            return Outcome(False, "collision_approach")
+        if np.linalg.norm(hand.pose()[:3, 3] - T_world_grasp[:3, 3]) > _BLOCKED_TOL:
+            return Outcome(False, "collision_approach")
     hand.close()
     _wait_fingers(world)
     touching = hand.finger_contacts()
@@ -102,7 +122,7 @@ def _trial(world, T_pre: np.ndarray, T_world_grasp: np.ndarray) -> Outcome:
     T_lift[:3, :3] = T_world_grasp[:3, :3]
     T_up = T_lift.copy()
     T_up[:3, 3] += s.lift_height * lift
-    _move(world, T_lift, T_up, stop_on_table=False)
+    _move(world, T_lift, T_up, stop_on="none")
     world.step(int(0.25 / s.time_step))
     gap = hand.gap()
     held = {b: f for b, f in hand.finger_contacts().items() if b != world.table}
