@@ -38,7 +38,7 @@ sim:
   hand_speed: 0.1
   hand_step: 0.002
   open_margin: 0.02
-  approach_contact: stop
+  approach_contact: strict
   contact_backoff: 0.003
   solver_iterations: 150
   object_friction: 0.8
@@ -73,6 +73,7 @@ candidates:
   approach_step: 0.005
   min_points_closing: 40
   min_grasp_depth: 0.02
+  closing_view_min_deg: 0.0
   approach_distance: 0.05
   point_radius: 0.0015
   table_remove: true

@@ -70,7 +70,7 @@ class SimConfig:
     open_margin: float = 0.02         # m, fingers open to the grasp width plus this (capped at max)
     # What a contact on the approach does: "stop" halts the hand and closes there (the VGN/GIGA
     # clutter-removal rule, allow_contact=True); "strict" fails on the table or when blocked.
-    approach_contact: str = "stop"
+    approach_contact: str = "strict"
     contact_backoff: float = 0.003    # m, "stop" backs the halted hand off this far before closing
     solver_iterations: int = 150
     object_friction: float = 0.8
@@ -112,6 +112,9 @@ class CandidatesConfig:
     approach_step: float = 0.005      # m, push-forward step along the approach
     min_points_closing: int = 40      # observed points needed in the closing region (3 mm voxels)
     min_grasp_depth: float = 0.02     # m, closing points must reach this far in from the fingertips
+    # Closing directions at least this far (deg) from the line of sight (0: any). Depth errors
+    # lie along the camera rays; a closing direction across them keeps such an error off the fingers.
+    closing_view_min_deg: float = 0.0
     approach_distance: float = 0.05   # m, the hand comes in along its approach from this far back
                                       # (the robot's pre-grasp offset); that path must be free too
     point_radius: float = 0.0015      # m, each observed point is a solid of this radius for collision

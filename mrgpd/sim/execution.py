@@ -5,11 +5,11 @@ A trial (`execute_grasp`):
  1. the hand appears at the pre-grasp pose, `sim.pregrasp_offset` back along the approach, its
     pads opened to the grasp width plus `sim.open_margin`: any contact there -> collision_pregrasp;
  2. it moves along the approach to the grasp pose. `sim.approach_contact` says what a contact on
-    the way does: "stop" (default, the benchmark's rule: VGN/GIGA clutter removal executes with
-    `allow_contact=True`) halts the hand at its first contact, backs it off `sim.contact_backoff`
-    and closes the fingers there, as a
-    force-guarded move would; "strict" lets the hand push objects but fails on touching the
-    table or on being blocked short of the pose by more than 1 cm -> collision_approach;
+    the way does: "stop" (default; the benchmark's rule, VGN/GIGA clutter removal executes with
+    `allow_contact=True`) halts the hand at its first contact, backs it off
+    `sim.contact_backoff` and closes the fingers there, as a force-guarded move would;
+    "strict" lets the hand push objects but fails on touching the table or on being blocked
+    short of the pose by more than 1 cm -> collision_approach;
  3. the fingers close with the gripper's force; no object touching a finger -> no_contact;
  4. the hand lifts `sim.lift_height`, back along the approach, or straight up when the approach
     is more than `sim.lift_vertical_above_deg` from vertical;
