@@ -73,7 +73,6 @@ candidates:
   approach_step: 0.005
   min_points_closing: 40
   min_grasp_depth: 0.02
-  closing_view_min_deg: 0.0
   approach_distance: 0.05
   point_radius: 0.0015
   table_remove: true

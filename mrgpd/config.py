@@ -112,9 +112,6 @@ class CandidatesConfig:
     approach_step: float = 0.005      # m, push-forward step along the approach
     min_points_closing: int = 40      # observed points needed in the closing region (3 mm voxels)
     min_grasp_depth: float = 0.02     # m, closing points must reach this far in from the fingertips
-    # Closing directions at least this far (deg) from the line of sight (0: any). Depth errors
-    # lie along the camera rays; a closing direction across them keeps such an error off the fingers.
-    closing_view_min_deg: float = 0.0
     approach_distance: float = 0.05   # m, the hand comes in along its approach from this far back
                                       # (the robot's pre-grasp offset); that path must be free too
     point_radius: float = 0.0015      # m, each observed point is a solid of this radius for collision

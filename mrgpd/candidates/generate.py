@@ -123,20 +123,9 @@ def search_candidates(inp: CandidateInput, gripper: GripperGeometry, cfg: Candid
     if len(hands) == 0:
         return GraspSet.empty(inp.frame)
     free = scene.collider.approach_free(hands.poses, gripper, cfg.approach_distance)
-    if inp.viewpoint is not None and cfg.closing_view_min_deg > 0:
-        free &= closing_across_view(hands.poses, inp.viewpoint, cfg.closing_view_min_deg)
     n = int(free.sum())
     return GraspSet(hands.poses[free], hands.widths[free], np.zeros(n), np.full(n, inp.instance_id, np.int64),
                     inp.frame)
-
-
-def closing_across_view(poses: np.ndarray, viewpoint: np.ndarray, min_deg: float) -> np.ndarray:
-    """(N,) True where the closing axis (y) of `poses` (N,4,4) is at least `min_deg` from the line
-    of sight from `viewpoint` (3,) (same frame) to the grasp centre."""
-    rays = poses[:, :3, 3] - viewpoint
-    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-9)
-    cos = np.abs(np.einsum("ni,ni->n", poses[:, :3, 1], rays))
-    return cos <= np.cos(np.radians(min_deg)) + 1e-12
 
 
 def generate_candidates(cloud: ObjectCloud, scene_points: np.ndarray | None, gripper: GripperGeometry,
