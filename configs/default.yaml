@@ -37,8 +37,9 @@ sim:
   success_min_gap_frac: 0.1
   hand_speed: 0.1
   hand_step: 0.002
+  pregrasp_opening: full
   open_margin: 0.02
-  approach_contact: strict
+  approach_contact: stop
   contact_backoff: 0.003
   solver_iterations: 150
   object_friction: 0.8

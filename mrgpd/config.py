@@ -67,10 +67,13 @@ class SimConfig:
     success_min_gap_frac: float = 0.10     # finger gap above this fraction of max width
     hand_speed: float = 0.10          # m/s of the free-floating hand
     hand_step: float = 0.002          # m between waypoints of a hand motion
-    open_margin: float = 0.02         # m, fingers open to the grasp width plus this (capped at max)
+    # The pre-grasp opening: "full" (the maximum, as VGN/GIGA open the hand; the candidates were
+    # checked for collision fully open) or "width" (the grasp width plus open_margin).
+    pregrasp_opening: str = "full"
+    open_margin: float = 0.02         # m, "width" opens the fingers to the grasp width plus this
     # What a contact on the approach does: "stop" halts the hand and closes there (the VGN/GIGA
     # clutter-removal rule, allow_contact=True); "strict" fails on the table or when blocked.
-    approach_contact: str = "strict"
+    approach_contact: str = "stop"
     contact_backoff: float = 0.003    # m, "stop" backs the halted hand off this far before closing
     solver_iterations: int = 150
     object_friction: float = 0.8

@@ -150,11 +150,12 @@ def test_too_deep_grasp_follows_the_approach_contact_rule(rule, success, reason)
         assert outcome.instance_id == iid
 
 
-def test_unknown_approach_contact_rule_is_an_input_error(world):
+@pytest.mark.parametrize("name", ["approach_contact", "pregrasp_opening"])
+def test_unknown_execution_rule_is_an_input_error(world, name):
     from mrgpd.errors import InputError
 
-    world.cfg.sim.approach_contact = "maybe"
-    with pytest.raises(InputError, match="sim.approach_contact"):
+    setattr(world.cfg.sim, name, "maybe")
+    with pytest.raises(InputError, match=f"sim.{name}"):
         world.execute_grasp(np.eye(4), 0.05)
 
 

@@ -3,7 +3,8 @@ and ground-truth top-down grasps computed from an object's mesh.
 
 A trial (`execute_grasp`):
  1. the hand appears at the pre-grasp pose, `sim.pregrasp_offset` back along the approach, its
-    pads opened to the grasp width plus `sim.open_margin`: any contact there -> collision_pregrasp;
+    fingers fully open (`sim.pregrasp_opening` "full", as VGN/GIGA) or at the grasp width plus
+    `sim.open_margin` ("width"): any contact there -> collision_pregrasp;
  2. it moves along the approach to the grasp pose. `sim.approach_contact` says what a contact on
     the way does: "stop" (default; the benchmark's rule, VGN/GIGA clutter removal executes with
     `allow_contact=True`) halts the hand at its first contact, backs it off
@@ -28,6 +29,7 @@ from ..gripper import GripperGeometry
 from ..types import Outcome
 
 APPROACH_CONTACT_RULES = ("stop", "strict")
+PREGRASP_OPENINGS = ("full", "width")
 _BLOCKED_TOL = 0.01  # m, the hand counts as blocked when it ends this far from its target
 
 
@@ -71,11 +73,13 @@ def execute_grasp(world, T_world_grasp: np.ndarray, width: float) -> Outcome:
     if T_world_grasp.shape != (4, 4) or not np.all(np.isfinite(T_world_grasp)) or not is_rigid(T_world_grasp):
         raise InputError("T_world_grasp: expected a finite rigid 4x4 transform")
     s, g = world.cfg.sim, world.gripper
-    if s.approach_contact not in APPROACH_CONTACT_RULES:
-        raise InputError(f"sim.approach_contact: expected one of {'|'.join(APPROACH_CONTACT_RULES)}, "
-                         f"got {s.approach_contact!r}")
+    for name, value, choices in (("approach_contact", s.approach_contact, APPROACH_CONTACT_RULES),
+                                 ("pregrasp_opening", s.pregrasp_opening, PREGRASP_OPENINGS)):
+        if value not in choices:
+            raise InputError(f"sim.{name}: expected one of {', '.join(choices)}, got {value!r}")
     width = float(width) if np.isfinite(width) else g.max_width
-    opening = float(np.clip(width + s.open_margin, g.min_width, g.max_width))
+    opening = g.max_width if s.pregrasp_opening == "full" else float(
+        np.clip(width + s.open_margin, g.min_width, g.max_width))
     T_pre = T_world_grasp.copy()
     T_pre[:3, 3] -= s.pregrasp_offset * T_world_grasp[:3, 2]
     world.hand.spawn(T_pre, opening)
