@@ -41,6 +41,7 @@ sim:
   open_margin: 0.02
   approach_contact: stop
   contact_backoff: 0.003
+  approach_overshoot: 0.0
   solver_iterations: 150
   object_friction: 0.8
   table_friction: 0.6

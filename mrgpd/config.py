@@ -75,6 +75,7 @@ class SimConfig:
     # clutter-removal rule, allow_contact=True); "strict" fails on the table or when blocked.
     approach_contact: str = "stop"
     contact_backoff: float = 0.003    # m, "stop" backs the halted hand off this far before closing
+    approach_overshoot: float = 0.0   # m, "stop" aims this far past the grasp pose (a move to contact)
     solver_iterations: int = 150
     object_friction: float = 0.8
     table_friction: float = 0.6

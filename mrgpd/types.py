@@ -315,12 +315,17 @@ class Outcome:
 
     reason: one of OUTCOME_REASONS.  instance_id: the object held at the end (0 if none).
     width: finger gap in metres after closing (NaN when the hand never closed).
+    touched: instance ids (0 = the table) the hand touched where it stopped short: at the
+    pre-grasp, or where its approach halted.  approach_short_m: how far short of the grasp pose
+    the approach ended (0 when it reached it; NaN when it never moved).
     """
 
     success: bool
     reason: str
     instance_id: int = 0
     width: float = float("nan")
+    touched: tuple[int, ...] = ()
+    approach_short_m: float = float("nan")
 
     def __post_init__(self) -> None:
         if self.reason not in OUTCOME_REASONS:
@@ -328,7 +333,9 @@ class Outcome:
 
     def to_dict(self) -> dict:
         return {"success": bool(self.success), "reason": self.reason, "instance_id": int(self.instance_id),
-                "width": None if np.isnan(self.width) else float(self.width)}
+                "width": None if np.isnan(self.width) else float(self.width),
+                "touched": [int(i) for i in self.touched],
+                "approach_short_m": None if np.isnan(self.approach_short_m) else float(self.approach_short_m)}
 
 
 __all__ = ["ObjectInfo", "RGBDFrame", "InstanceMasks", "ObjectCloud", "GraspSet", "Outcome", "OUTCOME_REASONS",

@@ -192,7 +192,8 @@ def test_depth_noise_models_keep_holes(noise):
     cfg.gp_rate = 1.0
     depth = np.full((48, 64), 0.6, np.float32)
     depth[:, :8] = 0.0
-    out = apply_depth_noise(depth, cfg, np.random.default_rng(0))
+    out, scale = apply_depth_noise(depth, cfg, np.random.default_rng(0))
+    assert (scale == 1.0) == (noise != "gamma")
     assert out.dtype == np.float32 and out.shape == depth.shape
     assert np.all(out[:, :8] == 0)
     if noise == "none":
@@ -200,7 +201,7 @@ def test_depth_noise_models_keep_holes(noise):
     else:
         err = out[:, 8:] - 0.6
         assert 1e-4 < np.abs(err).max() < 0.1
-    again = apply_depth_noise(depth, cfg, np.random.default_rng(0))
+    again, _ = apply_depth_noise(depth, cfg, np.random.default_rng(0))
     np.testing.assert_array_equal(out, again)  # seeded
 
 

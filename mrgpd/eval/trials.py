@@ -65,7 +65,8 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
             grasps = result.grasps
             rec = {"round": round_index, "seed": seed, "attempt": k, "objects_placed": num_placed,
                    "objects_left": len(world.objects()), "planning_time_s": planning_time,
-                   "stage_times_s": {k_: round(float(v), 4) for k_, v in result.timing_s.items()}}
+                   "stage_times_s": {k_: round(float(v), 4) for k_, v in result.timing_s.items()},
+                   "depth_noise_scale": world.last_depth_scale}
             if len(grasps) == 0:
                 rec.update(success=False, reason="no_grasp", instance_id=0, label="", score=None, width=None)
                 attempts.append(rec)
@@ -82,7 +83,9 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
                        planned_label=planned.get(target_id, ""),
                        held_instance_id=held,
                        score=float(grasps.scores[0]), width=width,
-                       position=T_world_grasp[:3, 3].tolist())
+                       position=T_world_grasp[:3, 3].tolist(),
+                       touched=[labels.get(i, "table" if i == 0 else "") for i in outcome.touched],
+                       approach_short_m=outcome.to_dict()["approach_short_m"])
             attempts.append(rec)
             failures = 0 if outcome.success else failures + 1
             k += 1

@@ -52,15 +52,19 @@ def side_view_pose(polar_deg: float, azimuth_deg: float, distance: float,
     return look_at(eye, target, up=(0.0, 0.0, 1.0))
 
 
-def apply_depth_noise(depth_m: np.ndarray, cfg: CameraConfig, rng: np.random.Generator) -> np.ndarray:
-    """The noise model `cfg.noise` applied to an (H,W) float32 depth image; 0 (no reading) stays 0."""
+def apply_depth_noise(depth_m: np.ndarray, cfg: CameraConfig, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    """The noise model `cfg.noise` applied to an (H,W) float32 depth image; 0 (no reading) stays 0.
+
+    Returns (noisy depth (H,W) float32 metres, the whole-image scale drawn: 1.0 unless "gamma")."""
     valid = depth_m > 0
     if cfg.noise == "none":
-        return depth_m
+        return depth_m, 1.0
+    scale = 1.0
     if cfg.noise == "gaussian":
         out = depth_m + rng.normal(0.0, cfg.gaussian_sigma, depth_m.shape).astype(np.float32)
     elif cfg.noise == "gamma":
-        out = depth_m * np.float32(rng.gamma(cfg.gamma_shape, 1.0 / cfg.gamma_shape))
+        scale = float(np.float32(rng.gamma(cfg.gamma_shape, 1.0 / cfg.gamma_shape)))
+        out = depth_m * np.float32(scale)
         if rng.random() < cfg.gp_rate:
             H, W = depth_m.shape
             h, w = max(1, int(H / cfg.gp_scale)), max(1, int(W / cfg.gp_scale))
@@ -68,7 +72,7 @@ def apply_depth_noise(depth_m: np.ndarray, cfg: CameraConfig, rng: np.random.Gen
             out = out + cv2.resize(coarse, (W, H), interpolation=cv2.INTER_CUBIC)
     else:
         raise InputError(f"camera.noise: expected none|gaussian|gamma, got {cfg.noise!r}")
-    return np.where(valid & (out > 0), out, 0.0).astype(np.float32)
+    return np.where(valid & (out > 0), out, 0.0).astype(np.float32), scale
 
 
 class Camera:

@@ -53,6 +53,13 @@ def _move(world, T_from: np.ndarray, T_to: np.ndarray, stop_on: str) -> bool:
     return True
 
 
+def _touched(world) -> tuple[int, ...]:
+    """Instance ids (0 = the table) of what the hand touches now."""
+    lut = world.body_to_instance()
+    bodies = {body for body, _ in world.hand.contacts()}
+    return tuple(sorted({0 if b == world.table else lut[b] for b in bodies if b == world.table or b in lut}))
+
+
 def _wait_fingers(world, max_steps: int = 240) -> None:
     """Step until the fingers stop moving (closed on something or fully shut)."""
     last = world.hand.gap()
@@ -99,26 +106,33 @@ def _trial(world, T_pre: np.ndarray, T_world_grasp: np.ndarray) -> Outcome:
     approach = T_world_grasp[:3, 2]
     world.client.performCollisionDetection()
     if hand.contacts():
-        return Outcome(False, "collision_pregrasp")
+        return Outcome(False, "collision_pregrasp", touched=_touched(world))
+    touched: tuple[int, ...] = ()
     if s.approach_contact == "stop":
-        if not _move(world, T_pre, T_world_grasp, stop_on="any"):
+        T_aim = T_world_grasp.copy()
+        T_aim[:3, 3] += s.approach_overshoot * approach
+        if not _move(world, T_pre, T_aim, stop_on="any"):
             # Halted on a contact: back off a little, as a guarded move does, so that the fingers
             # are not held by friction on what the hand touched, and close there.
+            touched = _touched(world)
             T_halt = hand.pose()
             T_back = T_halt.copy()
             T_back[:3, 3] -= s.contact_backoff * approach
             _move(world, T_halt, T_back, stop_on="none")
     else:
         if not _move(world, T_pre, T_world_grasp, stop_on="table"):
-            return Outcome(False, "collision_approach")
+            return Outcome(False, "collision_approach", touched=_touched(world),
+                           approach_short_m=_short(hand, T_world_grasp))
         if np.linalg.norm(hand.pose()[:3, 3] - T_world_grasp[:3, 3]) > _BLOCKED_TOL:
-            return Outcome(False, "collision_approach")
+            return Outcome(False, "collision_approach", touched=_touched(world),
+                           approach_short_m=_short(hand, T_world_grasp))
+    short = _short(hand, T_world_grasp)
     hand.close()
     _wait_fingers(world)
     touching = hand.finger_contacts()
     touching.pop(world.table, None)
     if not touching:
-        return Outcome(False, "no_contact", width=hand.gap())
+        return Outcome(False, "no_contact", width=hand.gap(), touched=touched, approach_short_m=short)
     # Lift back along the approach, or straight up for approaches far from vertical.
     angle_from_vertical = np.degrees(np.arccos(np.clip(-approach[2], -1.0, 1.0)))
     lift = np.array([0.0, 0.0, 1.0]) if angle_from_vertical > s.lift_vertical_above_deg else -approach
@@ -133,8 +147,14 @@ def _trial(world, T_pre: np.ndarray, T_world_grasp: np.ndarray) -> Outcome:
     lut = world.body_to_instance()
     held_bodies = sorted((b for b in held if b in lut), key=lambda b: -len(held[b]))
     if not held_bodies or gap <= s.success_min_gap_frac * g.max_width:
-        return Outcome(False, "slipped", width=gap)
-    return Outcome(True, "success", instance_id=lut[held_bodies[0]], width=gap)
+        return Outcome(False, "slipped", width=gap, touched=touched, approach_short_m=short)
+    return Outcome(True, "success", instance_id=lut[held_bodies[0]], width=gap, touched=touched,
+                   approach_short_m=short)
+
+
+def _short(hand, T_world_grasp: np.ndarray) -> float:
+    """How far (m) the hand is short of the grasp pose along its approach (negative: past it)."""
+    return float((T_world_grasp[:3, 3] - hand.pose()[:3, 3]) @ T_world_grasp[:3, 2])
 
 
 def top_down_grasp(mesh_world: trimesh.Trimesh, gripper: GripperGeometry, table_clearance: float = 0.008,

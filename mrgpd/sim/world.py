@@ -288,8 +288,9 @@ class World:
         instances = np.zeros(seg.shape, np.uint16)
         for uid, iid in lut.items():
             instances[seg == uid] = iid
+        self.last_depth_scale = 1.0  # the noise's whole-image factor, for trial records only
         if noise:
-            depth = apply_depth_noise(depth, self.cfg.camera, self.rng)
+            depth, self.last_depth_scale = apply_depth_noise(depth, self.cfg.camera, self.rng)
         return RGBDFrame(color=color, depth_m=depth, intrinsics=self.camera.intrinsics,
                          T_world_camera=np.asarray(T_world_camera, dtype=np.float64), instances=instances,
                          objects=self.objects())
