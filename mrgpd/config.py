@@ -123,6 +123,9 @@ class CandidatesConfig:
     table_distance: float = 0.005     # m, RANSAC inlier distance of the table plane
     table_min_fraction: float = 0.2   # the plane must hold this fraction of the points to be a table
     table_clearance: float = 0.002    # m, the hand must stay this far above the table plane
+    # m, the open hand at the pre-grasp (approach_distance back along the approach) must stay this
+    # far above the table plane: a table seen through depth noise can be higher than it looks.
+    pregrasp_table_clearance: float = 0.0
     friction_deg: float = 20.0        # antipodal friction cone half-angle
     antipodal_min_contacts: int = 6   # contact points needed on each finger (GPD: 6)
     contact_thresh: float = 0.003     # m, contact zone depth behind each finger's first contact
