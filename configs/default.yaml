@@ -53,7 +53,7 @@ perception:
   workspace_min:
   - -0.2
   - -0.2
-  - -0.01
+  - -0.06
   workspace_max:
   - 0.2
   - 0.2

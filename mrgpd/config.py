@@ -89,7 +89,10 @@ class SimConfig:
 class PerceptionConfig:
     """Depth to clouds: workspace crop, voxels, normals (world frame)."""
 
-    workspace_min: list = field(default_factory=lambda: [-0.2, -0.2, -0.01])
+    # The floor of the crop lies well below the table: a depth scale error of a few per cent
+    # moves the whole table several centimetres along the rays, and the planner needs it seen
+    # (it is the plane every hand is checked against).
+    workspace_min: list = field(default_factory=lambda: [-0.2, -0.2, -0.06])
     workspace_max: list = field(default_factory=lambda: [0.2, 0.2, 0.3])
     voxel_size: float = 0.003         # m
     normal_radius: float = 0.015      # m, Open3D hybrid search radius

@@ -269,3 +269,22 @@ def test_planner_approach_matches_the_executor_default():
 
     cfg = Config()  # the planner checks the path the simulated robot takes
     assert cfg.candidates.approach_distance == cfg.sim.pregrasp_offset
+
+
+def test_pregrasp_table_clearance_keeps_the_open_hand_above_the_table(gripper):
+    # A table seen through depth noise may be higher than it looks: with a clearance, every
+    # candidate's open hand at the pre-grasp (approach_distance back) clears the plane by it.
+    from mrgpd.candidates.collision import boxes_below_plane
+
+    p, n = seen(*box_surface())
+    plane = np.array([0.0, 0.0, 1.0, 0.0])
+    loose = candidates_on(p, n, gripper)
+    clear = candidates_on(p, n, gripper, pregrasp_table_clearance=0.02)
+
+    def pregrasp(g):
+        T = g.poses.copy()
+        T[:, :3, 3] -= CandidatesConfig().approach_distance * T[:, :3, 2]
+        return T
+
+    assert len(clear) > 0 and not np.any(boxes_below_plane(pregrasp(clear), gripper, plane, 0.02))
+    assert np.any(boxes_below_plane(pregrasp(loose), gripper, plane, 0.02))  # it did remove some

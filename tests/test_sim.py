@@ -210,3 +210,21 @@ def test_bad_split_is_an_input_error():
 
     with World(_cfg(), seed=0) as w, pytest.raises(InputError, match="split"):
         w.reset_scene("packed", 2, "validation")
+
+
+@pytest.mark.parametrize("overshoot, success", [(0.0, False), (0.04, True)])
+def test_shallow_grasp_reaches_the_object_with_an_overshoot(overshoot, success):
+    """A grasp planned 4.5 cm too shallow (the object farther than it looked): the fingertips
+    stop 5 mm above the box. Aiming the guarded approach past the pose lets it go on to contact."""
+    cfg = _cfg()
+    cfg.sim.approach_overshoot = overshoot
+    with World(cfg, seed=0) as w:
+        iid = _lone(w, "box")
+        T, width = top_down_grasp(w.object_mesh(iid), w.gripper)
+        T[:3, 3] -= 0.045 * T[:3, 2]
+        outcome = w.execute_grasp(T, width)
+    assert outcome.success == success
+    if success:
+        assert outcome.instance_id == iid and outcome.approach_short_m < -0.005  # went past the pose
+    else:
+        assert outcome.reason == "no_contact" and abs(outcome.approach_short_m) < 0.005

@@ -91,6 +91,9 @@ def test_instance_masks_id_image_round_trip():
 
 
 def test_outcome_rejects_unknown_reason():
-    assert Outcome(True, "success", 2, 0.03).to_dict()["success"] is True
+    d = Outcome(True, "success", 2, 0.03).to_dict()
+    assert d["success"] is True and d["touched"] == [] and d["approach_short_m"] is None
+    d = Outcome(False, "slipped", touched=(0, 3), approach_short_m=0.01).to_dict()
+    assert d["touched"] == [0, 3] and d["approach_short_m"] == 0.01 and d["width"] is None
     with pytest.raises(ValueError):
         Outcome(False, "exploded")

@@ -22,6 +22,7 @@ from typing import Callable
 import numpy as np
 
 from ..config import Config
+from ..geometry import matrix_to_quat_xyzw
 from ..types import RGBDFrame
 
 Planner = Callable[[RGBDFrame], "PipelineResult"]  # noqa: F821 (mrgpd.pipeline, imported lazily)
@@ -84,6 +85,7 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
                        held_instance_id=held,
                        score=float(grasps.scores[0]), width=width,
                        position=T_world_grasp[:3, 3].tolist(),
+                       quaternion_xyzw=matrix_to_quat_xyzw(T_world_grasp[:3, :3]).tolist(),
                        touched=[labels.get(i, "table" if i == 0 else "") for i in outcome.touched],
                        approach_short_m=outcome.to_dict()["approach_short_m"])
             attempts.append(rec)
