@@ -75,6 +75,7 @@ candidates:
   approach_step: 0.005
   min_points_closing: 40
   min_grasp_depth: 0.02
+  min_grasp_depth_at_table: 0.008
   approach_distance: 0.05
   point_radius: 0.0015
   table_remove: true

@@ -119,6 +119,9 @@ class CandidatesConfig:
     approach_step: float = 0.005      # m, push-forward step along the approach
     min_points_closing: int = 40      # observed points needed in the closing region (3 mm voxels)
     min_grasp_depth: float = 0.02     # m, closing points must reach this far in from the fingertips
+    # m, the same where the table stopped the push: the fingertips are down at the table, so an
+    # object flatter than min_grasp_depth (a bar lying down) is held over its whole height.
+    min_grasp_depth_at_table: float = 0.008
     approach_distance: float = 0.05   # m, the hand comes in along its approach from this far back
                                       # (the robot's pre-grasp offset); that path must be free too
     point_radius: float = 0.0015      # m, each observed point is a solid of this radius for collision

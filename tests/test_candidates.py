@@ -239,8 +239,8 @@ def test_top_down_approaches_are_admitted_beside_the_view_cone():
 
 def test_closing_points_reach_min_grasp_depth_into_the_hand(gripper):
     p, n = seen(*box_surface())
-    shallow = candidates_on(p, n, gripper, min_grasp_depth=0.0)
-    deep = candidates_on(p, n, gripper, min_grasp_depth=0.03)
+    shallow = candidates_on(p, n, gripper, min_grasp_depth=0.0, min_grasp_depth_at_table=0.0)
+    deep = candidates_on(p, n, gripper, min_grasp_depth=0.03, min_grasp_depth_at_table=0.03)
     assert 0 < len(deep) < len(shallow)
     tips = gripper.finger_depth / 2  # fingertips at +finger_depth/2 along the approach (z)
     for T, w in zip(deep.poses, deep.widths):
@@ -288,3 +288,17 @@ def test_pregrasp_table_clearance_keeps_the_open_hand_above_the_table(gripper):
 
     assert len(clear) > 0 and not np.any(boxes_below_plane(pregrasp(clear), gripper, plane, 0.02))
     assert np.any(boxes_below_plane(pregrasp(loose), gripper, plane, 0.02))  # it did remove some
+
+
+def test_flat_bar_is_grasped_over_its_whole_height(gripper):
+    # A bar lying down, 1.5 cm tall: no hand can take 2 cm of it, but one whose fingertips
+    # are down at the table holds its whole height across the 3.4 cm side.
+    bar = np.array([0.034, 0.14, 0.015])
+    p, n = seen(*box_surface(bar))
+    g = candidates_on(p, n, gripper)
+    assert len(g) > 0
+    widths_ok = np.abs(g.widths - bar[0]) < 0.006
+    assert np.mean(widths_ok) > 0.5
+    tips_z = (g.poses[:, :3, 3] + g.poses[:, :3, 2] * gripper.finger_depth / 2)[:, 2]
+    assert np.median(tips_z) < 0.008  # down at the table
+    assert len(candidates_on(p, n, gripper, min_grasp_depth_at_table=0.02)) == 0

@@ -151,3 +151,15 @@ def test_known_table_height_undoes_a_depth_scale_error():
     # No table near the given height: depth is left as measured.
     far = scene_cloud(scaled, PerceptionConfig(**box, table_height=0.2))
     np.testing.assert_allclose(far.points, off.points)
+
+
+def test_default_crop_keeps_a_table_seen_low_through_a_depth_scale_error():
+    # The benchmark's Gamma noise scales depth by a few per cent: 5 % deeper puts this table
+    # 2.5 cm low. The planner checks every hand against that table, so the crop must keep it.
+    f = table_frame()
+    scaled = RGBDFrame(f.color, f.depth_m * np.float32(1.05), f.intrinsics, f.T_world_camera, f.instances)
+    floor = PerceptionConfig().workspace_min[2]  # the default crop's floor; x, y opened wide
+    cfg = PerceptionConfig(voxel_size=0.0, workspace_min=[-1.0, -1.0, floor], workspace_max=[1.0, 1.0, 0.3])
+    exact, low = scene_cloud(f, cfg), scene_cloud(scaled, cfg)
+    assert len(low) == len(exact)
+    np.testing.assert_allclose(np.median(low.points[:, 2]), -0.025, atol=1e-3)

@@ -9,7 +9,8 @@ of points, then the hand is pushed forward along the approach in `approach_step`
 steps until a finger or the palm would touch a point or the table, and the closing
 region between the fingers must hold at least `min_points_closing` points, reaching
 at least `min_grasp_depth` in from the fingertips (a fingertip pinch of an edge slips,
-and the sensor's depth error can take the whole edge out of the hand). The
+and the sensor's depth error can take the whole edge out of the hand), or
+`min_grasp_depth_at_table` where the table stopped the push (a flat object). The
 width is the extent of those points along the closing direction; the hand is
 re-centred on them when its fingers stay free there.
 
@@ -309,7 +310,9 @@ def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_
     R = R_all[s_idx, o_idx]
     origins = frames.origins[s_idx]
     lim = np.minimum(lim, fd)
-    lim = np.minimum(lim, _table_limit(table_plane, origins, R, np.broadcast_to(cy, lim.shape), cfg, gripper))
+    lim_table = _table_limit(table_plane, origins, R, np.broadcast_to(cy, lim.shape), cfg, gripper)
+    at_table = lim_table < lim  # the table, not a point, ends the push
+    lim = np.minimum(lim, lim_table)
     ok = ~blocked0 & (lim >= t0)
     t_fin = np.where(ok, t0 + np.floor((lim - t0) / step + 1e-9) * step, t0).astype(np.float32)
 
@@ -331,7 +334,8 @@ def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_
         z_lo[rows] = np.minimum.reduceat(np.where(close, zs, _INF), st, axis=1).T
         del close
     ok &= n_close >= cfg.min_points_closing
-    ok &= (t_fin - z_lo) >= cfg.min_grasp_depth
+    depth_in_hand = t_fin - z_lo
+    ok &= (depth_in_hand >= cfg.min_grasp_depth) | (at_table & (depth_in_hand >= cfg.min_grasp_depth_at_table))
     if not np.any(ok):
         return None
 

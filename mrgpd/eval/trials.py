@@ -69,7 +69,8 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
                    "stage_times_s": {k_: round(float(v), 4) for k_, v in result.timing_s.items()},
                    "depth_noise_scale": world.last_depth_scale}
             if len(grasps) == 0:
-                rec.update(success=False, reason="no_grasp", instance_id=0, label="", score=None, width=None)
+                rec.update(success=False, reason="no_grasp", instance_id=0, label="", score=None, width=None,
+                           labels_left=sorted(o.label for o in world.objects()))
                 attempts.append(rec)
                 break
             T_world_grasp, width = grasps.poses[0], float(grasps.widths[0])
