@@ -41,7 +41,7 @@ sim:
   open_margin: 0.02
   approach_contact: stop
   contact_backoff: 0.003
-  approach_overshoot: 0.0
+  approach_overshoot: 0.02
   solver_iterations: 150
   object_friction: 0.8
   table_friction: 0.6
@@ -82,7 +82,7 @@ candidates:
   table_distance: 0.005
   table_min_fraction: 0.2
   table_clearance: 0.002
-  pregrasp_table_clearance: 0.0
+  pregrasp_table_clearance: 0.015
   friction_deg: 20.0
   antipodal_min_contacts: 6
   contact_thresh: 0.003

@@ -75,7 +75,10 @@ class SimConfig:
     # clutter-removal rule, allow_contact=True); "strict" fails on the table or when blocked.
     approach_contact: str = "stop"
     contact_backoff: float = 0.003    # m, "stop" backs the halted hand off this far before closing
-    approach_overshoot: float = 0.0   # m, "stop" aims this far past the grasp pose (a move to contact)
+    # m, "stop" aims this far past the grasp pose, halting at the first contact as before: a
+    # guarded move to contact, which reaches an object seen nearer than it is (depth noise).
+    # 0 is the benchmark's executor exactly (the hand aims at the grasp pose).
+    approach_overshoot: float = 0.02
     solver_iterations: int = 150
     object_friction: float = 0.8
     table_friction: float = 0.6
@@ -131,7 +134,7 @@ class CandidatesConfig:
     table_clearance: float = 0.002    # m, the hand must stay this far above the table plane
     # m, the open hand at the pre-grasp (approach_distance back along the approach) must stay this
     # far above the table plane: a table seen through depth noise can be higher than it looks.
-    pregrasp_table_clearance: float = 0.0
+    pregrasp_table_clearance: float = 0.015
     friction_deg: float = 20.0        # antipodal friction cone half-angle
     antipodal_min_contacts: int = 6   # contact points needed on each finger (GPD: 6)
     contact_thresh: float = 0.003     # m, contact zone depth behind each finger's first contact

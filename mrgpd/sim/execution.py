@@ -8,7 +8,9 @@ A trial (`execute_grasp`):
  2. it moves along the approach to the grasp pose. `sim.approach_contact` says what a contact on
     the way does: "stop" (default; the benchmark's rule, VGN/GIGA clutter removal executes with
     `allow_contact=True`) halts the hand at its first contact, backs it off
-    `sim.contact_backoff` and closes the fingers there, as a force-guarded move would;
+    `sim.contact_backoff` and closes the fingers there, as a force-guarded move would; it
+    aims `sim.approach_overshoot` past the grasp pose (default 2 cm; 0 is the benchmark's
+    executor exactly), so that an object seen nearer than it is still ends up in the hand;
     "strict" lets the hand push objects but fails on touching the table or on being blocked
     short of the pose by more than 1 cm -> collision_approach;
  3. the fingers close with the gripper's force; no object touching a finger -> no_contact;
