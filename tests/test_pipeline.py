@@ -123,7 +123,15 @@ def test_sim_trials_one_round(tmp_path):
     sim = doc["config"]["sim"]  # the recorded config is the one that ran, not the defaults
     assert (sim["scene_type"], sim["objects"], sim["split"]) == ("packed", 2, "test")
     lines = (tmp_path / "t.attempts.jsonl").read_text().splitlines()
-    assert len(lines) >= 1 and all("reason" in json.loads(x) for x in lines)
+    records = [json.loads(x) for x in lines]
+    assert len(records) >= 1 and all("reason" in r for r in records)
+    for r in records:  # what a failure can be read from
+        assert 0.8 < r["depth_noise_scale"] < 1.2
+        if r["reason"] == "no_grasp":
+            assert len(r["labels_left"]) == r["objects_left"]
+        else:
+            assert len(r["quaternion_xyzw"]) == 4 and isinstance(r["touched"], list)
+            assert r["reason"] == "collision_pregrasp" or r["approach_short_m"] is not None
 
 
 def test_bench_grasp_stage_on_a_shipped_view(tmp_path):
