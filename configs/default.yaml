@@ -83,7 +83,6 @@ candidates:
   table_min_fraction: 0.2
   table_clearance: 0.002
   pregrasp_table_clearance: 0.015
-  pregrasp_point_clearance: 0.0
   friction_deg: 20.0
   antipodal_min_contacts: 6
   contact_thresh: 0.003

@@ -135,9 +135,6 @@ class CandidatesConfig:
     # m, the open hand at the pre-grasp (approach_distance back along the approach) must stay this
     # far above the table plane: a table seen through depth noise can be higher than it looks.
     pregrasp_table_clearance: float = 0.015
-    # m, likewise from every observed point (on top of point_radius): an object seen farther
-    # than it is sits nearer the hand coming in. 0: off.
-    pregrasp_point_clearance: float = 0.0
     friction_deg: float = 20.0        # antipodal friction cone half-angle
     antipodal_min_contacts: int = 6   # contact points needed on each finger (GPD: 6)
     contact_thresh: float = 0.003     # m, contact zone depth behind each finger's first contact

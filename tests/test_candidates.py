@@ -302,33 +302,3 @@ def test_flat_bar_is_grasped_over_its_whole_height(gripper):
     tips_z = (g.poses[:, :3, 3] + g.poses[:, :3, 2] * gripper.finger_depth / 2)[:, 2]
     assert np.median(tips_z) < 0.008  # down at the table
     assert len(candidates_on(p, n, gripper, min_grasp_depth_at_table=0.02)) == 0
-
-
-def test_pregrasp_point_clearance_keeps_the_open_hand_off_the_points(gripper):
-    # Beside a tall neighbour, some pre-grasp hands pass within 1 cm of it; the clearance
-    # removes those and keeps the rest.
-    p, n = seen(*box_surface())
-    neighbour, _ = box_surface(np.array([0.03, 0.03, 0.12]))
-    neighbour += [0.065, 0.0, 0.0]
-    obj = ObjectCloud(1, "thing", p, n, np.full(len(p), -1), 1.0, "world")
-    scene = np.concatenate([p, neighbour, table()])
-
-    def run(**kw):
-        cfg = CandidatesConfig(num_samples=120, **kw)
-        return generate_candidates(obj, scene, gripper, cfg, np.random.default_rng(0), viewpoint=VIEWPOINT)
-
-    clear, loose = run(pregrasp_point_clearance=0.01), run()
-    assert 0 < len(clear) < len(loose)
-    T = clear.poses.copy()
-    T[:, :3, 3] -= CandidatesConfig().approach_distance * T[:, :3, 2]
-    collider = SceneCollider(np.concatenate([p, neighbour]), None)
-    assert np.all(collider.collision_free(T, gripper, point_radius=0.0115))
-    # The per-query radius: a ball 5 mm off a fingertip is clear at 1.5 mm, not at 1 cm.
-    z = np.array([0.0, 0.0, -1.0])
-    R = np.stack([np.cross([1.0, 0, 0], z), [1.0, 0, 0], z], axis=1)
-    pose = make_transform(R, [0.0, 0.0, 0.1])
-    tip = pose[:3, 3] + R @ np.array([0.0, gripper.max_width / 2 + gripper.finger_thickness / 2,
-                                      gripper.finger_depth / 2 + 0.005])
-    ball = SceneCollider(tip[None], None, point_radius=0.0015)
-    assert ball.collision_free(pose[None], gripper).tolist() == [True]
-    assert ball.collision_free(pose[None], gripper, point_radius=0.01).tolist() == [False]

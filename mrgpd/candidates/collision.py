@@ -74,17 +74,15 @@ class SceneCollider:
         self.tree = cKDTree(points) if len(points) else None
 
     def collision_free(self, poses: np.ndarray, gripper: GripperGeometry, width: float | None = None,
-                       chunk: int = 512, point_radius: float | None = None) -> np.ndarray:
+                       chunk: int = 512) -> np.ndarray:
         """(N,) True where the hand at `poses` (N,4,4) touches neither a point nor the table.
-        point_radius: the points' radius for this query (default: the collider's). The
-        prefilter takes `chunk` grasps at a time."""
-        r = self.point_radius if point_radius is None else float(point_radius)
+        The prefilter takes `chunk` grasps at a time."""
         poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
         free = ~boxes_below_plane(poses, gripper, self.table_plane, 0.0, width)
         if self.tree is None or not np.any(free):
             return free
         idx_free = np.flatnonzero(free)
-        parts = [self._prefilter(poses[idx_free[i:i + chunk]], gripper, width, r) for i in range(0, len(idx_free), chunk)]
+        parts = [self._prefilter(poses[idx_free[i:i + chunk]], gripper, width) for i in range(0, len(idx_free), chunk)]
         hit = np.concatenate([p[0] for p in parts])  # chunks bound memory on dense clouds
         offsets = np.cumsum([0] + [len(p[0]) for p in parts[:-1]])
         near_owner = np.concatenate([p[1] + o for p, o in zip(parts, offsets)])
@@ -94,7 +92,7 @@ class SceneCollider:
         if len(undecided):
             keep = ~hit[near_owner]
             fcl_hit = self._fcl(poses[idx_free[undecided]], gripper, width,
-                                np.searchsorted(undecided, near_owner[keep]), near_point[keep], r)
+                                np.searchsorted(undecided, near_owner[keep]), near_point[keep])
             free[idx_free[undecided[fcl_hit]]] = False
         return free
 
@@ -118,9 +116,10 @@ class SceneCollider:
             free[idx] = self.collision_free(back, gripper)
         return free
 
-    def _prefilter(self, poses, gripper, width, r):
-        """Point centres inside a box -> hit (N,); pairs (grasp, point) within `r` of a box but
-        with no centre inside (the undecided ones). One ball query per box kind."""
+    def _prefilter(self, poses, gripper, width):
+        """Point centres inside a box -> hit (N,); pairs (grasp, point) within point_radius of a
+        box but with no centre inside (the undecided ones). One ball query per box kind."""
+        r = self.point_radius
         centres, half = hand_boxes(poses, gripper, width)
         R = poses[:, :3, :3]
         hit = np.zeros(len(poses), bool)
@@ -150,9 +149,9 @@ class SceneCollider:
         order = np.argsort(owner, kind="stable")
         return hit, owner[order], idx[order]
 
-    def _fcl(self, poses, gripper, width, owner, point_index, r) -> np.ndarray:
-        """FCL broad + narrow phase between the boxes of `poses` and the balls (radius `r`)
-        `point_index` that the prefilter found near them. Returns hit (N,)."""
+    def _fcl(self, poses, gripper, width, owner, point_index) -> np.ndarray:
+        """FCL broad + narrow phase between the boxes of `poses` and the balls `point_index`
+        that the prefilter found near them. Returns hit (N,)."""
         import fcl
 
         centres, half = hand_boxes(poses, gripper, width)
@@ -164,7 +163,7 @@ class SceneCollider:
                 boxes.append(obj)
                 key.setdefault(obj.getTranslation().tobytes(), []).append(n)
         pts = np.unique(point_index)
-        ball = fcl.Sphere(r)
+        ball = fcl.Sphere(self.point_radius)
         balls = [fcl.CollisionObject(ball, fcl.Transform(p)) for p in self.points[pts]]
         hands_mgr, balls_mgr = fcl.DynamicAABBTreeCollisionManager(), fcl.DynamicAABBTreeCollisionManager()
         hands_mgr.registerObjects(boxes)

@@ -123,14 +123,10 @@ def search_candidates(inp: CandidateInput, gripper: GripperGeometry, cfg: Candid
     if len(hands) == 0:
         return GraspSet.empty(inp.frame)
     free = scene.collider.approach_free(hands.poses, gripper, cfg.approach_distance)
-    T_pregrasp = hands.poses.copy()
-    T_pregrasp[:, :3, 3] -= cfg.approach_distance * T_pregrasp[:, :3, 2]
     if cfg.pregrasp_table_clearance > 0.0 and scene.table_plane is not None:
+        T_pregrasp = hands.poses.copy()
+        T_pregrasp[:, :3, 3] -= cfg.approach_distance * T_pregrasp[:, :3, 2]
         free &= ~boxes_below_plane(T_pregrasp, gripper, scene.table_plane, cfg.pregrasp_table_clearance)
-    if cfg.pregrasp_point_clearance > 0.0 and np.any(free):
-        idx = np.flatnonzero(free)
-        free[idx] = scene.collider.collision_free(T_pregrasp[idx], gripper,
-                                                  point_radius=cfg.point_radius + cfg.pregrasp_point_clearance)
     n = int(free.sum())
     return GraspSet(hands.poses[free], hands.widths[free], np.zeros(n), np.full(n, inp.instance_id, np.int64),
                     inp.frame)
