@@ -132,6 +132,14 @@ def test_sim_trials_one_round(tmp_path):
         else:
             assert len(r["quaternion_xyzw"]) == 4 and isinstance(r["touched"], list)
             assert r["reason"] == "collision_pregrasp" or r["approach_short_m"] is not None
+    # The README's reading of a run: its row and its success by depth-noise scale.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "trials_report.py"
+    done = subprocess.run([sys.executable, str(script), str(out)], capture_output=True, text=True)
+    assert done.returncode == 0 and "success by depth-noise scale" in done.stdout, done.stderr
 
 
 def test_bench_grasp_stage_on_a_shipped_view(tmp_path):

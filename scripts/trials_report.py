@@ -1,0 +1,64 @@
+"""Read `mrgpd sim-trials` results: one summary row per run and its success by depth-noise scale.
+
+    .venv/bin/python scripts/trials_report.py r_packed.json r_pile.json [...]
+
+For each `--json` file (and the `.attempts.jsonl` beside it) it prints the README's row
+(success rate, declutter rate, planned class lifted, planning median, outcomes) and the
+success of the attempts binned by `depth_noise_scale`, the simulated camera's whole-image
+depth factor for the view planned on (the planner never sees it), with the objects left
+when a round ended on "nothing found".
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import sys
+from pathlib import Path
+
+SCALE_BINS = [(0.0, 0.97), (0.97, 0.99), (0.99, 1.01), (1.01, 1.03), (1.03, float("inf"))]
+
+
+def report(path: Path) -> list[str]:
+    doc = json.loads(path.read_text())
+    attempts_path = path.with_name(path.name[:-len(".json")] + ".attempts.jsonl")
+    attempts = [json.loads(line) for line in attempts_path.read_text().splitlines() if line.strip()]
+    tried = [a for a in attempts if a["reason"] != "no_grasp"]
+    on_class = sum(1 for a in tried if a["success"] and a["label"] == a["planned_label"])
+    lines = [f"{path.name}: success {doc['success_rate']:.3f} ({doc['successes']}/{doc['attempts']}), "
+             f"declutter {doc['declutter_rate']:.3f} ({doc['objects_cleared']}/{doc['objects_total']}), "
+             f"planned class lifted {on_class}/{doc['attempts']}, planning median "
+             f"{doc['planning_time_s']['median']:.2f} s, outcomes {doc['outcomes']}"]
+    if tried and "depth_noise_scale" in tried[0]:
+        cells = []
+        for lo, hi in SCALE_BINS:
+            group = [a for a in tried if lo <= a["depth_noise_scale"] < hi]
+            ok = sum(a["success"] for a in group)
+            rate = f"{ok / len(group):.2f}" if group else "-"
+            cells.append(f"[{lo:.2f}, {hi:.2f}): {rate} ({ok}/{len(group)})")
+        lines.append("  success by depth-noise scale: " + "  ".join(cells))
+    left = collections.Counter(label for a in attempts if a["reason"] == "no_grasp"
+                               for label in a.get("labels_left", []))
+    if left:
+        lines.append(f"  left when nothing was found: {dict(left)}")
+    return lines
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("results", nargs="+", type=Path, help="sim-trials --json files")
+    args = ap.parse_args()
+    for path in args.results:
+        if not path.exists() or path.suffix != ".json":
+            print(f"{path}: expected an existing sim-trials .json file", file=sys.stderr)
+            return 2
+        try:
+            print("\n".join(report(path)))
+        except (OSError, KeyError, json.JSONDecodeError) as e:
+            print(f"{path}: not a sim-trials result ({e})", file=sys.stderr)
+            return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
