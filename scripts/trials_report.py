@@ -16,12 +16,15 @@ import json
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from mrgpd.commands.common import sidecar_path  # noqa: E402 (the repository on the path first)
+
 SCALE_BINS = [(0.0, 0.97), (0.97, 0.99), (0.99, 1.01), (1.01, 1.03), (1.03, float("inf"))]
 
 
 def report(path: Path) -> list[str]:
     doc = json.loads(path.read_text())
-    attempts_path = path.with_name(path.name[:-len(".json")] + ".attempts.jsonl")
+    attempts_path = sidecar_path(path, ".attempts.jsonl")
     attempts = [json.loads(line) for line in attempts_path.read_text().splitlines() if line.strip()]
     tried = [a for a in attempts if a["reason"] != "no_grasp"]
     on_class = sum(1 for a in tried if a["success"] and a["label"] == a["planned_label"])

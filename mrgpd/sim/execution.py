@@ -122,10 +122,8 @@ def _trial(world, T_pre: np.ndarray, T_world_grasp: np.ndarray) -> Outcome:
             T_back[:3, 3] -= s.contact_backoff * approach
             _move(world, T_halt, T_back, stop_on="none")
     else:
-        if not _move(world, T_pre, T_world_grasp, stop_on="table"):
-            return Outcome(False, "collision_approach", touched=_touched(world),
-                           approach_short_m=_short(hand, T_world_grasp))
-        if np.linalg.norm(hand.pose()[:3, 3] - T_world_grasp[:3, 3]) > _BLOCKED_TOL:
+        if (not _move(world, T_pre, T_world_grasp, stop_on="table")
+                or np.linalg.norm(hand.pose()[:3, 3] - T_world_grasp[:3, 3]) > _BLOCKED_TOL):
             return Outcome(False, "collision_approach", touched=_touched(world),
                            approach_short_m=_short(hand, T_world_grasp))
     short = _short(hand, T_world_grasp)

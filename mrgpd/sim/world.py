@@ -63,6 +63,7 @@ class World:
         self.gripper = GripperGeometry.load(cfg.sim.gripper)
         self.object_set = load_object_set(cfg.sim.object_set)
         self.camera = Camera(cfg.camera)
+        self.last_depth_scale = 1.0  # the last view's whole-image depth noise factor (trial records only)
         self.client = BulletClient(connection_mode=pybullet.DIRECT)
         self._bodies: dict[int, _Body] = {}   # by instance id
         self._reset_physics()
@@ -288,7 +289,7 @@ class World:
         instances = np.zeros(seg.shape, np.uint16)
         for uid, iid in lut.items():
             instances[seg == uid] = iid
-        self.last_depth_scale = 1.0  # the noise's whole-image factor, for trial records only
+        self.last_depth_scale = 1.0
         if noise:
             depth, self.last_depth_scale = apply_depth_noise(depth, self.cfg.camera, self.rng)
         return RGBDFrame(color=color, depth_m=depth, intrinsics=self.camera.intrinsics,
