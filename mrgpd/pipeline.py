@@ -27,8 +27,9 @@ STAGES = ("segmentation", "cloud", "candidates", "descriptors", "scoring", "scre
 class PipelineResult:
     """What one run of the pipeline found, all in the world frame.
 
-    grasps: the best grasp per target, best first.  candidates: every scored candidate with
-    its target id (after screening when on).  objects: the object clouds the grasps are for.
+    grasps: the best grasp per target, best first.  grasps_depth_tolerant: (T,) bool, which of
+    them passed the depth-tolerance check (mrgpd.candidates.depth_tolerance; chosen first).
+    candidates: every scored candidate with its target id (after screening when on).  objects: the object clouds the grasps are for.
     masks: the segmentation (None for point-cloud input).  timing_s: seconds per stage + total.
     """
 
@@ -38,6 +39,7 @@ class PipelineResult:
     masks: InstanceMasks | None
     scene: ObjectCloud
     timing_s: dict = field(default_factory=dict)
+    grasps_depth_tolerant: np.ndarray | None = None
 
     def labels(self) -> dict[int, str]:
         return {o.instance_id: o.label for o in self.objects}
@@ -54,7 +56,7 @@ class GraspPipeline:
     """Composes the stages; `run(frame)` for RGB-D input, `run_cloud(points)` for a point cloud."""
 
     def __init__(self, cfg: Config, segmenter=None, scorer=None, gripper: GripperGeometry | None = None) -> None:
-        from .candidates import scene_candidates
+        from .candidates import scene_candidates, seeded_scene_geometry, tolerant_among_best
         from .descriptors.grasp_images import grasp_images_for
 
         import torch
@@ -68,6 +70,8 @@ class GraspPipeline:
         self._segmenter = segmenter  # built on first RGB-D input: point clouds do not need it
         self.scorer = scorer
         self._candidates = scene_candidates
+        self._scene_geometry = seeded_scene_geometry
+        self._tolerant = tolerant_among_best
         self._images = grasp_images_for
 
     @property
@@ -97,16 +101,19 @@ class GraspPipeline:
 
     def _grasp_objects(self, scene: ObjectCloud, objects: list[ObjectCloud], masks: InstanceMasks | None,
                        timing: dict, seed: int, camera_world: np.ndarray,
-                       approach_viewpoint: np.ndarray | None) -> tuple[GraspSet, GraspSet]:
+                       approach_viewpoint: np.ndarray | None) -> tuple[GraspSet, np.ndarray, GraspSet]:
         """Candidates on each object, screening (or nearest-object assignment), images and scores
-        of the survivors, then the best per target. `camera_world` (3,) is where the view was taken from (occlusion channels);
-        `approach_viewpoint` limits approach directions to a cone around the line of sight (None: any)."""
+        of the survivors, then the best per target, depth-tolerant ones first. `camera_world` (3,)
+        is where the view was taken from (occlusion channels); `approach_viewpoint` limits approach
+        directions to a cone around the line of sight and is where range errors run along (None:
+        any approach, no depth-tolerance check). Returns (best, its depth-tolerant flags, candidates)."""
         from .screening import assign_nearest_object, label_points, screen_candidates, select_best_per_target
 
         cfg = self.cfg
         t = time.perf_counter()
+        geometry = self._scene_geometry(scene.points, cfg.candidates, seed, approach_viewpoint)
         cands = self._candidates(objects, scene.points, self.gripper, cfg.candidates, seed, approach_viewpoint,
-                                 threads=cfg.runtime.threads, frame=scene.frame)
+                                 threads=cfg.runtime.threads, frame=scene.frame, scene=geometry)
         timing["candidates"] = time.perf_counter() - t
 
         # Screening first: it needs no scores, and the candidates it drops need no images.
@@ -134,9 +141,10 @@ class GraspPipeline:
         timing["scoring"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        best = select_best_per_target(cands)  # the best-scored survivor per target
+        tolerant = self._tolerant(cands, objects, geometry.collider, approach_viewpoint, self.gripper, cfg.candidates)
+        best, best_tolerant = select_best_per_target(cands, prefer=tolerant)  # the best survivor per target
         timing["screening"] += time.perf_counter() - t
-        return best, cands.sorted_by_score()
+        return best, best_tolerant, cands.sorted_by_score()
 
     def run(self, frame: RGBDFrame, target=None, seed: int | None = None) -> PipelineResult:
         """Grasps for an RGB-D frame (world frame). `target`: a class name or an ordered list of them."""
@@ -161,11 +169,12 @@ class GraspPipeline:
         timing["cloud"] = time.perf_counter() - t
         seed = self.cfg.candidates.seed if seed is None else seed
         camera_world = np.asarray(frame.T_world_camera)[:3, 3]
-        best, cands = self._grasp_objects(scene, objects, masks, timing, seed, camera_world, camera_world)
+        best, tolerant, cands = self._grasp_objects(scene, objects, masks, timing, seed, camera_world, camera_world)
         if target is not None and not isinstance(target, str):
-            best = _order_by_targets(best, objects, list(target))
+            order = _order_by_targets(best, objects, list(target))
+            best, tolerant = best[order], tolerant[order]
         timing["total"] = time.perf_counter() - t0
-        return PipelineResult(best, cands, objects, masks, scene, timing)
+        return PipelineResult(best, cands, objects, masks, scene, timing, tolerant)
 
     def run_cloud(self, points: np.ndarray, T_world_camera: np.ndarray | None = None, target=None,
                   seed: int | None = None) -> PipelineResult:
@@ -204,17 +213,17 @@ class GraspPipeline:
         timing["cloud"] = time.perf_counter() - t0 - timing["segmentation"]
         seed = self.cfg.candidates.seed if seed is None else seed
         camera_world = T_world_camera[:3, 3]
-        best, cands = self._grasp_objects(scene, objects, None, timing, seed, camera_world,
-                                          None if viewpoint is None else camera_world)
+        best, tolerant, cands = self._grasp_objects(scene, objects, None, timing, seed, camera_world,
+                                                    None if viewpoint is None else camera_world)
         timing["total"] = time.perf_counter() - t0
-        return PipelineResult(best, cands, objects, None, scene, timing)
+        return PipelineResult(best, cands, objects, None, scene, timing, tolerant)
 
 
-def _order_by_targets(best: GraspSet, objects: list[ObjectCloud], order: list[str]) -> GraspSet:
-    """Sort per-target grasps by the position of their class in `order`, then by score."""
+def _order_by_targets(best: GraspSet, objects: list[ObjectCloud], order: list[str]) -> np.ndarray:
+    """The order (T,) of per-target grasps by the position of their class in `order`, then by score."""
     label = {o.instance_id: o.label for o in objects}
     rank = np.array([order.index(label[int(i)]) for i in best.instance_ids], dtype=np.int64)
-    return best[np.lexsort((-best.scores, rank))]
+    return np.lexsort((-best.scores, rank))
 
 
 class GraspPlanner:

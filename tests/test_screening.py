@@ -59,9 +59,15 @@ def test_no_screening_assigns_nearest_object_and_best_per_target():
     g = make_set([grasp(0.0, score=0.2, iid=0), grasp(0.06, score=0.9, iid=0), grasp(0.005, score=0.5, iid=0)])
     g = assign_nearest_object(g, objects)
     np.testing.assert_array_equal(g.instance_ids, [1, 2, 1])
-    best = select_best_per_target(g)
+    best, preferred = select_best_per_target(g)
     np.testing.assert_array_equal(best.instance_ids, [2, 1])
     np.testing.assert_allclose(best.scores, [0.9, 0.5])
+    assert not preferred.any()
+    # A preferred (depth-tolerant) grasp goes first within its target and across targets.
+    best, preferred = select_best_per_target(g, prefer=np.array([True, False, False]))
+    np.testing.assert_array_equal(best.instance_ids, [1, 2])
+    np.testing.assert_allclose(best.scores, [0.2, 0.9])
+    np.testing.assert_array_equal(preferred, [True, False])
 
 
 def test_label_points_from_masks_and_empty_inputs():
@@ -71,4 +77,4 @@ def test_label_points_from_masks_and_empty_inputs():
     np.testing.assert_array_equal(label_points(np.array([6, 0, -1]), masks), [5, 0, 0])
     res = screen_candidates(GraspSet.empty(), np.zeros((0, 3)), np.zeros(0, int), GRIPPER, ScreeningConfig())
     assert res.keep.shape == (0,)
-    assert len(select_best_per_target(GraspSet.empty())) == 0
+    assert len(select_best_per_target(GraspSet.empty())[0]) == 0

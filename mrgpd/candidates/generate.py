@@ -142,21 +142,32 @@ def generate_candidates(cloud: ObjectCloud, scene_points: np.ndarray | None, gri
     return search_candidates(prepare_candidates(cloud, scene, cfg, rng, viewpoint), gripper, cfg, workers)
 
 
+def seeded_scene_geometry(scene_points: np.ndarray, cfg: CandidatesConfig, seed: int,
+                          viewpoint: np.ndarray | None = None) -> SceneGeometry:
+    """`scene_geometry` of (K,3) points with the table found from the first stream of `seed`:
+    the one `scene_candidates` uses for that seed."""
+    return scene_geometry(scene_points, cfg, np.random.default_rng(np.random.SeedSequence(int(seed)).spawn(1)[0]),
+                          viewpoint)
+
+
 def scene_candidates(objects: list[ObjectCloud], scene_points: np.ndarray, gripper: GripperGeometry,
                      cfg: CandidatesConfig, seed: int, viewpoint: np.ndarray | None = None,
-                     threads: int = 1, frame: str = "world") -> GraspSet:
+                     threads: int = 1, frame: str = "world", scene: SceneGeometry | None = None) -> GraspSet:
     """Candidates on every object of one scene, against the whole scene (K,3), in `frame`.
 
     The sample budget cfg.num_samples is the scene's (as GPD's), shared among the objects, at
     least cfg.min_samples_per_object each. The table is found once; each object draws its
     samples from its own stream of `seed` (SeedSequence children), so the result does not
     depend on `threads`, the number of objects searched at once (numpy and the KD-tree
-    release the GIL).
+    release the GIL). scene: `seeded_scene_geometry` of these points and seed, when the caller
+    needs it too (None: built here).
     """
     if not objects:
         return GraspSet.empty(frame)
+    # Stream 0 finds the table (seeded_scene_geometry), stream k + 1 samples object k.
     streams = [np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(len(objects) + 1)]
-    scene = scene_geometry(scene_points, cfg, streams[0], viewpoint)
+    if scene is None:
+        scene = seeded_scene_geometry(scene_points, cfg, seed, viewpoint)
     per_cfg = dataclasses.replace(cfg, num_samples=max(cfg.min_samples_per_object,
                                                        cfg.num_samples // len(objects)))
 

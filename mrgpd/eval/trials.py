@@ -88,7 +88,9 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
                        position=T_world_grasp[:3, 3].tolist(),
                        quaternion_xyzw=matrix_to_quat_xyzw(T_world_grasp[:3, :3]).tolist(),
                        touched=[labels.get(i, "table" if i == 0 else "") for i in outcome.touched],
-                       approach_short_m=outcome.to_dict()["approach_short_m"])
+                       approach_short_m=outcome.to_dict()["approach_short_m"],
+                       depth_tolerant=bool(result.grasps_depth_tolerant[0]),
+                       camera_position=np.asarray(frame.T_world_camera)[:3, 3].tolist())
             attempts.append(rec)
             failures = 0 if outcome.success else failures + 1
             k += 1

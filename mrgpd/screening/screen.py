@@ -147,13 +147,22 @@ def assign_nearest_object(grasps: GraspSet, objects: list[ObjectCloud]) -> Grasp
     return grasps.with_instance_ids(ids[np.argmin(d, axis=1)])
 
 
-def select_best_per_target(grasps: GraspSet, keep: np.ndarray | None = None) -> GraspSet:
-    """The best-scored kept grasp of each instance id, best first."""
+def select_best_per_target(grasps: GraspSet, keep: np.ndarray | None = None,
+                           prefer: np.ndarray | None = None) -> tuple[GraspSet, np.ndarray]:
+    """The best kept grasp of each instance id, best first, and whether each was a preferred one.
+
+    keep: (N,) bool, the grasps that may be chosen (None: all). prefer: (N,) bool, grasps chosen
+    before any other of their target and, across targets, ranked first (the depth-tolerant ones;
+    None: none); then by score. Returns (GraspSet, (T,) bool)."""
+    n = len(grasps)
+    prefer = np.zeros(n, bool) if prefer is None else np.asarray(prefer, bool)
     if keep is not None:
-        grasps = grasps[np.asarray(keep, bool)]
+        keep = np.asarray(keep, bool)
+        grasps, prefer = grasps[keep], prefer[keep]
     if len(grasps) == 0:
-        return grasps
-    order = np.argsort(-grasps.scores, kind="stable")
+        return grasps, np.zeros(0, bool)
+    order = np.lexsort((-grasps.scores, ~prefer))
     _, first = np.unique(grasps.instance_ids[order], return_index=True)
     best = order[first]
-    return grasps[best].sorted_by_score()
+    best = best[np.lexsort((-grasps.scores[best], ~prefer[best]))]
+    return grasps[best], prefer[best]

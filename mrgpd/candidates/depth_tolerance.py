@@ -1,0 +1,99 @@
+"""Which grasps survive the depth camera's range error.
+
+A depth camera's range error is largely one scale over the whole image (the benchmark's
+"gamma" noise draws one factor per view, standard deviation about 3 %): every point lies
+along its viewing ray at (s - 1) times its range from where it was seen. Seen from the
+hand, the true scene is then shifted along the line of sight through the grasp by up to
+`fraction` x range either way (about 1.8 cm at 0.6 m for 3 %).
+
+The part of that shift along the approach is taken up by the executor's guarded approach
+(it stops at the first contact and aims past the planned pose). The part across the
+approach moves the object sideways in the hand: along the finger height (2 cm on the
+Panda) it leaves the fingers on an edge, and along the closing direction a finger may
+come down on the object. So a grasp is *tolerant* when, with the hand shifted by that
+sideways part either way, (1) the open hand still comes in along its approach without
+touching the observed scene or the table, and (2) its closing region, fully open, still
+holds `min_points_closing` points of its target.
+
+The check is for the few best-scored candidates of each target (`tolerant_among_best`),
+batched over all of them: two shifted copies of each through the FCL collider.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..config import CandidatesConfig
+from ..gripper import GripperGeometry
+from ..types import GraspSet, ObjectCloud
+from .collision import SceneCollider
+from .local_frame import ball_pairs
+
+
+def sideways_view_shift(poses: np.ndarray, viewpoint: np.ndarray, fraction: float) -> np.ndarray:
+    """(N,3) the part across each grasp's approach of `fraction` x range along the line of
+    sight from `viewpoint` (3,) to the grasp centre; poses (N,4,4), all in one frame, metres."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    ray = poses[:, :3, 3] - np.asarray(viewpoint, dtype=np.float64).reshape(1, 3)   # range x unit ray
+    approach = poses[:, :3, 2]
+    along = np.einsum("ij,ij->i", ray, approach)[:, None] * approach
+    return fraction * (ray - along)
+
+
+def closing_region_counts(poses: np.ndarray, points: np.ndarray, gripper: GripperGeometry,
+                          tree: cKDTree | None = None) -> np.ndarray:
+    """(N,) how many of `points` (M,3) lie in the fully open closing region of each pose (N,4,4)."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    if len(poses) == 0 or len(points) == 0:
+        return np.zeros(len(poses), np.int64)
+    tree = cKDTree(points) if tree is None else tree
+    half = gripper.closing_region_half_extents()
+    owner, idx = ball_pairs(tree, poses[:, :3, 3], float(np.linalg.norm(half)))
+    local = np.einsum("pij,pi->pj", poses[owner, :3, :3], points[idx] - poses[owner, :3, 3])  # R^T (p - t)
+    inside = np.all(np.abs(local) <= half, axis=1)
+    return np.bincount(owner[inside], minlength=len(poses))
+
+
+def depth_tolerant(grasps: GraspSet, objects: list[ObjectCloud], collider: SceneCollider, viewpoint: np.ndarray,
+                   gripper: GripperGeometry, cfg: CandidatesConfig) -> np.ndarray:
+    """(N,) True where each grasp passes both tests of the module docstring at a range error of
+    cfg.depth_tolerance, its target being the object cloud with its instance id (a grasp whose
+    target is not among `objects` is not tolerant). All inputs in one frame (metres);
+    viewpoint: (3,) the camera position."""
+    n = len(grasps)
+    if n == 0:
+        return np.zeros(0, bool)
+    shift = sideways_view_shift(grasps.poses, viewpoint, cfg.depth_tolerance)
+    shifted = np.concatenate([grasps.poses, grasps.poses])
+    shifted[:n, :3, 3] += shift
+    shifted[n:, :3, 3] -= shift
+    ok = collider.approach_free(shifted, gripper, cfg.approach_distance)
+    ok = ok[:n] & ok[n:]
+    held = np.zeros(n, bool)
+    targets = np.r_[grasps.instance_ids, grasps.instance_ids]
+    for obj in objects:
+        rows = np.flatnonzero(targets == obj.instance_id)
+        if len(rows) == 0 or len(obj.points) == 0:
+            continue
+        counts = closing_region_counts(shifted[rows], np.asarray(obj.points, np.float64), gripper)
+        held_rows = np.zeros(2 * n, bool)
+        held_rows[rows] = counts >= cfg.min_points_closing
+        held |= held_rows[:n] & held_rows[n:]
+    return ok & held
+
+
+def tolerant_among_best(grasps: GraspSet, objects: list[ObjectCloud], collider: SceneCollider,
+                        viewpoint: np.ndarray | None, gripper: GripperGeometry, cfg: CandidatesConfig) -> np.ndarray:
+    """(N,) `depth_tolerant` for each target's cfg.depth_tolerance_top_k best-scored grasps, False
+    for the rest; all False when cfg.depth_tolerance is 0 or there is no viewpoint."""
+    n = len(grasps)
+    out = np.zeros(n, bool)
+    if n == 0 or cfg.depth_tolerance <= 0.0 or viewpoint is None:
+        return out
+    order = np.lexsort((-grasps.scores, grasps.instance_ids))   # by target, best first within each
+    ids_sorted = grasps.instance_ids[order]
+    first = np.r_[0, np.flatnonzero(np.diff(ids_sorted)) + 1]
+    rank = np.arange(n) - np.repeat(first, np.diff(np.r_[first, n]))
+    top = order[rank < cfg.depth_tolerance_top_k]
+    out[top] = depth_tolerant(grasps[top], objects, collider, viewpoint, gripper, cfg)
+    return out
