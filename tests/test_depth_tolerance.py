@@ -1,0 +1,75 @@
+"""Depth tolerance: which grasps survive a range error along the camera's line of sight."""
+import dataclasses
+
+import numpy as np
+
+from mrgpd.candidates import SceneCollider, depth_tolerant, tolerant_among_best
+from mrgpd.candidates.depth_tolerance import sideways_view_shift
+from mrgpd.config import CandidatesConfig
+from mrgpd.geometry import make_transform
+from mrgpd.gripper import GripperGeometry
+from mrgpd.types import GraspSet, ObjectCloud
+
+GRIPPER = GripperGeometry.load("panda")
+TABLE = np.array([0.0, 0.0, 1.0, 0.0])  # z = 0, normal up
+# The camera 0.6 m from the object, 60 degrees from vertical, on the -x side: its line of
+# sight to the object runs along +x and down.
+CAMERA = np.array([-0.6 * np.sin(np.radians(60)), 0.0, 0.6 * np.cos(np.radians(60))])
+# Top-down grasps (approach -z): columns x (finger height), y (closing), z (approach).
+R_CLOSE_ALONG_Y = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
+R_CLOSE_ALONG_X = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def thin_box():
+    """A solid 1 cm (x) by 3 cm (y) by 4 cm (z) box on the table, 2 mm grid."""
+    xs, ys, zs = np.arange(-0.005, 0.0051, 0.002), np.arange(-0.015, 0.0151, 0.002), np.arange(0.0, 0.0401, 0.002)
+    return np.stack(np.meshgrid(xs, ys, zs, indexing="ij"), -1).reshape(-1, 3)
+
+
+def two_grasps():
+    """The same top-down grasp on the box twice: closing across its 3 cm side (finger height
+    along the line of sight's sideways part) and across its 1 cm side."""
+    poses = np.stack([make_transform(R, [0.0, 0.0, 0.03]) for R in (R_CLOSE_ALONG_Y, R_CLOSE_ALONG_X)])
+    return GraspSet(poses, [0.03, 0.01], [0.9, 0.8], [1, 1])
+
+
+def test_sideways_shift_is_the_line_of_sight_across_the_approach():
+    grasps = two_grasps()
+    shift = sideways_view_shift(grasps.poses, CAMERA, 0.03)
+    # Approach is -z: the shift is the horizontal part of 3 % of the 0.6 m line of sight.
+    np.testing.assert_allclose(shift[:, 2], 0.0, atol=1e-12)
+    np.testing.assert_allclose(shift[:, 0], 0.03 * 0.6 * np.sin(np.radians(60)), rtol=0.01)
+
+
+def test_grasp_whose_fingers_would_slide_off_is_not_tolerant_one_across_it_is():
+    points = thin_box()
+    collider = SceneCollider(points, TABLE)
+    objects = [ObjectCloud(1, "box", points, None, np.full(len(points), -1))]
+    grasps = two_grasps()
+    cfg = CandidatesConfig()
+    # Without a range error both are good grasps: a free approach, the box between the fingers.
+    exact = depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, dataclasses.replace(cfg, depth_tolerance=0.0))
+    np.testing.assert_array_equal(exact, [True, True])
+    # At 3 %: moved 1.6 cm along its 2 cm finger height, the first leaves the 1 cm box outside
+    # its closing region; the second only moves the box along its 8 cm opening.
+    np.testing.assert_array_equal(depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg), [False, True])
+    # Only a target's top_k best-scored grasps are checked; off (0) or no viewpoint: none.
+    top1 = tolerant_among_best(grasps, objects, collider, CAMERA, GRIPPER, dataclasses.replace(cfg, depth_tolerance_top_k=1))
+    np.testing.assert_array_equal(top1, [False, False])
+    np.testing.assert_array_equal(tolerant_among_best(grasps, objects, collider, CAMERA, GRIPPER, cfg), [False, True])
+    assert not tolerant_among_best(grasps, objects, collider, None, GRIPPER, cfg).any()
+    assert tolerant_among_best(GraspSet.empty(), objects, collider, CAMERA, GRIPPER, cfg).shape == (0,)
+
+
+def test_grasp_that_a_shift_pushes_into_a_neighbour_is_not_tolerant():
+    box = thin_box()
+    # A neighbour 2.8 cm beyond the box along +x: the open fingers (closing along x, at +-4.5 cm)
+    # clear it as seen, but not with the scene 1.6 cm nearer along x.
+    neighbour = thin_box() + [0.058, 0.0, 0.0]
+    points = np.concatenate([box, neighbour])
+    collider = SceneCollider(points, TABLE)
+    objects = [ObjectCloud(1, "box", box, None, np.full(len(box), -1))]
+    grasps = two_grasps()[1:]
+    cfg = CandidatesConfig()
+    assert depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, dataclasses.replace(cfg, depth_tolerance=0.0))[0]
+    assert not depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg)[0]
