@@ -126,6 +126,8 @@ segmentation:
   cluster_voxel: 0.003
   cluster_density: 5
   cluster_min_points: 30
+  unexplained_clusters: true
+  unexplained_margin: 0.01
 screening:
   enabled: true
   iou_i: 0.7

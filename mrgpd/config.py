@@ -202,6 +202,10 @@ class SegmentationConfig:
     cluster_voxel: float = 0.003      # m, points are clustered as voxel centroids of this size
     cluster_density: int = 5          # DBSCAN min_points (voxels within cluster_eps)
     cluster_min_points: int = 30      # clusters with fewer points are dropped
+    # Points no mask holds become objects too (geometric.add_unexplained_clusters), when they lie
+    # farther than unexplained_margin from every masked object; not for kind "geometric".
+    unexplained_clusters: bool = True
+    unexplained_margin: float = 0.01  # m
 
 
 @dataclass

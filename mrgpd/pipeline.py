@@ -18,6 +18,7 @@ from .errors import InputError
 from .geometry import invert
 from .gripper import GripperGeometry
 from .perception import object_clouds, points_to_cloud, scene_cloud
+from .segmentation.geometric import add_unexplained_clusters
 from .types import GraspSet, InstanceMasks, ObjectCloud, RGBDFrame
 
 STAGES = ("segmentation", "cloud", "candidates", "descriptors", "scoring", "screening")
@@ -30,7 +31,8 @@ class PipelineResult:
     grasps: the best grasp per target, best first.  grasps_depth_tolerant: (T,) bool, which of
     them passed the depth-tolerance check (mrgpd.candidates.depth_tolerance; chosen first).
     candidates: every scored candidate with its target id (after screening when on).  objects: the object clouds the grasps are for.
-    masks: the segmentation (None for point-cloud input).  timing_s: seconds per stage + total.
+    masks: the segmentation (None for point-cloud input), the segmenter's masks followed by the
+    last `num_unexplained` ones, clusters no mask explained (geometric.add_unexplained_clusters).  timing_s: seconds per stage + total.
     """
 
     grasps: GraspSet
@@ -40,6 +42,15 @@ class PipelineResult:
     scene: ObjectCloud
     timing_s: dict = field(default_factory=dict)
     grasps_depth_tolerant: np.ndarray | None = None
+    num_unexplained: int = 0
+
+    def segmenter_masks(self) -> InstanceMasks | None:
+        """The segmenter's own masks, without the unexplained clusters added after it."""
+        if self.masks is None or self.num_unexplained == 0:
+            return self.masks
+        k = len(self.masks) - self.num_unexplained
+        return InstanceMasks(self.masks.masks[:k], self.masks.instance_ids[:k], self.masks.labels[:k],
+                             self.masks.scores[:k])
 
     def labels(self) -> dict[int, str]:
         return {o.instance_id: o.label for o in self.objects}
@@ -165,16 +176,19 @@ class GraspPipeline:
             timing["segmentation"] = time.perf_counter() - t0
             t = time.perf_counter()
             scene = scene_cloud(frame, self.cfg.perception)
+        seed = self.cfg.candidates.seed if seed is None else seed
+        num_found = len(masks)
+        if self.cfg.segmentation.unexplained_clusters and self.cfg.segmentation.kind != "geometric":
+            masks = add_unexplained_clusters(masks, scene, self.cfg.segmentation, frame.shape, seed)
         objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
         timing["cloud"] = time.perf_counter() - t
-        seed = self.cfg.candidates.seed if seed is None else seed
         camera_world = np.asarray(frame.T_world_camera)[:3, 3]
         best, tolerant, cands = self._grasp_objects(scene, objects, masks, timing, seed, camera_world, camera_world)
         if target is not None and not isinstance(target, str):
             order = _order_by_targets(best, objects, list(target))
             best, tolerant = best[order], tolerant[order]
         timing["total"] = time.perf_counter() - t0
-        return PipelineResult(best, cands, objects, masks, scene, timing, tolerant)
+        return PipelineResult(best, cands, objects, masks, scene, timing, tolerant, len(masks) - num_found)
 
     def run_cloud(self, points: np.ndarray, T_world_camera: np.ndarray | None = None, target=None,
                   seed: int | None = None) -> PipelineResult:

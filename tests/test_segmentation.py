@@ -377,3 +377,32 @@ def test_second_detection_of_one_object_is_dropped_and_a_neighbour_kept():
     probs[1, 0, 12:14, 2:12] = 0.8    # now 20 of its 110 pixels are its own
     assert len(detections_to_masks(det, ["bottle", "can"], 0.5, True, 0.0)) == 3
     assert len(detections_to_masks(det, ["bottle", "can"], 0.5, True, 0.5)) == 2
+
+
+def test_unexplained_clusters_find_the_object_a_segmenter_missed():
+    from mrgpd.perception import scene_cloud
+    from mrgpd.segmentation.geometric import add_unexplained_clusters
+
+    frame = io.read_scene(FIXTURES / "scene_packed")
+    cfg = Config()
+    scene = scene_cloud(frame, cfg.perception)
+    gt = OracleSegmenter().segment(frame)
+    # Every object masked: nothing is left to explain.
+    assert add_unexplained_clusters(gt, scene, cfg.segmentation, frame.shape) is gt
+    for k in range(len(gt)):
+        keep = np.arange(len(gt)) != k
+        missed = InstanceMasks(gt.masks[keep], gt.instance_ids[keep], [gt.labels[i] for i in np.flatnonzero(keep)],
+                               gt.scores[keep])
+        out = add_unexplained_clusters(missed, scene, cfg.segmentation, frame.shape)
+        added = slice(len(missed), len(out))
+        assert len(out) > len(missed) and set(out.labels[added]) == {"object"} and not out.scores[added].any()
+        assert not set(out.instance_ids[added]) & set(missed.instance_ids)
+        new, truth = out.masks[added], gt.masks[k]
+        assert not (new & missed.masks.any(axis=0)).any()  # never takes another mask's pixels
+        # Each cluster's pixels (voxel pixels, dilated) lie mostly on the missed object, and
+        # together they cover most of it (a mug's handle may come out as a cluster of its own).
+        assert np.all((new & truth).sum(axis=(1, 2)) > 0.8 * new.sum(axis=(1, 2)))
+        assert (new.any(axis=0) & truth).sum() > 0.8 * truth.sum()
+    # No masks at all: the clusters are the objects, the table is none of them.
+    none = add_unexplained_clusters(InstanceMasks.empty(*frame.shape), scene, cfg.segmentation, frame.shape)
+    assert len(none) >= 1 and (none.masks.any(axis=0) & gt.masks.any(axis=0)).sum() > 0.8 * none.masks.sum()

@@ -120,7 +120,8 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
         if frame.instances is not None:
             labels = {o.instance_id: o.label for o in frame.objects}
             gts.append(InstanceMasks.from_id_image(frame.instances, labels))
-            preds.append(result.masks if result.masks is not None else InstanceMasks.empty(*frame.depth_m.shape))
+            masks = result.segmenter_masks()  # the network's masks: the metrics are of the segmenter
+            preds.append(masks if masks is not None else InstanceMasks.empty(*frame.depth_m.shape))
             class_names.update(labels.values())
         if frame.objects:
             truth = scene_ground_truth(frame.objects, np.random.default_rng(0))

@@ -1,5 +1,10 @@
 """The geometric segmenter: table-plane removal + Euclidean clustering (no colour, no classes).
 
+It also completes another segmenter's masks (`add_unexplained_clusters`): scene points that
+no mask holds and that lie away from every masked object are clustered the same way, and
+each cluster becomes one more instance, labelled "object". An object the Mask R-CNN missed
+is then still grasped, instead of ending a clutter-removal round with "nothing found".
+
 For depth frames and for bare point clouds (CONTRACTS section 2: `.pcd`/`.ply` input is
 never segmented by Mask R-CNN). The table is the dominant plane, found by RANSAC; what
 lies above it is clustered with Open3D's DBSCAN (Euclidean clustering with a density
@@ -17,7 +22,7 @@ import numpy as np
 from ..config import Config, SegmentationConfig
 from ..geometry import transform_points
 from ..perception import crop_workspace, depth_to_points, fit_plane_ransac
-from ..types import InstanceMasks, RGBDFrame
+from ..types import InstanceMasks, ObjectCloud, RGBDFrame
 
 RANSAC_HYPOTHESES = 256
 RANSAC_EVAL_POINTS = 4000       # inliers are counted on a random subset of this size
@@ -114,3 +119,53 @@ class GeometricSegmenter:
         on = labels >= 0
         ids[pixel_index[inside][on]] = labels[on] + 1
         return InstanceMasks.from_id_image(ids.reshape(H, W))
+
+
+UNEXPLAINED_LABEL = "object"
+
+
+def add_unexplained_clusters(masks: InstanceMasks, scene: ObjectCloud, cfg: SegmentationConfig,
+                             shape: tuple[int, int], seed: int = 0) -> InstanceMasks:
+    """`masks` plus one mask (label "object", score 0) per cluster of the scene points that no
+    mask holds and that lie more than cfg.unexplained_margin from every masked point (mask
+    borders and a half-masked object's other side are not new objects). The table is found
+    and removed by RANSAC as in `cluster_cloud`; clusters need cfg.cluster_min_points points.
+
+    scene: the world-frame scene cloud (z up) with each point's pixel index in an image of
+    `shape` (H,W). A new mask holds its points' pixels and their 8 neighbours that no other
+    mask holds. Returns `masks` itself when nothing is unexplained.
+    """
+    from scipy.spatial import cKDTree
+    import cv2
+
+    H, W = shape
+    if len(scene) == 0:
+        return masks
+    covered = masks.masks.reshape(len(masks), -1).any(axis=0) if len(masks) else np.zeros(H * W, bool)
+    pix = scene.pixel_index
+    masked = (pix >= 0) & covered[np.maximum(pix, 0)]
+    free = np.flatnonzero(~masked)
+    if len(free) < cfg.cluster_min_points:
+        return masks
+    if masked.any():
+        # The masked objects' points, away from the table: those lying on it are its points.
+        plane = fit_table_plane(scene.points, cfg.plane_distance, np.random.default_rng(seed), np.array([0.0, 0.0, 1.0]))
+        obj = masked if plane is None else masked & (scene.points @ plane[0] + plane[1] > cfg.plane_distance)
+        if obj.any():
+            d, _ = cKDTree(scene.points[obj]).query(scene.points[free], distance_upper_bound=cfg.unexplained_margin)
+            free = free[~np.isfinite(d)]
+    labels = cluster_cloud(scene.points[free], cfg, up=np.array([0.0, 0.0, 1.0]), seed=seed)
+    if labels.max(initial=-1) < 0:
+        return masks
+    next_id = int(masks.instance_ids.max(initial=0)) + 1
+    kernel = np.ones((3, 3), np.uint8)
+    new = []
+    for k in range(int(labels.max()) + 1):
+        px = pix[free[labels == k]]
+        m = np.zeros(H * W, np.uint8)
+        m[px[px >= 0]] = 1
+        m = cv2.dilate(m.reshape(H, W), kernel).reshape(-1).astype(bool) & ~covered
+        new.append(m.reshape(H, W))
+    ids = np.r_[masks.instance_ids, np.arange(next_id, next_id + len(new))]
+    return InstanceMasks(np.concatenate([masks.masks, np.stack(new)]), ids,
+                         list(masks.labels) + [UNEXPLAINED_LABEL] * len(new), np.r_[masks.scores, np.zeros(len(new))])
