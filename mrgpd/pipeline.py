@@ -30,9 +30,11 @@ class PipelineResult:
 
     grasps: the best grasp per target, best first.  grasps_depth_tolerant: (T,) bool, which of
     them passed the depth-tolerance check (mrgpd.candidates.depth_tolerance; chosen first).
-    candidates: every scored candidate with its target id (after screening when on).  objects: the object clouds the grasps are for.
-    masks: the segmentation (None for point-cloud input), the segmenter's masks followed by the
-    last `num_unexplained` ones, clusters no mask explained (geometric.add_unexplained_clusters).  timing_s: seconds per stage + total.
+    candidates: every scored candidate with its target id (after screening when on).
+    objects: the object clouds the grasps are for.  masks: the segmentation (None for
+    point-cloud input): the segmenter's masks, then the last `num_unexplained` ones, clusters
+    that no mask explained (segmentation.geometric.add_unexplained_clusters; made in the
+    "cloud" stage).  timing_s: seconds per stage + total.
     """
 
     grasps: GraspSet
@@ -185,7 +187,7 @@ class GraspPipeline:
         camera_world = np.asarray(frame.T_world_camera)[:3, 3]
         best, tolerant, cands = self._grasp_objects(scene, objects, masks, timing, seed, camera_world, camera_world)
         if target is not None and not isinstance(target, str):
-            order = _order_by_targets(best, objects, list(target))
+            order = _order_by_targets(best, tolerant, objects, list(target))
             best, tolerant = best[order], tolerant[order]
         timing["total"] = time.perf_counter() - t0
         return PipelineResult(best, cands, objects, masks, scene, timing, tolerant, len(masks) - num_found)
@@ -233,11 +235,12 @@ class GraspPipeline:
         return PipelineResult(best, cands, objects, None, scene, timing, tolerant)
 
 
-def _order_by_targets(best: GraspSet, objects: list[ObjectCloud], order: list[str]) -> np.ndarray:
-    """The order (T,) of per-target grasps by the position of their class in `order`, then by score."""
+def _order_by_targets(best: GraspSet, tolerant: np.ndarray, objects: list[ObjectCloud], order: list[str]) -> np.ndarray:
+    """The order (T,) of per-target grasps by the position of their class in `order`, then
+    depth-tolerant first, then by score."""
     label = {o.instance_id: o.label for o in objects}
     rank = np.array([order.index(label[int(i)]) for i in best.instance_ids], dtype=np.int64)
-    return np.lexsort((-best.scores, rank))
+    return np.lexsort((-best.scores, ~np.asarray(tolerant, bool), rank))
 
 
 class GraspPlanner:

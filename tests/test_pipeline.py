@@ -24,7 +24,12 @@ def test_pipeline_gives_one_grasp_per_object_in_world_frame(pipeline):
     r = pipeline.run(frame)
     ids = sorted(int(i) for i in r.grasps.instance_ids)
     assert ids == sorted(o.instance_id for o in frame.objects)
-    assert np.all(np.diff(r.grasps.scores) <= 0)
+    # Best first: the depth-tolerant grasps, then the rest, each by score.
+    tolerant = r.grasps_depth_tolerant
+    assert tolerant.shape == (len(r.grasps),) and tolerant.any()
+    assert np.all(np.diff(tolerant.astype(int)) <= 0)
+    for group in (tolerant, ~tolerant):
+        assert np.all(np.diff(r.grasps.scores[group]) <= 0)
     # Each chosen grasp's centre lies on or near its object's true position, above the table.
     poses = {o.instance_id: o.T_world_object for o in frame.objects}
     for i, p in zip(r.grasps.instance_ids, r.grasps.positions):
@@ -131,6 +136,7 @@ def test_sim_trials_one_round(tmp_path):
             assert len(r["labels_left"]) == r["objects_left"]
         else:
             assert len(r["quaternion_xyzw"]) == 4 and isinstance(r["touched"], list)
+            assert isinstance(r["depth_tolerant"], bool) and len(r["camera_position"]) == 3
             assert r["reason"] == "collision_pregrasp" or r["approach_short_m"] is not None
     # The README's reading of a run: its row and its success by depth-noise scale.
     import subprocess
