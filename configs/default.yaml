@@ -88,7 +88,7 @@ candidates:
   contact_thresh: 0.003
   seed: 0
   min_samples_per_object: 60
-  depth_tolerance: 0.03
+  depth_tolerance: 0.05
   depth_tolerance_top_k: 32
 descriptors:
   image_size: 60

@@ -141,10 +141,10 @@ class CandidatesConfig:
     seed: int = 0
     min_samples_per_object: int = 60  # the pipeline shares num_samples among objects, at least this each
     # The depth camera's range error as a fraction of the range (one scale per view, as the
-    # benchmark's Gamma noise; see mrgpd.candidates.depth_tolerance). Among each target's
+    # benchmark's Gamma noise, sd 3 %: 5 % is 1.6 sd; see mrgpd.candidates.depth_tolerance). Among each target's
     # depth_tolerance_top_k best-scored candidates, those that survive the scene shifted that far
     # along the line of sight either way are chosen first. 0: off.
-    depth_tolerance: float = 0.03
+    depth_tolerance: float = 0.05
     depth_tolerance_top_k: int = 32
 
 

@@ -11,12 +11,13 @@ The part of that shift along the approach is taken up by the executor's guarded 
 approach moves the object sideways in the hand: along the finger height (2 cm on the
 Panda) it leaves the fingers on an edge, and along the closing direction a finger may
 come down on the object. So a grasp is *tolerant* when, with the hand shifted by that
-sideways part either way, (1) the open hand still comes in along its approach without
+sideways part by any amount up to it either way, (1) the open hand still comes in along its approach without
 touching the observed scene or the table, and (2) its closing region, fully open, still
 holds `min_points_closing` points of its target.
 
 The check is for the few best-scored candidates of each target (`tolerant_among_best`),
-batched over all of them: two shifted copies of each through the FCL collider.
+batched over all of them: shifted copies of each, in steps no longer than a finger's
+thickness out to the full error either way, through the FCL collider.
 """
 from __future__ import annotations
 
@@ -56,29 +57,31 @@ def closing_region_counts(poses: np.ndarray, points: np.ndarray, gripper: Grippe
 
 def depth_tolerant(grasps: GraspSet, objects: list[ObjectCloud], collider: SceneCollider, viewpoint: np.ndarray,
                    gripper: GripperGeometry, cfg: CandidatesConfig) -> np.ndarray:
-    """(N,) True where each grasp passes both tests of the module docstring at a range error of
-    cfg.depth_tolerance, its target being the object cloud with its instance id (a grasp whose
-    target is not among `objects` is not tolerant). All inputs in one frame (metres);
-    viewpoint: (3,) the camera position."""
+    """(N,) True where each grasp passes both tests of the module docstring at every range error
+    up to cfg.depth_tolerance either way, its target being the object cloud with its instance id
+    (a grasp whose target is not among `objects` is not tolerant). All inputs in one frame
+    (metres); viewpoint: (3,) the camera position.
+
+    The shifts are checked in steps of at most a finger's thickness, so that no obstacle
+    thinner than a finger lies between two checked positions unseen."""
     n = len(grasps)
     if n == 0:
         return np.zeros(0, bool)
     shift = sideways_view_shift(grasps.poses, viewpoint, cfg.depth_tolerance)
-    shifted = np.concatenate([grasps.poses, grasps.poses])
-    shifted[:n, :3, 3] += shift
-    shifted[n:, :3, 3] -= shift
-    ok = collider.approach_free(shifted, gripper, cfg.approach_distance)
-    ok = ok[:n] & ok[n:]
+    steps = max(1, int(np.ceil(np.linalg.norm(shift, axis=1).max() / gripper.finger_thickness)))
+    factors = np.concatenate([np.arange(1, steps + 1), -np.arange(1, steps + 1)]) / steps   # (K,)
+    K = len(factors)
+    shifted = np.tile(grasps.poses, (K, 1, 1))                                              # (K*N,4,4), copy k at rows k*N..
+    shifted[:, :3, 3] += (factors[:, None, None] * shift[None]).reshape(-1, 3)
+    ok = collider.approach_free(shifted, gripper, cfg.approach_distance).reshape(K, n).all(axis=0)
     held = np.zeros(n, bool)
-    targets = np.r_[grasps.instance_ids, grasps.instance_ids]
     for obj in objects:
-        rows = np.flatnonzero(targets == obj.instance_id)
+        rows = np.flatnonzero(grasps.instance_ids == obj.instance_id)
         if len(rows) == 0 or len(obj.points) == 0:
             continue
-        counts = closing_region_counts(shifted[rows], np.asarray(obj.points, np.float64), gripper)
-        held_rows = np.zeros(2 * n, bool)
-        held_rows[rows] = counts >= cfg.min_points_closing
-        held |= held_rows[:n] & held_rows[n:]
+        copies = (np.arange(K)[:, None] * n + rows[None]).reshape(-1)
+        counts = closing_region_counts(shifted[copies], np.asarray(obj.points, np.float64), gripper)
+        held[rows] = (counts.reshape(K, len(rows)) >= cfg.min_points_closing).all(axis=0)
     return ok & held
 
 
