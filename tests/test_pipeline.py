@@ -66,6 +66,34 @@ def test_target_and_order(pipeline):
     assert got == sorted(got, key=order.index)
 
 
+def test_an_object_the_segmenter_missed_is_still_grasped():
+    """A segmenter that misses the bottle: its points become an "object" instance, which gets a
+    grasp; the segmenter's own masks are still told apart (evaluate scores those)."""
+    from mrgpd.segmentation.oracle import OracleSegmenter
+    from mrgpd.types import InstanceMasks
+
+    class MissesTheBottle(OracleSegmenter):
+        def segment(self, frame):
+            m = super().segment(frame)
+            keep = [k for k, label in enumerate(m.labels) if label != "bottle"]
+            return InstanceMasks(m.masks[keep], m.instance_ids[keep], [m.labels[k] for k in keep], m.scores[keep])
+
+    frame = io.read_scene(FIXTURE)
+    bottle = next(o for o in frame.objects if o.label == "bottle")
+    r = GraspPipeline(load_config(None, FAST), segmenter=MissesTheBottle()).run(frame)
+    assert r.num_unexplained >= 1 and "bottle" not in r.segmenter_masks().labels
+    assert len(r.segmenter_masks()) == len(frame.objects) - 1
+    found = [o for o in r.objects if o.label == "object"]
+    on_bottle = (frame.instances.reshape(-1) == bottle.instance_id)
+    assert found and max(on_bottle[o.pixel_index].mean() for o in found) > 0.9
+    chosen = {r.labels()[int(i)] for i in r.grasps.instance_ids}
+    assert "object" in chosen
+    # Off: the bottle is simply not there.
+    cfg = load_config(None, FAST + ["segmentation.unexplained_clusters=false"])
+    r = GraspPipeline(cfg, segmenter=MissesTheBottle()).run(frame)
+    assert r.num_unexplained == 0 and "object" not in {o.label for o in r.objects}
+
+
 def test_planner_api_camera_frame(pipeline):
     frame = io.read_scene(FIXTURE)
     planner = GraspPlanner(load_config(None, FAST))
