@@ -73,3 +73,34 @@ def test_grasp_that_a_shift_pushes_into_a_neighbour_is_not_tolerant():
     cfg = CandidatesConfig()
     assert depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, dataclasses.replace(cfg, depth_tolerance=0.0))[0]
     assert not depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg)[0]
+
+
+def test_checking_in_rank_blocks_chooses_what_checking_all_would():
+    """Many grasps over the box at random yaws and offsets, two targets: the blockwise check
+    marks, per target, the same best tolerant grasp as the check of all top_k."""
+    from mrgpd.screening import select_best_per_target
+
+    rng = np.random.default_rng(0)
+    box = thin_box()
+    other = thin_box() + [0.0, 0.12, 0.0]
+    points = np.concatenate([box, other])
+    collider = SceneCollider(points, TABLE)
+    objects = [ObjectCloud(1, "a", box, None, np.full(len(box), -1)), ObjectCloud(2, "b", other, None, np.full(len(other), -1))]
+    poses, ids = [], []
+    for k in range(80):
+        yaw = rng.uniform(0, np.pi)
+        c, s = np.cos(yaw), np.sin(yaw)
+        R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]) @ R_CLOSE_ALONG_Y
+        iid = 1 + k % 2
+        centre = np.array([0.0, 0.12 * (iid - 1), 0.03]) + rng.uniform(-0.004, 0.004, 3) * [1, 1, 0]
+        poses.append(make_transform(R, centre))
+        ids.append(iid)
+    grasps = GraspSet(np.stack(poses), np.full(80, 0.03), rng.uniform(0, 1, 80), ids)
+    cfg = CandidatesConfig(depth_tolerance=0.03, depth_tolerance_top_k=40)
+    blockwise = tolerant_among_best(grasps, objects, collider, CAMERA, GRIPPER, cfg)
+    full = depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg)
+    assert full.any() and (~full).any() and not (blockwise & ~full).any()
+    a, fa = select_best_per_target(grasps, prefer=blockwise)
+    b, fb = select_best_per_target(grasps, prefer=full)
+    np.testing.assert_array_equal(a.poses, b.poses)
+    np.testing.assert_array_equal(fa, fb)

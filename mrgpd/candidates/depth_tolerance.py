@@ -73,7 +73,6 @@ def depth_tolerant(grasps: GraspSet, objects: list[ObjectCloud], collider: Scene
     K = len(factors)
     shifted = np.tile(grasps.poses, (K, 1, 1))                                              # (K*N,4,4), copy k at rows k*N..
     shifted[:, :3, 3] += (factors[:, None, None] * shift[None]).reshape(-1, 3)
-    ok = collider.approach_free(shifted, gripper, cfg.approach_distance).reshape(K, n).all(axis=0)
     held = np.zeros(n, bool)
     for obj in objects:
         rows = np.flatnonzero(grasps.instance_ids == obj.instance_id)
@@ -82,13 +81,24 @@ def depth_tolerant(grasps: GraspSet, objects: list[ObjectCloud], collider: Scene
         copies = (np.arange(K)[:, None] * n + rows[None]).reshape(-1)
         counts = closing_region_counts(shifted[copies], np.asarray(obj.points, np.float64), gripper)
         held[rows] = (counts.reshape(K, len(rows)) >= cfg.min_points_closing).all(axis=0)
-    return ok & held
+    # The collision check, the costly part, only for the grasps that still hold their target.
+    rows = np.flatnonzero(held)
+    if len(rows):
+        copies = (np.arange(K)[:, None] * n + rows[None]).reshape(-1)
+        free = collider.approach_free(shifted[copies], gripper, cfg.approach_distance).reshape(K, len(rows))
+        held[rows] = free.all(axis=0)
+    return held
 
 
 def tolerant_among_best(grasps: GraspSet, objects: list[ObjectCloud], collider: SceneCollider,
                         viewpoint: np.ndarray | None, gripper: GripperGeometry, cfg: CandidatesConfig) -> np.ndarray:
-    """(N,) `depth_tolerant` for each target's cfg.depth_tolerance_top_k best-scored grasps, False
-    for the rest; all False when cfg.depth_tolerance is 0 or there is no viewpoint."""
+    """(N,) True for depth-tolerant grasps among each target's cfg.depth_tolerance_top_k
+    best-scored ones, such that the best-scored tolerant grasp of every target that has one is
+    marked; all False when cfg.depth_tolerance is 0 or there is no viewpoint.
+
+    A target's grasps are checked best first in widening rank blocks (4, 12, top_k), stopping
+    at the first block that holds a tolerant one: the grasp chosen is the one a check of all
+    top_k would choose, at a fraction of its cost. Grasps left unchecked are False."""
     n = len(grasps)
     out = np.zeros(n, bool)
     if n == 0 or cfg.depth_tolerance <= 0.0 or viewpoint is None:
@@ -96,7 +106,17 @@ def tolerant_among_best(grasps: GraspSet, objects: list[ObjectCloud], collider: 
     order = np.lexsort((-grasps.scores, grasps.instance_ids))   # by target, best first within each
     ids_sorted = grasps.instance_ids[order]
     first = np.r_[0, np.flatnonzero(np.diff(ids_sorted)) + 1]
-    rank = np.arange(n) - np.repeat(first, np.diff(np.r_[first, n]))
-    top = order[rank < cfg.depth_tolerance_top_k]
-    out[top] = depth_tolerant(grasps[top], objects, collider, viewpoint, gripper, cfg)
+    target_of = np.repeat(np.arange(len(first)), np.diff(np.r_[first, n]))
+    rank = np.arange(n) - first[target_of]
+    open_target = np.ones(len(first), bool)
+    lo = 0
+    for hi in sorted({min(b, cfg.depth_tolerance_top_k) for b in (4, 12, cfg.depth_tolerance_top_k)}):
+        block = (rank >= lo) & (rank < hi) & open_target[target_of]
+        if block.any():
+            rows = order[block]
+            out[rows] = depth_tolerant(grasps[rows], objects, collider, viewpoint, gripper, cfg)
+            found = np.zeros(len(first), bool)
+            found[target_of[block][out[rows]]] = True
+            open_target &= ~found
+        lo = hi
     return out
