@@ -5,8 +5,10 @@
 For each `--json` file (and the `.attempts.jsonl` beside it) it prints the README's row
 (success rate, declutter rate, planned class lifted, planning median, outcomes) and the
 success of the attempts binned by `depth_noise_scale`, the simulated camera's whole-image
-depth factor for the view planned on (the planner never sees it), with the objects left
-when a round ended on "nothing found".
+depth factor for the view planned on (the planner never sees it), the success of the chosen
+grasps that passed the depth-tolerance check and of those that did not, how many grasps went
+to unexplained clusters (label "object"), and the objects left when a round ended on
+"nothing found".
 """
 from __future__ import annotations
 
@@ -40,6 +42,16 @@ def report(path: Path) -> list[str]:
             rate = f"{ok / len(group):.2f}" if group else "-"
             cells.append(f"[{lo:.2f}, {hi:.2f}): {rate} ({ok}/{len(group)})")
         lines.append("  success by depth-noise scale: " + "  ".join(cells))
+    if tried and "depth_tolerant" in tried[0]:
+        parts = []
+        for name, flag in (("depth-tolerant", True), ("not tolerant", False)):
+            group = [a for a in tried if a["depth_tolerant"] == flag]
+            ok = sum(a["success"] for a in group)
+            parts.append(f"{name} {len(group)}, success {ok / len(group):.2f}" if group else f"{name} 0")
+        unexplained = [a for a in tried if a["planned_label"] == "object"]
+        parts.append(f"aimed at unexplained clusters {len(unexplained)}, "
+                     f"success {sum(a['success'] for a in unexplained)}")
+        lines.append("  chosen grasps: " + "; ".join(parts))
     left = collections.Counter(label for a in attempts if a["reason"] == "no_grasp"
                                for label in a.get("labels_left", []))
     if left:
