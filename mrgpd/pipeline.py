@@ -154,7 +154,8 @@ class GraspPipeline:
         timing["scoring"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        tolerant = self._tolerant(cands, objects, geometry.collider, approach_viewpoint, self.gripper, cfg.candidates)
+        tolerant = self._tolerant(cands, objects, geometry.collider, approach_viewpoint, self.gripper, cfg.candidates,
+                                  threads=cfg.runtime.threads)
         best, best_tolerant = select_best_per_target(cands, prefer=tolerant)  # the best survivor per target
         timing["screening"] += time.perf_counter() - t
         return best, best_tolerant, cands.sorted_by_score()

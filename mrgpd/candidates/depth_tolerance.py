@@ -42,17 +42,29 @@ def sideways_view_shift(poses: np.ndarray, viewpoint: np.ndarray, fraction: floa
 
 
 def closing_region_counts(poses: np.ndarray, points: np.ndarray, gripper: GripperGeometry,
-                          tree: cKDTree | None = None) -> np.ndarray:
-    """(N,) how many of `points` (M,3) lie in the fully open closing region of each pose (N,4,4)."""
+                          offsets: np.ndarray | None = None, tree: cKDTree | None = None) -> np.ndarray:
+    """(K,N) how many of `points` (M,3) lie in the fully open closing region of each pose
+    (N,4,4) moved by each of `offsets` (K,N,3), in the poses' frame (None: unmoved, K = 1).
+
+    One neighbour query per pose serves every offset: the points are taken into the grasp
+    frame once, and each offset moves the box there."""
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
-    if len(poses) == 0 or len(points) == 0:
-        return np.zeros(len(poses), np.int64)
+    offsets = np.zeros((1,) + poses[:, :3, 3].shape) if offsets is None else np.asarray(offsets, np.float64)
+    K, N = offsets.shape[:2]
+    if N == 0 or len(points) == 0:
+        return np.zeros((K, N), np.int64)
     tree = cKDTree(points) if tree is None else tree
     half = gripper.closing_region_half_extents()
-    owner, idx = ball_pairs(tree, poses[:, :3, 3], float(np.linalg.norm(half)))
-    local = np.einsum("pij,pi->pj", poses[owner, :3, :3], points[idx] - poses[owner, :3, 3])  # R^T (p - t)
-    inside = np.all(np.abs(local) <= half, axis=1)
-    return np.bincount(owner[inside], minlength=len(poses))
+    reach = float(np.linalg.norm(half)) + float(np.linalg.norm(offsets, axis=2).max())
+    owner, idx = ball_pairs(tree, poses[:, :3, 3], reach)
+    R = poses[:, :3, :3]
+    local = np.einsum("pij,pi->pj", R[owner], points[idx] - poses[owner, :3, 3])  # R^T (p - t)
+    offsets_local = np.einsum("nij,kni->knj", R, offsets)                           # R^T offset
+    counts = np.empty((K, N), np.int64)
+    for k in range(K):  # K is a handful of shifts
+        inside = np.all(np.abs(local - offsets_local[k, owner]) <= half, axis=1)
+        counts[k] = np.bincount(owner[inside], minlength=N)
+    return counts
 
 
 def depth_tolerant(grasps: GraspSet, objects: list[ObjectCloud], collider: SceneCollider, viewpoint: np.ndarray,
@@ -68,37 +80,44 @@ def depth_tolerant(grasps: GraspSet, objects: list[ObjectCloud], collider: Scene
     if n == 0:
         return np.zeros(0, bool)
     shift = sideways_view_shift(grasps.poses, viewpoint, cfg.depth_tolerance)
-    steps = max(1, int(np.ceil(np.linalg.norm(shift, axis=1).max() / gripper.finger_thickness)))
-    factors = np.concatenate([np.arange(1, steps + 1), -np.arange(1, steps + 1)]) / steps   # (K,)
-    K = len(factors)
-    shifted = np.tile(grasps.poses, (K, 1, 1))                                              # (K*N,4,4), copy k at rows k*N..
-    shifted[:, :3, 3] += (factors[:, None, None] * shift[None]).reshape(-1, 3)
+    # Each grasp's own steps (so that its verdict does not depend on the batch it came in),
+    # the shorter lists padded with their last, full shift.
+    steps = np.maximum(1, np.ceil(np.linalg.norm(shift, axis=1) / gripper.finger_thickness)).astype(np.int64)
+    k = np.arange(1, int(steps.max()) + 1)[:, None]
+    factors = np.minimum(k, steps[None]) / steps[None]                                     # (S,N) in (0, 1]
+    offsets = np.concatenate([factors, -factors])[:, :, None] * shift[None]                # (K,N,3), K = 2S
+    K = len(offsets)
     held = np.zeros(n, bool)
     for obj in objects:
         rows = np.flatnonzero(grasps.instance_ids == obj.instance_id)
         if len(rows) == 0 or len(obj.points) == 0:
             continue
-        copies = (np.arange(K)[:, None] * n + rows[None]).reshape(-1)
-        counts = closing_region_counts(shifted[copies], np.asarray(obj.points, np.float64), gripper)
-        held[rows] = (counts.reshape(K, len(rows)) >= cfg.min_points_closing).all(axis=0)
+        counts = closing_region_counts(grasps.poses[rows], np.asarray(obj.points, np.float64), gripper,
+                                       offsets[:, rows])
+        held[rows] = (counts >= cfg.min_points_closing).all(axis=0)
     # The collision check, the costly part, only for the grasps that still hold their target.
     rows = np.flatnonzero(held)
     if len(rows):
-        copies = (np.arange(K)[:, None] * n + rows[None]).reshape(-1)
-        free = collider.approach_free(shifted[copies], gripper, cfg.approach_distance).reshape(K, len(rows))
+        shifted = np.tile(grasps.poses[rows], (K, 1, 1))                                   # copy k at rows k*R..
+        shifted[:, :3, 3] += offsets[:, rows].reshape(-1, 3)
+        free = collider.approach_free(shifted, gripper, cfg.approach_distance).reshape(K, len(rows))
         held[rows] = free.all(axis=0)
     return held
 
 
 def tolerant_among_best(grasps: GraspSet, objects: list[ObjectCloud], collider: SceneCollider,
-                        viewpoint: np.ndarray | None, gripper: GripperGeometry, cfg: CandidatesConfig) -> np.ndarray:
+                        viewpoint: np.ndarray | None, gripper: GripperGeometry, cfg: CandidatesConfig,
+                        threads: int = 1) -> np.ndarray:
     """(N,) True for depth-tolerant grasps among each target's cfg.depth_tolerance_top_k
     best-scored ones, such that the best-scored tolerant grasp of every target that has one is
     marked; all False when cfg.depth_tolerance is 0 or there is no viewpoint.
 
     A target's grasps are checked best first in widening rank blocks (4, 12, top_k), stopping
     at the first block that holds a tolerant one: the grasp chosen is the one a check of all
-    top_k would choose, at a fraction of its cost. Grasps left unchecked are False."""
+    top_k would choose, at a fraction of its cost. Grasps left unchecked are False. `threads`
+    parts of a block are checked side by side (each verdict depends on its grasp alone)."""
+    from ..parallel import map_in_threads, split_ranges
+
     n = len(grasps)
     out = np.zeros(n, bool)
     if n == 0 or cfg.depth_tolerance <= 0.0 or viewpoint is None:
@@ -114,7 +133,10 @@ def tolerant_among_best(grasps: GraspSet, objects: list[ObjectCloud], collider: 
         block = (rank >= lo) & (rank < hi) & open_target[target_of]
         if block.any():
             rows = order[block]
-            out[rows] = depth_tolerant(grasps[rows], objects, collider, viewpoint, gripper, cfg)
+            parts = split_ranges(len(rows), threads, min_part=8)
+            verdicts = map_in_threads(lambda j: depth_tolerant(grasps[rows[parts[j][0]:parts[j][1]]], objects, collider,
+                                                               viewpoint, gripper, cfg), len(parts), threads)
+            out[rows] = np.concatenate(verdicts)
             found = np.zeros(len(first), bool)
             found[target_of[block][out[rows]]] = True
             open_target &= ~found
