@@ -11,5 +11,6 @@ from .sampling import find_table_plane, sample_indices
 
 __all__ = ["AntipodalResult", "antipodal_test", "SceneCollider", "hand_boxes", "CandidateInput",
            "generate_candidates", "prepare_candidates", "search_candidates", "scene_candidates",
-           "scene_geometry", "seeded_scene_geometry", "SceneGeometry", "depth_tolerant", "tolerant_among_best", "HandSearchResult", "hand_search",
+           "scene_geometry", "seeded_scene_geometry", "SceneGeometry", "depth_tolerant", "tolerant_among_best",
+           "HandSearchResult", "hand_search",
            "LocalFrames", "local_frames", "find_table_plane", "sample_indices"]

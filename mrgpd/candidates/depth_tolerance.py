@@ -42,18 +42,18 @@ def sideways_view_shift(poses: np.ndarray, viewpoint: np.ndarray, fraction: floa
 
 
 def closing_region_counts(poses: np.ndarray, points: np.ndarray, gripper: GripperGeometry,
-                          offsets: np.ndarray | None = None, tree: cKDTree | None = None) -> np.ndarray:
+                          offsets: np.ndarray) -> np.ndarray:
     """(K,N) how many of `points` (M,3) lie in the fully open closing region of each pose
-    (N,4,4) moved by each of `offsets` (K,N,3), in the poses' frame (None: unmoved, K = 1).
+    (N,4,4) moved by each of `offsets` (K,N,3), in the poses' frame.
 
     One neighbour query per pose serves every offset: the points are taken into the grasp
     frame once, and each offset moves the box there."""
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
-    offsets = np.zeros((1,) + poses[:, :3, 3].shape) if offsets is None else np.asarray(offsets, np.float64)
+    offsets = np.asarray(offsets, np.float64)
     K, N = offsets.shape[:2]
     if N == 0 or len(points) == 0:
         return np.zeros((K, N), np.int64)
-    tree = cKDTree(points) if tree is None else tree
+    tree = cKDTree(points)
     half = gripper.closing_region_half_extents()
     reach = float(np.linalg.norm(half)) + float(np.linalg.norm(offsets, axis=2).max())
     owner, idx = ball_pairs(tree, poses[:, :3, 3], reach)
