@@ -16,6 +16,15 @@ from .errors import InputError
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_GRIPPER = "panda"
+# The frames a grasp can be given in (GripperGeometry.T_grasp_frame): ours; the flange (the link a
+# planner moves, MoveIt's grasp_pose); the tool centre point; GPD's hand base frame; graspnetAPI's.
+POSE_KINDS = ("grasp", "flange", "tcp", "gpd", "graspnet")
+# Gripper-file fields that are not positive numbers.
+_FRAME_FIELDS = ("flange_xyz", "flange_rpy", "tcp_xyz", "tcp_rpy")
+_NON_NUMERIC = ("name", "joint_names") + _FRAME_FIELDS
+# (approach, closing, approach x closing) = (z, y, -x) of ours: GPD's (approach, binormal, axis)
+# and graspnetAPI's (x, y, z) axes.
+_R_GRASP_APPROACH_FIRST = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
 
 
 def gripper_path(name_or_path: str | Path = DEFAULT_GRIPPER) -> Path:
@@ -45,6 +54,15 @@ class GripperGeometry:
     mass_kg: float = 0.8
     finger_force_n: float = 40.0
     finger_friction: float = 1.0
+    # Tool frames in the grasp frame: origin (m) and URDF roll-pitch-yaw (rad, R = Rz Ry Rx).
+    # None: the flange right behind the palm, the TCP at the grasp-frame origin, axes as ours.
+    flange_xyz: tuple | None = None
+    flange_rpy: tuple = (0.0, 0.0, 0.0)
+    tcp_xyz: tuple | None = None
+    tcp_rpy: tuple = (0.0, 0.0, 0.0)
+    # The finger joints a planner commands (MoveIt grasp_posture): two joints get half the opening
+    # each (prismatic fingers), one joint the whole opening, in metres.
+    joint_names: tuple = ("panda_finger_joint1", "panda_finger_joint2")
 
     @classmethod
     def load(cls, name_or_path: str | Path = DEFAULT_GRIPPER) -> "GripperGeometry":
@@ -61,12 +79,36 @@ class GripperGeometry:
             g = cls(**d)
         except TypeError as e:
             raise InputError(f"{path}: {e}") from None
+        g = _checked_frames(g, path)
         for k, v in asdict(g).items():
-            if k != "name" and not (isinstance(v, (int, float)) and v > 0):
+            if k not in _NON_NUMERIC and not (isinstance(v, (int, float)) and v > 0):
                 raise InputError(f"{path}: field '{k}' must be a positive number, got {v!r}")
         if abs(g.base_to_grasp_center - g.finger_depth / 2) > 1e-6:
             raise InputError(f"{path}: base_to_grasp_center must equal finger_depth / 2")
         return g
+
+    def T_grasp_frame(self, pose: str) -> np.ndarray:
+        """(4,4) T_grasp_<pose>: the named frame (one of POSE_KINDS) in the grasp frame.
+
+        A grasp's pose in that frame is T_world_grasp @ T_grasp_frame(pose). 'gpd': GPD's hand
+        base (the palm face, base_to_grasp_center back along the approach), axes (approach,
+        binormal, axis); 'graspnet': graspnetAPI's (approach along x, translation `depth` =
+        finger_depth / 2 behind the fingertips, i.e. our origin).
+        """
+        if pose == "grasp":
+            return np.eye(4)
+        if pose in ("gpd", "graspnet"):
+            T = np.eye(4)
+            T[:3, :3] = _R_GRASP_APPROACH_FIRST
+            if pose == "gpd":
+                T[2, 3] = -self.base_to_grasp_center
+            return T
+        if pose == "flange":
+            xyz = self.flange_xyz if self.flange_xyz is not None else (0.0, 0.0, -self.finger_depth / 2 - self.palm_depth)
+            return _xyz_rpy(xyz, self.flange_rpy)
+        if pose == "tcp":
+            return _xyz_rpy(self.tcp_xyz if self.tcp_xyz is not None else (0.0, 0.0, 0.0), self.tcp_rpy)
+        raise InputError(f"pose: expected one of {', '.join(POSE_KINDS)}, got {pose!r}")
 
     def finger_boxes(self, width: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Centres (...,2,3) and half-extents (...,2,3) of the (left, right) fingers at opening `width`.
@@ -94,3 +136,36 @@ class GripperGeometry:
         """Half-extents (3,) of the closing region box (hand height, width, finger depth)."""
         w = self.max_width if width is None else width
         return np.array([self.hand_height / 2, w / 2, self.finger_depth / 2])
+
+
+def _xyz_rpy(xyz, rpy) -> np.ndarray:
+    """(4,4) from a translation and URDF roll-pitch-yaw (R = Rz(yaw) Ry(pitch) Rx(roll))."""
+    r, p, y = (float(a) for a in rpy)
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    T = np.eye(4)
+    T[:3, :3] = [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                 [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                 [-sp, cp * sr, cp * cr]]
+    T[:3, 3] = [float(a) for a in xyz]
+    return T
+
+
+def _checked_frames(g: GripperGeometry, path: Path) -> GripperGeometry:
+    """The tool-frame fields as tuples of 3 finite numbers, the joint names as a tuple of strings."""
+    import dataclasses
+
+    fixed = {}
+    for k in _FRAME_FIELDS:
+        v = getattr(g, k)
+        if v is None and k.endswith("_xyz"):
+            continue
+        if (not isinstance(v, (list, tuple)) or len(v) != 3
+                or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and np.isfinite(a) for a in v)):
+            raise InputError(f"{path}: field '{k}' must be a list of 3 numbers, got {v!r}")
+        fixed[k] = tuple(float(a) for a in v)
+    names = g.joint_names
+    if (not isinstance(names, (list, tuple)) or len(names) not in (1, 2)
+            or not all(isinstance(n, str) and n for n in names)):
+        raise InputError(f"{path}: field 'joint_names' must be a list of 1 or 2 joint names, got {names!r}")
+    fixed["joint_names"] = tuple(names)
+    return dataclasses.replace(g, **fixed)

@@ -247,6 +247,62 @@ def list_scenes(dataset: str | Path) -> list[Path]:
     return scenes
 
 
+MAX_MASK_INSTANCES = 1000  # masks are (K,H,W) bool: bounded so that a noisy id image cannot exhaust memory
+
+
+def parse_labels(data, source: str) -> dict[int, str]:
+    """Class labels of instance ids: {"3": "mug", ...} or an objects.json-style list of
+    {"instance_id": 3, "class": "mug", ...}; an InputError naming `source` otherwise."""
+    items = []
+    if isinstance(data, dict):
+        items = list(data.items())
+    elif isinstance(data, list):
+        for i, o in enumerate(data):
+            if not isinstance(o, dict) or "instance_id" not in o or "class" not in o:
+                raise InputError(f"{source}: entry {i}: expected an object with 'instance_id' and 'class'")
+            items.append((o["instance_id"], o["class"]))
+    else:
+        raise InputError(f"{source}: expected {{instance id: class}} or a list of {{instance_id, class}}")
+    out: dict[int, str] = {}
+    for key, label in items:
+        try:
+            iid = int(key) if not isinstance(key, (bool, float)) else None
+        except (TypeError, ValueError):
+            iid = None
+        if iid is None or iid <= 0 or iid > 65535:
+            raise InputError(f"{source}: instance id {key!r} is not an integer in 1..65535")
+        if not isinstance(label, str) or not label:
+            raise InputError(f"{source}: the class of instance {iid} must be a non-empty string, got {label!r}")
+        out[iid] = label
+    return out
+
+
+def instance_masks_from_png(ids: np.ndarray, labels: dict[int, str] | None, shape: tuple[int, int],
+                            source: str):
+    """An 8- or 16-bit single-channel instance-id image (0 = background) of an image of `shape`
+    (H,W) to `InstanceMasks` (scores 1; ids without a label are 'object')."""
+    from .types import InstanceMasks
+
+    if ids.ndim != 2 or ids.dtype not in (np.uint8, np.uint16):
+        raise InputError(f"{source}: expected a single-channel 8- or 16-bit instance-id PNG, got "
+                         f"{ids.dtype} {ids.shape}")
+    if ids.shape != tuple(shape):
+        raise InputError(f"{source}: size {ids.shape[1]}x{ids.shape[0]} differs from the "
+                         f"{shape[1]}x{shape[0]} depth image")
+    n = len(np.unique(ids)) - 1
+    if n > MAX_MASK_INSTANCES:
+        raise InputError(f"{source}: {n} instance ids, more than {MAX_MASK_INSTANCES}")
+    return InstanceMasks.from_id_image(ids.astype(np.uint16), labels)
+
+
+def read_instance_masks(path: str | Path, labels_path: str | Path | None, shape: tuple[int, int]):
+    """`detect --masks-in instances.png [--labels labels.json]`: another segmenter's masks."""
+    p = Path(path)
+    ids = _read_image(p, cv2.IMREAD_UNCHANGED)
+    labels = parse_labels(_read_json(Path(labels_path)), str(labels_path)) if labels_path else None
+    return instance_masks_from_png(ids, labels, shape, str(p))
+
+
 # Point clouds are read and written by our own code, not Open3D: importing open3d costs about
 # 340 MiB of resident memory, which the grasp-stage memory budget (< 1 GiB with torch) cannot hold.
 _PCD_DTYPES = {("F", 4): "<f4", ("F", 8): "<f8",

@@ -160,9 +160,17 @@ class GraspPipeline:
         timing["screening"] += time.perf_counter() - t
         return best, best_tolerant, cands.sorted_by_score()
 
-    def run(self, frame: RGBDFrame, target=None, seed: int | None = None) -> PipelineResult:
-        """Grasps for an RGB-D frame (world frame). `target`: a class name or an ordered list of them."""
-        self._check_target(target)
+    def run(self, frame: RGBDFrame, target=None, seed: int | None = None,
+            masks: InstanceMasks | None = None) -> PipelineResult:
+        """Grasps for an RGB-D frame (world frame). `target`: a class name or an ordered list of them.
+        `masks`: instance masks another segmenter made for this frame (SAM, a labelling tool, ...),
+        used instead of ours; screening and targets as for ours (a target names their labels)."""
+        if masks is None:
+            self._check_target(target)
+        elif masks.masks.shape[1:] != frame.shape:
+            raise InputError(f"masks: {masks.masks.shape[2]}x{masks.masks.shape[1]} but the frame is "
+                             f"{frame.shape[1]}x{frame.shape[0]}")
+        segment = self.segmenter.segment if masks is None else (lambda _frame: masks)
         timing: dict = {}
         t0 = time.perf_counter()
         if self.cfg.runtime.threads > 1:
@@ -170,12 +178,12 @@ class GraspPipeline:
             # the Mask R-CNN runs; "cloud" is then what is left of it after the masks, plus the crops.
             with ThreadPoolExecutor(max_workers=1) as pool:
                 scene_future = pool.submit(scene_cloud, frame, self.cfg.perception)
-                masks = self.segmenter.segment(frame)
+                masks = segment(frame)
                 timing["segmentation"] = time.perf_counter() - t0
                 t = time.perf_counter()
                 scene = scene_future.result()
         else:
-            masks = self.segmenter.segment(frame)
+            masks = segment(frame)
             timing["segmentation"] = time.perf_counter() - t0
             t = time.perf_counter()
             scene = scene_cloud(frame, self.cfg.perception)
@@ -255,11 +263,25 @@ class GraspPlanner:
         cfg = config if isinstance(config, Config) else load_config(config)
         self.pipeline = GraspPipeline(cfg, **pipeline_kwargs)
 
-    def plan(self, frame: RGBDFrame, target=None, frame_out: str = "world") -> GraspSet:
-        """Best grasp per target object; `frame_out` 'world' or 'camera'."""
-        grasps = self.pipeline.run(frame, target).grasps
+    def plan(self, frame: RGBDFrame, target=None, frame_out: str = "world", masks=None,
+             labels: dict[int, str] | None = None) -> GraspSet:
+        """Best grasp per target object; `frame_out` 'world' or 'camera'. `masks`: another
+        segmenter's masks instead of ours, an `InstanceMasks` or an (H,W) instance-id image
+        (0 = background) with `labels` {instance id: class}. `tool_poses` gives the result as
+        the flange (or another hand frame) a planner moves."""
+        if masks is not None and not isinstance(masks, InstanceMasks):
+            ids = np.asarray(masks)
+            if ids.ndim != 2 or ids.dtype.kind not in "iu":
+                raise InputError(f"masks: expected InstanceMasks or an (H,W) integer id image, got "
+                                 f"{ids.dtype} {ids.shape}")
+            masks = InstanceMasks.from_id_image(ids, labels)
+        grasps = self.pipeline.run(frame, target, masks=masks).grasps
         if frame_out == "camera":
             return grasps.transformed(invert(frame.T_world_camera), "camera")
         if frame_out != "world":
             raise InputError(f"frame: expected 'world' or 'camera', got {frame_out!r}")
         return grasps
+
+    def tool_poses(self, grasps: GraspSet, pose: str = "flange") -> np.ndarray:
+        """(N,4,4) the grasps as poses of hand frame `pose` (mrgpd.gripper.POSE_KINDS), in their frame."""
+        return grasps.poses_as(pose, self.pipeline.gripper)

@@ -221,6 +221,20 @@ class GraspSet:
                         np.concatenate([s.scores for s in sets]), np.concatenate([s.instance_ids for s in sets]),
                         sets[0].frame)
 
+    # ---- tool frames -----------------------------------------------------------------
+    def poses_as(self, pose: str, gripper) -> np.ndarray:
+        """(N,4,4) T_frame_<pose>: each grasp given as another frame of the hand (the flange a
+        planner moves, the TCP, GPD's or graspnetAPI's frame; mrgpd.gripper.POSE_KINDS), as
+        `gripper` (a GripperGeometry) places it in the grasp frame."""
+        return self.poses @ gripper.T_grasp_frame(pose)
+
+    @classmethod
+    def from_poses_as(cls, poses: Any, pose: str, gripper, widths: Any, scores: Any = None,
+                      instance_ids: Any = None, frame: str = "world") -> "GraspSet":
+        """Inverse of `poses_as`: grasps from (N,4,4) poses of the hand frame `pose`."""
+        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+        return cls(poses @ invert(gripper.T_grasp_frame(pose)), widths, scores, instance_ids, frame)
+
     # ---- files -------------------------------------------------------------------
     def save_npz(self, path: str | Path) -> None:
         """Write `poses`, `widths`, `scores`, `instance_ids`, `frame` to an .npz file."""

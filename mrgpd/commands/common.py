@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import Config
+from ..types import GraspSet
 
 
 def add_pipeline_arguments(p) -> None:
@@ -14,6 +15,22 @@ def add_pipeline_arguments(p) -> None:
     p.add_argument("--segmenter", choices=("maskrcnn", "oracle", "geometric"), default=None,
                    help="segmentation.kind for this run (default from the config: maskrcnn)")
     p.add_argument("--no-screening", action="store_true", help="assign grasps to the nearest object instead")
+    add_gripper_argument(p)
+
+
+def add_gripper_argument(p) -> None:
+    p.add_argument("--gripper", default=None, metavar="NAME|FILE.yaml",
+                   help="the hand (sim.gripper): a preset of configs/gripper (panda, robotiq_2f85, "
+                        "robotiq_2f140, generic) or a gripper YAML file")
+
+
+def apply_gripper_argument(args, cfg: Config) -> None:
+    """--gripper into sim.gripper, checked now (a bad file is a one-line error before any work)."""
+    if getattr(args, "gripper", None):
+        from ..gripper import GripperGeometry
+
+        GripperGeometry.load(args.gripper)
+        cfg.sim.gripper = args.gripper
 
 
 def apply_pipeline_arguments(args, cfg: Config) -> None:
@@ -21,6 +38,7 @@ def apply_pipeline_arguments(args, cfg: Config) -> None:
         cfg.segmentation.kind = args.segmenter
     if args.no_screening:
         cfg.screening.enabled = False
+    apply_gripper_argument(args, cfg)
 
 
 def parse_targets(text: str | None):
@@ -47,14 +65,30 @@ def write_json(path: str | Path, doc: dict) -> Path:
     return p
 
 
-def detect_document(result, T_world_camera: np.ndarray, frame_out: str, all_grasps: bool) -> dict:
-    """The `detect` JSON of CONTRACTS section 5 from a PipelineResult."""
+def detect_document(result, T_world_camera: np.ndarray, frame_out: str, all_grasps: bool, pose: str = "grasp",
+                    gripper=None) -> dict:
+    """The `detect` JSON of CONTRACTS section 5 from a PipelineResult; `pose` names the hand frame
+    the grasps' position and quaternion are of (mrgpd.gripper.POSE_KINDS; `gripper` places it)."""
+    grasps = _output_grasps(result, T_world_camera, frame_out, all_grasps)
+    if pose != "grasp":
+        grasps = GraspSet(grasps.poses_as(pose, gripper), grasps.widths, grasps.scores, grasps.instance_ids,
+                          grasps.frame)
+    doc = _document_head(result, T_world_camera, frame_out)
+    doc["pose"] = pose
+    doc["grasps"] = grasps.to_json_list(result.labels())
+    return doc
+
+
+def _output_grasps(result, T_world_camera: np.ndarray, frame_out: str, all_grasps: bool) -> GraspSet:
     from ..geometry import invert
 
     grasps = result.candidates if all_grasps else result.grasps
     if frame_out == "camera":
         grasps = grasps.transformed(invert(T_world_camera), "camera")
-    labels = result.labels()
+    return grasps
+
+
+def _document_head(result, T_world_camera: np.ndarray, frame_out: str) -> dict:
     timing = {k: float(result.timing_s.get(k, 0.0)) for k in
               ("segmentation", "cloud", "candidates", "descriptors", "scoring", "screening", "total")}
     return {
@@ -63,8 +97,33 @@ def detect_document(result, T_world_camera: np.ndarray, frame_out: str, all_gras
         "timing_s": timing,
         "objects": [{"instance_id": int(o.instance_id), "label": o.label, "score": float(o.score),
                      "num_points": len(o)} for o in result.objects],
-        "grasps": grasps.to_json_list(labels),
     }
+
+
+def output_document(result, T_world_camera: np.ndarray, frame_out: str, all_grasps: bool, fmt: str, pose: str,
+                    gripper, cfg: Config) -> dict | np.ndarray:
+    """A PipelineResult in output format `fmt` (mrgpd.formats.FORMATS): the detect JSON (mrgpd),
+    a JSON with moveit_msgs/Grasp-shaped or GraspConfig-shaped `grasps` (moveit, gpd), or the
+    (N,17) graspnet array. `pose` and `frame_out` as mrgpd.formats.resolve_output gives them."""
+    from .. import formats
+    from ..geometry import invert
+
+    if fmt == "mrgpd":
+        return detect_document(result, T_world_camera, frame_out, all_grasps, pose, gripper)
+    grasps = _output_grasps(result, T_world_camera, frame_out, all_grasps)
+    if fmt == "graspnet":
+        return formats.to_graspnet(grasps, gripper)
+    doc = _document_head(result, T_world_camera, frame_out)
+    doc.update(format=fmt, pose=pose)
+    T_out_world = invert(T_world_camera) if frame_out == "camera" else np.eye(4)
+    if fmt == "moveit":
+        doc["grasps"] = formats.to_moveit(grasps, gripper, pose, T_out_world[:3, 2], cfg.candidates.approach_distance,
+                                          cfg.sim.lift_height, cfg.sim.lift_vertical_above_deg)
+    else:
+        world = result.candidates if all_grasps else result.grasps
+        samples = formats.nearest_object_points(world, result.objects) @ T_out_world[:3, :3].T + T_out_world[:3, 3]
+        doc["grasps"] = formats.to_gpd(grasps, gripper, samples)
+    return doc
 
 
 def config_dict(cfg: Config) -> dict:

@@ -1,4 +1,6 @@
-"""`mrgpd detect INPUT --json OUT [--target CLASS[,CLASS...]] [--vis OUT.png] [--masks OUT.png] [--all]`."""
+"""`mrgpd detect INPUT --json OUT [--target CLASS[,CLASS...]] [--vis OUT.png] [--masks OUT.png] [--all]
+[--frame world|camera] [--pose grasp|flange|tcp|gpd|graspnet] [--format mrgpd|moveit|graspnet|gpd]
+[--gripper NAME|FILE.yaml] [--masks-in instances.png [--labels labels.json]]`."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,28 +8,49 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .common import add_pipeline_arguments, apply_pipeline_arguments, detect_document, parse_targets, write_json
+from ..formats import FORMATS
+from ..gripper import POSE_KINDS
+from .common import add_pipeline_arguments, apply_pipeline_arguments, output_document, parse_targets, write_json
 
 
 def add_arguments(p) -> None:
     p.add_argument("input", help="a recorded scene folder or a .pcd/.ply cloud (camera frame, metres)")
-    p.add_argument("--json", required=True, help="where to write the result JSON")
+    p.add_argument("--json", "--out", dest="json", required=True,
+                   help="where to write the result (JSON; a .npy for --format graspnet)")
     p.add_argument("--target", default=None, help="grasp only this class; a comma list gives the grasping order")
     p.add_argument("--vis", default=None, help="write a picture of masks, labels and chosen grasps")
     p.add_argument("--masks", default=None, help="write the predicted instance ids as a 16-bit PNG")
     p.add_argument("--all", action="store_true", help="every screened candidate, not only the best per target")
-    p.add_argument("--frame", choices=("world", "camera"), default="world", help="frame of the output poses")
+    p.add_argument("--frame", choices=("world", "camera"), default=None,
+                   help="frame of the output poses (default world; camera for --format graspnet)")
+    p.add_argument("--pose", choices=POSE_KINDS, default=None,
+                   help="the hand frame each pose is of: grasp (ours, default), flange (the link a planner "
+                        "moves; default for moveit), tcp, gpd (GPD's hand base), graspnet (approach along x)")
+    p.add_argument("--format", choices=FORMATS, default="mrgpd", dest="out_format",
+                   help="mrgpd (our JSON), moveit (moveit_msgs/Grasp-shaped JSON), graspnet ((N,17) .npy), "
+                        "gpd (GraspConfig-shaped JSON)")
+    p.add_argument("--masks-in", default=None, metavar="INSTANCES.png",
+                   help="instance masks from another segmenter (8/16-bit id PNG, 0 = background) instead of ours")
+    p.add_argument("--labels", default=None, metavar="LABELS.json",
+                   help='classes of --masks-in ids: {"1": "mug", ...} or objects.json\'s list')
     add_pipeline_arguments(p)
 
 
 def run(args, cfg) -> int:
-    from .. import io
+    from .. import formats, io
     from ..pipeline import GraspPipeline
 
     apply_pipeline_arguments(args, cfg)
     path = Path(args.input)
     target = parse_targets(args.target)
+    pose, frame_out = formats.resolve_output(args.out_format, args.pose, args.frame)
+    if args.out_format == "graspnet" and Path(args.json).suffix != ".npy":
+        raise InputError(f"--json {args.json}: --format graspnet writes a .npy array; name the file *.npy")
+    if args.labels and not args.masks_in:
+        raise InputError("--labels: gives the classes of --masks-in; pass that too")
     if io.is_cloud_path(path):
+        if args.masks_in:
+            raise InputError(f"--masks-in: {path} is a point cloud; instance masks need an RGB-D scene")
         if args.masks:
             raise InputError(f"--masks: {path} is a point cloud; instance masks need an RGB-D scene")
         if args.vis:
@@ -40,13 +63,20 @@ def run(args, cfg) -> int:
         frame = None
     else:
         frame = io.read_scene(path)
+        masks_in = io.read_instance_masks(args.masks_in, args.labels, frame.shape) if args.masks_in else None
         pipeline = GraspPipeline(cfg)
-        result = pipeline.run(frame, target)
+        result = pipeline.run(frame, target, masks=masks_in)
         T_world_camera = frame.T_world_camera
-    doc = detect_document(result, T_world_camera, args.frame, args.all)
-    doc["input"] = str(path)
-    doc["config"] = cfg.to_dict()
-    write_json(args.json, doc)
+    doc = output_document(result, T_world_camera, frame_out, args.all, args.out_format, pose, pipeline.gripper, cfg)
+    if args.out_format == "graspnet":
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        io.atomic_write_bytes(Path(args.json), formats.graspnet_bytes(doc))
+        n = len(doc)
+    else:
+        doc["input"] = str(path)
+        doc["config"] = cfg.to_dict()
+        write_json(args.json, doc)
+        n = len(doc["grasps"])
     if args.masks and frame is not None:
         from .. import vis
         vis.save_png16(args.masks, result.masks.to_id_image())
@@ -54,6 +84,5 @@ def run(args, cfg) -> int:
         from .. import vis
         vis.save_rgb(args.vis, vis.draw_scene(frame, result.masks, result.grasps, pipeline.gripper,
                                               result.labels()))
-    n = len(doc["grasps"])
-    print(f"{path}: {len(result.objects)} objects, {n} grasps, {doc['timing_s']['total']:.2f} s -> {args.json}")
+    print(f"{path}: {len(result.objects)} objects, {n} grasps, {result.timing_s['total']:.2f} s -> {args.json}")
     return 0
