@@ -21,6 +21,8 @@ import numpy as np
 
 from .config import Config
 from .errors import InputError
+from .formats import FORMATS
+from .gripper import POSE_KINDS
 
 MAX_BODY_BYTES = 32 * 1024 * 1024
 MAX_POINTS = 2_000_000
@@ -60,8 +62,20 @@ OPENAPI = {
                        "description": "instead of images: a cloud in the camera frame, metres"},
             "T_world_camera": {"type": "array", "description": "4x4, with `points` (default identity)"},
             "target": {"oneOf": [{"type": "string"}, {"type": "array", "items": {"type": "string"}}]},
-            "frame": {"type": "string", "enum": ["world", "camera"], "default": "world"},
-            "all": {"type": "boolean", "default": False}}},
+            "frame": {"type": "string", "enum": ["world", "camera"],
+                      "description": "default world (camera for format graspnet)"},
+            "all": {"type": "boolean", "default": False},
+            "pose": {"type": "string", "enum": list(POSE_KINDS),
+                     "description": "the hand frame of each pose: grasp (default), flange (moveit's default), "
+                                    "tcp, gpd, graspnet"},
+            "format": {"type": "string", "enum": list(FORMATS), "default": "mrgpd",
+                       "description": "mrgpd (the detect JSON), moveit (moveit_msgs/Grasp-shaped grasps), "
+                                      "graspnet (rows of 17 numbers), gpd (GraspConfig-shaped grasps)"},
+            "instances": {"type": "string", "format": "byte",
+                          "description": "base64 8/16-bit instance-id PNG from your own segmenter (0 = "
+                                         "background), used instead of ours"},
+            "labels": {"type": "object", "additionalProperties": {"type": "string"},
+                       "description": "with `instances`: {instance id: class}"}}},
         "DetectResult": {"type": "object", "required": ["frame", "T_world_camera", "timing_s", "objects",
                                                          "grasps"]},
     }},
@@ -97,13 +111,24 @@ class GraspService:
 
     def handle(self, body) -> dict:
         from . import io
-        from .commands.common import detect_document
-
         if not isinstance(body, dict):
             raise RequestError(422, "body: expected a JSON object")
-        frame_out = body.get("frame", "world")
-        if frame_out not in ("world", "camera"):
+        from . import formats
+
+        frame_out = body.get("frame")
+        if frame_out is not None and frame_out not in ("world", "camera"):
             raise RequestError(422, f"field 'frame': expected 'world' or 'camera', got {frame_out!r}")
+        fmt, pose = body.get("format", "mrgpd"), body.get("pose")
+        if fmt not in FORMATS:
+            raise RequestError(422, f"field 'format': expected one of {', '.join(FORMATS)}, got {fmt!r}")
+        if pose is not None and pose not in POSE_KINDS:
+            raise RequestError(422, f"field 'pose': expected one of {', '.join(POSE_KINDS)}, got {pose!r}")
+        try:
+            pose, frame_out = formats.resolve_output(fmt, pose, frame_out)
+        except InputError as e:
+            raise RequestError(422, f"field 'pose': {e}") from None
+        if "labels" in body and "instances" not in body:
+            raise RequestError(422, "field 'labels': gives the classes of 'instances'; send that too")
         target = body.get("target")
         if target is not None and not (isinstance(target, str) or
                                        (isinstance(target, list) and all(isinstance(t, str) for t in target))):
@@ -125,9 +150,11 @@ class GraspService:
                 T = np.asarray(body.get("T_world_camera", np.eye(4).tolist()), dtype=np.float64)
                 if T.shape != (4, 4):
                     raise RequestError(422, "field 'T_world_camera': expected a 4x4 matrix")
+                if "instances" in body:
+                    raise RequestError(422, "field 'instances': instance masks need an RGB-D scene, not 'points'")
                 with self.lock:
                     result = self.pipeline.run_cloud(points, T, target=target)
-                return detect_document(result, T, frame_out, all_grasps)
+                return self._document(result, T, frame_out, all_grasps, fmt, pose)
             for key in ("color_png", "depth_png", "camera"):
                 if key not in body:
                     raise RequestError(422, f"field '{key}' is missing (or send 'points')")
@@ -138,11 +165,29 @@ class GraspService:
             names = {"color": "field 'color_png'", "depth": "field 'depth_png'", "camera": "field 'camera'",
                      "instances": "field 'instances_png'", "scene": "request"}
             frame = io.build_frame(bgr, depth_raw, body["camera"], names)
+            masks = None
+            if "instances" in body:
+                labels = io.parse_labels(body["labels"], "field 'labels'") if "labels" in body else None
+                masks = io.instance_masks_from_png(io.decode_png(_b64(body, "instances"), "field 'instances'"),
+                                                   labels, frame.shape, "field 'instances'")
             with self.lock:
-                result = self.pipeline.run(frame, target)
-            return detect_document(result, frame.T_world_camera, frame_out, all_grasps)
+                result = self.pipeline.run(frame, target, masks=masks)
+            return self._document(result, frame.T_world_camera, frame_out, all_grasps, fmt, pose)
         except InputError as e:
             raise RequestError(422, str(e)) from None
+
+
+    def _document(self, result, T_world_camera, frame_out: str, all_grasps: bool, fmt: str, pose: str) -> dict:
+        from .commands.common import output_document
+
+        doc = output_document(result, T_world_camera, frame_out, all_grasps, fmt, pose, self.pipeline.gripper,
+                              self.cfg)
+        if fmt == "graspnet":  # the .npy's rows as JSON
+            doc = {"format": "graspnet", "frame": frame_out, "pose": pose,
+                   "columns": ["score", "width", "height", "depth"] + [f"rotation_{i}{j}" for i in range(3)
+                                                                       for j in range(3)]
+                   + ["x", "y", "z", "object_id"], "grasps": np.asarray(doc, dtype=np.float64).tolist()}
+        return doc
 
 
 def make_handler(service: GraspService):
