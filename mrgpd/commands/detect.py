@@ -33,6 +33,8 @@ def add_arguments(p) -> None:
                    help="instance masks from another segmenter (8/16-bit id PNG, 0 = background) instead of ours")
     p.add_argument("--labels", default=None, metavar="LABELS.json",
                    help='classes of --masks-in ids: {"1": "mug", ...} or objects.json\'s list')
+    p.add_argument("--vis3d", default=None, metavar="OUT.html|OUT.glb",
+                   help="a 3D view: one self-contained HTML page (viewer inside) or a binary glTF")
     add_pipeline_arguments(p)
 
 
@@ -48,6 +50,8 @@ def run(args, cfg) -> int:
         raise InputError(f"--json {args.json}: --format graspnet writes a .npy array; name the file *.npy")
     if args.labels and not args.masks_in:
         raise InputError("--labels: gives the classes of --masks-in; pass that too")
+    if args.vis3d and Path(args.vis3d).suffix.lower() not in (".html", ".glb"):
+        raise InputError(f"--vis3d {args.vis3d}: expected a .html or .glb file name")
     if io.is_cloud_path(path):
         if args.masks_in:
             raise InputError(f"--masks-in: {path} is a point cloud; instance masks need an RGB-D scene")
@@ -84,5 +88,9 @@ def run(args, cfg) -> int:
         from .. import vis
         vis.save_rgb(args.vis, vis.draw_scene(frame, result.masks, result.grasps, pipeline.gripper,
                                               result.labels()))
+    if args.vis3d:
+        from ..vis3d import write_vis3d
+        write_vis3d(args.vis3d, result, result.candidates if args.all else result.grasps, pipeline.gripper, frame,
+                    cfg, title=f"mrgpd: {path.name}")
     print(f"{path}: {len(result.objects)} objects, {n} grasps, {result.timing_s['total']:.2f} s -> {args.json}")
     return 0
