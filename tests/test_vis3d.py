@@ -62,3 +62,16 @@ def test_glb_output_and_bad_suffix(tmp_path, capsys):
     assert sum(n.startswith("gripper_") for n in scene.graph.nodes_geometry) == len(doc["grasps"]) > 4
     assert main(["detect", str(FIXTURE), "--json", str(tmp_path / "x.json"), "--vis3d", str(tmp_path / "v.png")]) == 2
     assert "--vis3d" in capsys.readouterr().err
+
+
+def test_evaluate_vis_writes_the_3d_view_beside_the_picture(tmp_path):
+    args = ["evaluate", str(FIXTURE), "--json", str(tmp_path / "e.json"), "--vis", str(tmp_path / "vis")]
+    for s in FAST:
+        args += ["--set", s]
+    assert main(args) == 0
+    doc = json.loads((tmp_path / "e.json").read_text())
+    page = tmp_path / "vis" / f"{FIXTURE.name}.html"
+    assert (tmp_path / "vis" / f"{FIXTURE.name}.png").exists() and page.exists()
+    scene = trimesh.load(io.BytesIO(glb_from_html(page.read_text())), file_type="glb")
+    n = sum(node.startswith("gripper_") for node in scene.graph.nodes_geometry)
+    assert n == doc["per_scene"][0]["grasps"] == 4

@@ -139,6 +139,9 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
             from .. import vis
             img = vis.draw_scene(frame, result.masks, result.grasps, pipeline.gripper, result.labels())
             vis.save_rgb(f"{vis_dir}/{frame.name or len(per_scene)}.png", img)
+            from ..vis3d import write_vis3d  # and the same scene in 3D
+            write_vis3d(f"{vis_dir}/{frame.name or len(per_scene)}.html", result, result.grasps, pipeline.gripper,
+                        frame, cfg, title=f"mrgpd: {frame.name}")
         if progress:
             progress()
     seg = evaluate_segmentation(preds, gts, sorted(class_names)) if gts else {}
