@@ -109,3 +109,32 @@ def test_each_preset_grasps_and_lifts_a_box_in_simulation(name):
         assert len(grasps) == 1 and grasps.widths[0] <= w.gripper.max_width
         outcome = w.execute_grasp(grasps.poses[0], grasps.widths[0])
     assert outcome.success and outcome.instance_id == iid, outcome
+
+
+def test_gripper_flag_on_detect_and_the_other_commands(tmp_path, capsys):
+    import json
+    from pathlib import Path
+
+    from mrgpd.cli import build_parser, main
+    from mrgpd.formats import from_moveit
+
+    fixture = Path(__file__).parent / "fixtures" / "scene_packed"
+    out = tmp_path / "m.json"
+    assert main(["detect", str(fixture), "--json", str(out), "--format", "moveit", "--gripper", "robotiq_2f85",
+                 "--set", "segmentation.kind=oracle", "--set", "scoring.kind=antipodal",
+                 "--set", "candidates.num_samples=200"]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["config"]["sim"]["gripper"] == "robotiq_2f85" and len(doc["grasps"]) >= 1
+    g = GripperGeometry.load("robotiq_2f85")
+    grasps = from_moveit(doc["grasps"], g, "flange")
+    for m, w in zip(doc["grasps"], grasps.widths):
+        assert m["grasp_posture"]["joint_names"] == ["finger_joint"] and 0 < w <= g.max_width
+    # The flange is the 2F-85 file's 0.144 m behind the grasp centre, along the approach.
+    p = np.array([[m["grasp_pose"]["pose"]["position"][k] for k in "xyz"] for m in doc["grasps"]])
+    np.testing.assert_allclose(np.linalg.norm(p - grasps.positions, axis=1), 0.144, atol=1e-9)
+    parser = build_parser()
+    for command in (["evaluate", "x", "--json", "y"], ["sim-trials", "--json", "y"], ["serve"], ["demo"]):
+        assert parser.parse_args(command + ["--gripper", "robotiq_2f140"]).gripper == "robotiq_2f140"
+    assert main(["detect", str(fixture), "--json", str(tmp_path / "x.json"), "--gripper", "no_such_hand"]) == 2
+    err = capsys.readouterr().err
+    assert "no_such_hand" in err and len(err.strip().splitlines()) == 1
