@@ -75,3 +75,17 @@ def test_evaluate_vis_writes_the_3d_view_beside_the_picture(tmp_path):
     scene = trimesh.load(io.BytesIO(glb_from_html(page.read_text())), file_type="glb")
     n = sum(node.startswith("gripper_") for node in scene.graph.nodes_geometry)
     assert n == doc["per_scene"][0]["grasps"] == 4
+
+
+def test_sim_trials_writes_a_3d_view_per_attempt(tmp_path):
+    out = tmp_path / "t.json"
+    args = ["sim-trials", "--scene-type", "packed", "--objects", "1", "--rounds", "1", "--json", str(out),
+            "--vis3d-dir", str(tmp_path / "v")]
+    for s in FAST:
+        args += ["--set", s]
+    assert main(args) == 0
+    records = [json.loads(x) for x in (tmp_path / "t.attempts.jsonl").read_text().splitlines()]
+    pages = sorted((tmp_path / "v").glob("round000_attempt*.html"))
+    assert len(pages) == len(records) >= 1
+    scene = trimesh.load(io.BytesIO(glb_from_html(pages[0].read_text())), file_type="glb")
+    assert sum(n.startswith("gripper_") for n in scene.graph.nodes_geometry) >= 1

@@ -18,6 +18,8 @@ def add_arguments(p) -> None:
     add_pipeline_arguments(p)
     p.add_argument("--split", choices=("train", "test", "unseen"), default="test")
     p.add_argument("--target", default=None, help="a class, or a comma list giving the grasping order")
+    p.add_argument("--vis3d-dir", default=None, metavar="DIR",
+                   help="write each attempt's 3D view (self-contained HTML) into DIR")
 
 
 def run(args, cfg) -> int:
@@ -30,7 +32,8 @@ def run(args, cfg) -> int:
     apply_pipeline_arguments(args, cfg)
     # The config written with the results must be the one that ran.
     cfg.sim.scene_type, cfg.sim.objects, cfg.sim.split = args.scene_type, args.objects, args.split
-    spec = TrialSpec(args.scene_type, args.objects, args.split, target=parse_targets(args.target))
+    spec = TrialSpec(args.scene_type, args.objects, args.split, target=parse_targets(args.target),
+                     vis3d_dir=args.vis3d_dir)
     bar = tqdm(total=args.rounds, desc="rounds", unit="round")
     attempts = run_trials(cfg, spec, args.rounds, args.seed, args.workers, progress=lambda _: bar.update(1))
     bar.close()

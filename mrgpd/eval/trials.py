@@ -35,6 +35,7 @@ class TrialSpec:
     split: str
     max_consecutive_failures: int = 2
     target: object = None   # a class name or an ordered list of class names, or None
+    vis3d_dir: str | None = None  # write each attempt's 3D view (mrgpd.vis3d) here as round<R>_attempt<K>.html
 
 
 def round_seed(base_seed: int, round_index: int) -> int:
@@ -64,6 +65,10 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
             result = planner(frame)
             planning_time = time.perf_counter() - t
             grasps = result.grasps
+            if spec.vis3d_dir:
+                from ..vis3d import write_vis3d
+                write_vis3d(f"{spec.vis3d_dir}/round{round_index:03d}_attempt{k}.html", result, grasps, world.gripper,
+                            frame, cfg, title=f"mrgpd: round {round_index}, attempt {k}")
             rec = {"round": round_index, "seed": seed, "attempt": k, "objects_placed": num_placed,
                    "objects_left": len(world.objects()), "planning_time_s": planning_time,
                    "stage_times_s": {k_: round(float(v), 4) for k_, v in result.timing_s.items()},
