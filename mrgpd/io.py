@@ -247,7 +247,9 @@ def list_scenes(dataset: str | Path) -> list[Path]:
     return scenes
 
 
-MAX_MASK_INSTANCES = 1000  # masks are (K,H,W) bool: bounded so that a noisy id image cannot exhaust memory
+# Masks are (K,H,W) bool: K x H x W bytes is bounded, so that a noisy id image cannot exhaust memory
+# (256 instances of a 640x480 image is 79 MB).
+MAX_MASK_BYTES = 256 * 640 * 480
 
 
 def parse_labels(data, source: str) -> dict[int, str]:
@@ -289,9 +291,10 @@ def instance_masks_from_png(ids: np.ndarray, labels: dict[int, str] | None, shap
     if ids.shape != tuple(shape):
         raise InputError(f"{source}: size {ids.shape[1]}x{ids.shape[0]} differs from the "
                          f"{shape[1]}x{shape[0]} depth image")
-    n = len(np.unique(ids)) - 1
-    if n > MAX_MASK_INSTANCES:
-        raise InputError(f"{source}: {n} instance ids, more than {MAX_MASK_INSTANCES}")
+    n = int(np.count_nonzero(np.bincount(ids.reshape(-1))[1:]))
+    if n * ids.size > MAX_MASK_BYTES:
+        raise InputError(f"{source}: {n} instance ids in a {ids.shape[1]}x{ids.shape[0]} image is more than "
+                         f"{MAX_MASK_BYTES * 1e-6:.0f} MB of masks (256 instances at 640x480)")
     return InstanceMasks.from_id_image(ids.astype(np.uint16), labels)
 
 

@@ -260,3 +260,12 @@ def test_service_takes_instances_and_answers_each_format(ours, service_url):
 def test_service_rejects_bad_new_fields_with_422(service_url, extra, match):
     status, doc = _post(service_url, _scene_body(**extra))
     assert status == 422 and match in doc["error"], doc
+
+
+def test_too_many_given_instances_is_refused_not_allocated():
+    from mrgpd import io
+
+    ids = (np.arange(480 * 640).reshape(480, 640) % 300).astype(np.uint16)
+    with pytest.raises(InputError, match="MB of masks"):
+        io.instance_masks_from_png(ids, None, (480, 640), "instances")
+    assert len(io.instance_masks_from_png(ids % 5, None, (480, 640), "instances")) == 4
