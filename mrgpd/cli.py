@@ -26,6 +26,7 @@ SUBCOMMANDS = {
     "train-scorer": ("train_scorer", "train the CNN grasp scorer"),
     "serve": ("serve", "the HTTP planner service"),
     "demo": ("demo", "a short simulated trial: what `make demo` runs"),
+    "report": ("report", "an HTML report (rates with confidence intervals, figures) of sim-trials/evaluate results"),
 }
 
 

@@ -1,7 +1,9 @@
 """`mrgpd evaluate DATASET [DATASET ...] --json OUT [--vis DIR]`: offline evaluation over recorded scenes."""
 from __future__ import annotations
 
-from .common import add_pipeline_arguments, apply_pipeline_arguments, write_json
+from pathlib import Path
+
+from .common import add_pipeline_arguments, apply_pipeline_arguments, sidecar_path, write_json
 
 
 def add_arguments(p) -> None:
@@ -11,6 +13,8 @@ def add_arguments(p) -> None:
     add_pipeline_arguments(p)
     p.add_argument("--limit", type=int, default=0, help="evaluate only the first N scenes of each dataset")
     p.add_argument("--segmentation-only", action="store_true", help="segmentation metrics only, no grasps")
+    p.add_argument("--report", default=None, metavar="HTML",
+                   help="also write the HTML report (PR curves, AP by friction; PNGs beside it), as `mrgpd report`")
 
 
 def run(args, cfg) -> int:
@@ -32,6 +36,10 @@ def run(args, cfg) -> int:
     bar.close()
     doc["config"] = cfg.to_dict()
     write_json(args.json, doc)
+    if args.report:
+        from ..eval.report import write_report
+
+        write_report([Path(args.json)], Path(args.report), lambda p: sidecar_path(p, ".attempts.jsonl"))
     s, g = doc["segmentation"], doc["grasps"]
     print(f"scenes {doc['scenes']}  mask AP {s.get('mask_ap')}  AP50 {s.get('mask_ap50')}  "
           f"precision {s.get('precision')}  recall {s.get('recall')}")

@@ -8,7 +8,8 @@ true poses (never on the partial view):
 - collision_free: share of chosen grasps (best per target) that are collision-free;
 - ap: GraspNet-style AP: for friction coefficients mu in 0.2, 0.4, ..., 1.2, the
   precision of the top-k scored candidates for k = 1..50 (missing grasps count as
-  failures), averaged over k, mu and scenes.
+  failures), averaged over k, mu and scenes; ap_by_friction: that AP of each mu alone
+  (averaged over k and scenes).
 """
 from __future__ import annotations
 
@@ -64,6 +65,10 @@ class GraspJudge:
 
     def average_precision(self, ranked: GraspSet) -> float:
         """GraspNet-style AP of candidates sorted best first."""
+        return float(np.mean(self.precision_by_friction(ranked)))
+
+    def precision_by_friction(self, ranked: GraspSet) -> np.ndarray:
+        """(len(FRICTION_COEFFICIENTS),) the AP over k = 1..AP_TOP_K of each friction coefficient."""
         top = ranked[:AP_TOP_K]
         free = self.collision_free(top)
         k = np.arange(1, AP_TOP_K + 1)
@@ -73,7 +78,7 @@ class GraspJudge:
             if len(top):
                 ok[:len(top)] = self.antipodal(top, float(np.degrees(np.arctan(mu)))) & free
             aps.append(float(np.mean(np.cumsum(ok) / k)))
-        return float(np.mean(aps))
+        return np.array(aps)
 
 
 def timing_summary(timings: dict[str, list[float]]) -> dict:
@@ -92,7 +97,7 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
 
     preds: list[InstanceMasks] = []
     gts: list[InstanceMasks] = []
-    top1, aps, chosen_free, cand_free = [], [], [], []
+    top1, aps, aps_mu, chosen_free, cand_free = [], [], [], [], []
     timings: dict[str, list[float]] = {}
     per_scene = []
     class_names: set[str] = set()
@@ -128,7 +133,8 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
             judge = GraspJudge(truth, pipeline.gripper, cfg)
             best_ok = judge.success(result.grasps[:1])
             top1.append(bool(best_ok[0]) if len(best_ok) else False)
-            aps.append(judge.average_precision(result.candidates))
+            aps_mu.append(judge.precision_by_friction(result.candidates))
+            aps.append(float(np.mean(aps_mu[-1])))
             if len(result.grasps):
                 chosen_free.extend(judge.collision_free(result.grasps).tolist())
             if len(result.candidates):
@@ -148,6 +154,8 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
         "grasps": {
             "top1_success": float(np.mean(top1)) if top1 else None,
             "ap": float(np.mean(aps)) if aps else None,
+            "ap_by_friction": ({f"{mu:.1f}": float(v) for mu, v in zip(FRICTION_COEFFICIENTS, np.mean(aps_mu, axis=0))}
+                               if aps_mu else None),
             "collision_free": float(np.mean(chosen_free)) if chosen_free else None,
             "collision_free_candidates": float(np.mean(cand_free)) if cand_free else None,
         },

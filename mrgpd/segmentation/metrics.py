@@ -12,6 +12,9 @@ per image. Definitions (what the README's numbers mean):
 - ``agnostic_precision``, ``agnostic_recall``, ``agnostic_mask_ap``, ``agnostic_mask_ap50``:
   the same with classes ignored (the unseen-objects split, whose objects have no class).
 - ``class_accuracy``: among class-agnostic matches, the fraction whose class is right.
+- ``pr_curve``: COCO's precision at its 101 recall points (``recall``) at mask IoU 0.5, up to
+  100 detections per image: ``classes`` averaged over the classes present, ``agnostic`` with
+  classes ignored (each {"precision": [...]}, or None without ground truth); what the report draws.
 
 Predictions are taken as given (already thresholded by the segmenter). Metrics whose
 denominator is empty are None (JSON null), never NaN.
@@ -26,6 +29,7 @@ import numpy as np
 from ..types import InstanceMasks
 
 IOU_MATCH = 0.5
+_RECALL_POINTS = np.linspace(0.0, 1.0, 101)  # COCOeval's recThrs
 
 
 def mask_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -90,13 +94,14 @@ def _coco_ap(pred: list[InstanceMasks], gt: list[InstanceMasks], cat_of: dict[st
                          "score": float(p.scores[k])})
     cats = [{"id": 1, "name": "object"}] if cat_of is None else [{"id": i, "name": n} for n, i in cat_of.items()]
     if not anns:
-        return {"ap": None, "ap50": None, "per_class": {}}
+        return {"ap": None, "ap50": None, "per_class": {}, "pr50": None}
     with contextlib.redirect_stdout(io.StringIO()):  # pycocotools prints its progress
         coco_gt = COCO()
         coco_gt.dataset = {"images": images, "annotations": anns, "categories": cats}
         coco_gt.createIndex()
         if not dets:
-            return {"ap": 0.0, "ap50": 0.0, "per_class": {n: 0.0 for n in _present(anns, cats)}}
+            return {"ap": 0.0, "ap50": 0.0, "per_class": {n: 0.0 for n in _present(anns, cats)},
+                    "pr50": [0.0] * len(_RECALL_POINTS)}
         coco_dt = coco_gt.loadRes(dets)
         ev = COCOeval(coco_gt, coco_dt, iouType="segm")
         ev.params.maxDets = [1, 10, 100]
@@ -109,7 +114,13 @@ def _coco_ap(pred: list[InstanceMasks], gt: list[InstanceMasks], cat_of: dict[st
         pr = precision[:, :, k, 0, -1]
         if (pr > -1).any():
             per_class[next(c["name"] for c in cats if c["id"] == cat_id)] = float(pr[pr > -1].mean())
-    return {"ap": float(ev.stats[0]), "ap50": float(ev.stats[1]), "per_class": per_class}
+    # The PR curve at IoU 0.5 (iouThrs[0]), all areas, 100 detections: the mean over the classes
+    # present (-1 marks a class without ground truth) at each recall point.
+    pr50 = precision[0, :, :, 0, -1]
+    present = (pr50 > -1).any(axis=0)
+    curve = pr50[:, present].mean(axis=1) if present.any() else np.zeros(len(_RECALL_POINTS))
+    return {"ap": float(ev.stats[0]), "ap50": float(ev.stats[1]), "per_class": per_class,
+            "pr50": [round(float(v), 4) for v in curve]}
 
 
 def _present(anns: list[dict], cats: list[dict]) -> list[str]:
@@ -155,4 +166,7 @@ def evaluate_segmentation(pred: list[InstanceMasks], gt: list[InstanceMasks], cl
         "class_accuracy": _ratio(correct_class, tp_agnostic),
         "agnostic_mask_ap": coco_agnostic["ap"], "agnostic_mask_ap50": coco_agnostic["ap50"],
         "agnostic_precision": _ratio(tp_agnostic, n_pred), "agnostic_recall": _ratio(tp_agnostic, n_gt),
+        "pr_curve": {"iou": 0.5, "recall": [round(float(r), 2) for r in _RECALL_POINTS],
+                     "classes": coco["pr50"] and {"precision": coco["pr50"]},
+                     "agnostic": coco_agnostic["pr50"] and {"precision": coco_agnostic["pr50"]}},
     }
