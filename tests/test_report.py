@@ -113,3 +113,22 @@ def test_report_bad_input_is_a_one_line_error(tmp_path, capsys, damage, message)
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err
     assert not (tmp_path / "r.html").exists()
+
+
+def test_evaluate_writes_pr_curve_ap_by_friction_and_report(tmp_path):
+    from pathlib import Path
+
+    fixture = Path(__file__).parent / "fixtures" / "scene_packed"
+    out, page = tmp_path / "e.json", tmp_path / "e.html"
+    assert main(["evaluate", str(fixture.parent), "--json", str(out), "--report", str(page),
+                 "--set", "segmentation.kind=oracle", "--set", "scoring.kind=antipodal",
+                 "--set", "candidates.num_samples=120"]) == 0
+    doc = json.loads(out.read_text())
+    curve = doc["segmentation"]["pr_curve"]
+    assert len(curve["recall"]) == 101 and curve["recall"][-1] == 1.0
+    assert curve["classes"]["precision"] == [1.0] * 101      # oracle masks: precision 1 at every recall
+    by_mu = doc["grasps"]["ap_by_friction"]
+    assert list(by_mu) == ["0.2", "0.4", "0.6", "0.8", "1.0", "1.2"]
+    assert np.mean(list(by_mu.values())) == pytest.approx(doc["grasps"]["ap"])
+    assert all(a <= b + 1e-12 for a, b in zip(list(by_mu.values()), list(by_mu.values())[1:]))  # more friction, more pass
+    assert "grasp AP at friction 0.2" in page.read_text()
