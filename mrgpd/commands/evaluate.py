@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..progress import progress_bar
 from .common import add_pipeline_arguments, apply_pipeline_arguments, sidecar_path, write_json
 
 
@@ -18,8 +19,6 @@ def add_arguments(p) -> None:
 
 
 def run(args, cfg) -> int:
-    from tqdm import tqdm
-
     from .. import io
     from ..eval.offline import evaluate_scenes
     from ..pipeline import GraspPipeline
@@ -30,7 +29,7 @@ def run(args, cfg) -> int:
         found = io.list_scenes(dataset)
         scenes += found[:args.limit] if args.limit > 0 else found
     pipeline = GraspPipeline(cfg)
-    bar = tqdm(total=len(scenes), desc="scenes", unit="scene")
+    bar = progress_bar(len(scenes), "scenes", "scene")
     doc = evaluate_scenes(scenes, cfg, pipeline, args.vis, progress=lambda: bar.update(1),
                           grasps=not args.segmentation_only)
     bar.close()

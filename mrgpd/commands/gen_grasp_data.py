@@ -40,8 +40,7 @@ def _one(job):
 def run(args, cfg) -> int:
     import multiprocessing as mp
 
-    from tqdm import tqdm
-
+    from ..progress import progress_bar
     from ..scoring.dataset import ShardWriter, agreement, write_summary
     from .common import write_json
 
@@ -78,7 +77,8 @@ def run(args, cfg) -> int:
     pool = ctx.Pool(args.workers) if args.workers > 1 else None
     try:
         results = pool.imap_unordered(_one, jobs) if pool else map(_one, jobs)
-        for s in tqdm(results, total=len(jobs), desc="scenes", unit="scene"):
+        bar = progress_bar(len(jobs), "scenes", "scene")
+        for s in results:
             counts["scenes"] += 1
             counts["scenes_with_samples"] += int(len(s.labels) > 0)
             counts["candidates"] += s.candidates
@@ -87,9 +87,11 @@ def run(args, cfg) -> int:
             counts["positives"] += int(s.labels.sum())
             physical.extend(s.physical)
             writer.add(s)
+            bar.update(1)
             if counts["scenes"] % 10 == 0:
                 write_summary(out, summary())
         writer.flush()
+        bar.close()
     finally:
         if pool:
             pool.terminate()

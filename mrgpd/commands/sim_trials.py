@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 
 from ..errors import InputError
+from ..progress import progress_bar
 from .common import add_pipeline_arguments, apply_pipeline_arguments, parse_targets, sidecar_path, write_json
 
 
@@ -21,8 +22,6 @@ def add_arguments(p) -> None:
 
 
 def run(args, cfg) -> int:
-    from tqdm import tqdm
-
     from ..eval.trials import TrialSpec, run_trials, summarize
 
     if args.rounds < 1 or args.objects < 1 or args.workers < 1:
@@ -31,7 +30,7 @@ def run(args, cfg) -> int:
     # The config written with the results must be the one that ran.
     cfg.sim.scene_type, cfg.sim.objects, cfg.sim.split = args.scene_type, args.objects, args.split
     spec = TrialSpec(args.scene_type, args.objects, args.split, target=parse_targets(args.target))
-    bar = tqdm(total=args.rounds, desc="rounds", unit="round")
+    bar = progress_bar(args.rounds, "rounds", "round")
     attempts = run_trials(cfg, spec, args.rounds, args.seed, args.workers, progress=lambda _: bar.update(1))
     bar.close()
     summary = summarize(attempts, args.rounds, cfg)

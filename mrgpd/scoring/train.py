@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from ..errors import InputError
+from ..progress import progress_bar
 from ..torch_utils import autocast
 from .cnn import LeNetScorerNet, save_weights, to_float_batch
 
@@ -117,6 +118,14 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
     # Weight positives so both classes count alike (the as-placed labels are not balanced).
     loss_fn = nn.BCEWithLogitsLoss(pos_weight=torch.tensor((1 - pos_frac) / max(pos_frac, 1e-6), device=device))
     t0 = time.perf_counter()
+    steps_per_epoch = -(-len(tr) // settings.batch_size)
+    bar = progress_bar(settings.epochs * steps_per_epoch, "train-scorer", "step",
+                       initial=start_epoch * steps_per_epoch)
+
+    def say(text: str) -> None:  # epoch lines above the bar, not through it
+        with bar.external_write_mode():
+            log(text)
+
     for epoch in range(start_epoch, settings.epochs):
         # Cosine schedule over the run's total epochs (computed, so a resumed run may extend it).
         for group in opt.param_groups:
@@ -136,12 +145,13 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
             opt.step()
             total += loss.item() * len(idx)
             seen += len(idx)
+            bar.update(1)
         m = {"epoch": epoch + 1, "train_loss": total / max(seen, 1), "seconds": round(time.perf_counter() - t0, 1),
              "lr": float(opt.param_groups[0]["lr"]),
              "val": binary_metrics(predict(net, images, va, device, settings.precision), labels[va]),
              "test": binary_metrics(predict(net, images, te, device, settings.precision), labels[te])}
         history.append(m)
-        log(json.dumps(m))
+        say(json.dumps(m))
         with open(out_dir / "log.jsonl", "a") as f:
             f.write(json.dumps(m) + "\n")
         if m["val"]["accuracy"] > best.get("val", {}).get("accuracy", -1.0):
@@ -156,8 +166,9 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
                     "epoch": epoch + 1, "best": best, "history": history, "channels": C, "image_size": S},
                    out_dir / "last.ckpt")
         if settings.time_limit_s and time.perf_counter() - t0 > settings.time_limit_s:
-            log(f"time limit reached after epoch {epoch + 1}")
+            say(f"time limit reached after epoch {epoch + 1}")
             break
+    bar.close()
     best_path = out_dir / "best_fp16.pt"
     if best_path.exists():
         Path(weights_out).parent.mkdir(parents=True, exist_ok=True)

@@ -173,7 +173,7 @@ class _StopFlag:
 
 def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -> dict:
     """Train; returns {'step', 'checkpoint', 'last_losses', 'val', 'seconds_per_step', ...}."""
-    from tqdm import tqdm
+    from ..progress import progress_bar
 
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -237,8 +237,7 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
                 f.write(json.dumps(entry) + "\n")
 
         log({"step": start, "data": data_info, "time": time.time()})
-        bar = tqdm(total=opts.steps, initial=start, desc="train-seg", unit="step", disable=not progress,
-                   dynamic_ncols=True)
+        bar = progress_bar(opts.steps, "train-seg", "step", initial=start, enabled=progress)
         with _StopFlag() as flag:
             try:
                 for images, targets in loader:

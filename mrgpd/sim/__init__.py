@@ -2,6 +2,7 @@
 
 Importing this package does not start PyBullet; `World(cfg, seed)` does.
 """
+from . import bullet_output  # noqa: F401 (first: PyBullet loads with its banner filtered)
 from .execution import execute_grasp, top_down_grasp
 from .objects import ObjectSet, ObjectSpec, load_object_set, mesh_ref, resolve_mesh
 from .world import SCENE_TYPES, World

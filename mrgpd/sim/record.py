@@ -9,11 +9,10 @@ import json
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
-
 from ..config import Config
 from ..errors import InputError
 from ..io import write_scene
+from ..progress import progress_bar
 from .world import SCENE_TYPES, World
 
 
@@ -39,7 +38,8 @@ def record_scenes(out_dir: str | Path, num_scenes: int, scene_type: str, num_obj
     world = World(cfg, 0)
     try:
         world.object_set.instances(split)  # a bad split fails before any work
-        for i in tqdm(range(num_scenes), desc="record", unit="scene", disable=not progress):
+        bar = progress_bar(num_scenes, "record", "scene", enabled=progress)
+        for i in range(num_scenes):
             s = scene_seed(seed, i)
             world.rng = np.random.default_rng(s)
             world.reset_scene(scene_type, num_objects, split)
@@ -49,6 +49,8 @@ def record_scenes(out_dir: str | Path, num_scenes: int, scene_type: str, num_obj
                 "seed": s, "base_seed": int(seed), "index": i, "scene_type": scene_type,
                 "num_objects": num_objects, "split": split, "noise": cfg.camera.noise}, indent=1))
             paths.append(path)
+            bar.update(1)
+        bar.close()
     finally:
         world.close()
     return paths

@@ -18,13 +18,13 @@ from functools import lru_cache
 import numpy as np
 import pybullet
 import trimesh
-from pybullet_utils.bullet_client import BulletClient
 
 from ..config import Config
 from ..errors import InputError
 from ..geometry import make_transform, matrix_to_quat_xyzw, quat_xyzw_to_matrix, rotation_about_z
 from ..gripper import GripperGeometry
 from ..types import ObjectInfo, Outcome, RGBDFrame
+from .bullet_output import connect_direct
 from .camera import Camera, apply_depth_noise, side_view_pose
 from .hand import Hand, pose_from_pybullet
 from .objects import ObjectSpec, load_object_set
@@ -64,7 +64,7 @@ class World:
         self.object_set = load_object_set(cfg.sim.object_set)
         self.camera = Camera(cfg.camera)
         self.last_depth_scale = 1.0  # the last view's whole-image depth noise factor (trial records only)
-        self.client = BulletClient(connection_mode=pybullet.DIRECT)
+        self.client = connect_direct()  # DIRECT, its "argv[0]=" line kept off stdout
         self._bodies: dict[int, _Body] = {}   # by instance id
         self._reset_physics()
 
