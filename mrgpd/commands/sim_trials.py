@@ -16,6 +16,10 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", required=True)
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="local: a process pool here; ray: Ray actors (pip install -e '.[ray]')")
+    p.add_argument("--address", default=None, help="with --backend ray: the cluster (auto, or HOST:PORT); "
+                                                   "default: a private local Ray")
     add_pipeline_arguments(p)
     p.add_argument("--split", choices=("train", "test", "unseen"), default="test")
     p.add_argument("--target", default=None, help="a class, or a comma list giving the grasping order")
@@ -26,12 +30,15 @@ def run(args, cfg) -> int:
 
     if args.rounds < 1 or args.objects < 1 or args.workers < 1:
         raise InputError("--rounds, --objects and --workers must be at least 1")
+    if args.address and args.backend != "ray":
+        raise InputError("--address: only with --backend ray")
     apply_pipeline_arguments(args, cfg)
     # The config written with the results must be the one that ran.
     cfg.sim.scene_type, cfg.sim.objects, cfg.sim.split = args.scene_type, args.objects, args.split
     spec = TrialSpec(args.scene_type, args.objects, args.split, target=parse_targets(args.target))
     bar = progress_bar(args.rounds, "rounds", "round")
-    attempts = run_trials(cfg, spec, args.rounds, args.seed, args.workers, progress=lambda _: bar.update(1))
+    attempts = run_trials(cfg, spec, args.rounds, args.seed, args.workers, progress=lambda _: bar.update(1),
+                          backend=args.backend, address=args.address)
     bar.close()
     summary = summarize(attempts, args.rounds, cfg)
     summary.update(scene_type=args.scene_type, split=args.split, seed=args.seed,

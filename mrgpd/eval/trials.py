@@ -156,11 +156,20 @@ def _worker_round(args: tuple[int, int]) -> list[dict]:
     return run_round(_WORKER["cfg"], _WORKER["spec"], seed, _WORKER["planner"], round_index)
 
 
-def run_trials(cfg: Config, spec: TrialSpec, rounds: int, seed: int, workers: int = 1, progress=None) -> list[dict]:
-    """All rounds, in parallel over `workers` processes; attempts in round order."""
+def run_trials(cfg: Config, spec: TrialSpec, rounds: int, seed: int, workers: int = 1, progress=None,
+               backend: str = "local", address: str | None = None) -> list[dict]:
+    """All rounds, in parallel over `workers` processes (backend "local") or Ray actors
+    (backend "ray", on the cluster at `address`; mrgpd.eval.backends); attempts in round order."""
     jobs = [(i, round_seed(seed, i)) for i in range(rounds)]
     results: dict[int, list[dict]] = {}
-    if workers <= 1:
+    if backend == "ray":
+        from .backends import ray_round_results
+
+        for index, res in ray_round_results(cfg, spec, jobs, workers, address):
+            results[index] = res
+            if progress:
+                progress(res)
+    elif workers <= 1:
         _init_worker(cfg, spec, cfg.runtime.threads)
         for job in jobs:
             results[job[0]] = _worker_round(job)

@@ -1,0 +1,48 @@
+"""sim-trials on Ray: the same attempts records as the local backend for the same seed."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mrgpd.cli import main
+
+FAST = ["segmentation.kind=oracle", "scoring.kind=antipodal", "candidates.num_samples=120"]
+MEASURED = ("planning_time_s", "stage_times_s")  # wall-clock times: measured, so never equal between runs
+
+
+def _records(path) -> list[dict]:
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    for r in rows:
+        for k in MEASURED:
+            r.pop(k)
+    return sorted(rows, key=lambda r: (r["round"], r["attempt"] if r["attempt"] is not None else -1))
+
+
+def _trials(out, *extra) -> list[str]:
+    args = ["sim-trials", "--scene-type", "packed", "--objects", "2", "--rounds", "2", "--seed", "3",
+            "--json", str(out), "--segmenter", "oracle", *extra]
+    for s in FAST:
+        args += ["--set", s]
+    return args
+
+
+def test_address_needs_the_ray_backend(tmp_path, capsys):
+    assert main(_trials(tmp_path / "t.json", "--address", "auto")) == 2
+    assert "--address: only with --backend ray" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_ray_backend_matches_local(tmp_path):
+    pytest.importorskip("ray")
+    local, on_ray = tmp_path / "local.json", tmp_path / "ray.json"
+    assert main(_trials(local, "--workers", "1")) == 0
+    # A private local Ray of 2 CPUs: 2 actors of one thread each.
+    assert main(_trials(on_ray, "--backend", "ray", "--workers", "2", "--set", "runtime.threads=2")) == 0
+    a = _records(local.with_name("local.attempts.jsonl"))
+    b = _records(on_ray.with_name("ray.attempts.jsonl"))
+    assert len(a) >= 2 and {r["round"] for r in a} == {0, 1}
+    assert [json.dumps(r, sort_keys=True) for r in a] == [json.dumps(r, sort_keys=True) for r in b]
+    sa, sb = json.loads(local.read_text()), json.loads(on_ray.read_text())
+    for k in ("attempts", "successes", "objects_total", "objects_cleared", "outcomes"):
+        assert sa[k] == sb[k]
