@@ -46,3 +46,24 @@ def test_ray_backend_matches_local(tmp_path):
     sa, sb = json.loads(local.read_text()), json.loads(on_ray.read_text())
     for k in ("attempts", "successes", "objects_total", "objects_cleared", "outcomes"):
         assert sa[k] == sb[k]
+
+
+@pytest.mark.slow
+def test_gen_grasp_data_on_ray_matches_local(tmp_path):
+    pytest.importorskip("ray")
+    import numpy as np
+
+    from mrgpd.scoring.dataset import load_shards
+
+    def gen(out, *extra):
+        assert main(["gen-grasp-data", "--out", str(out), "--scenes", "2", "--samples", "20", "--per-class", "4",
+                     "--max-candidates", "60", "--execute", "0", *extra]) == 0
+        d = load_shards(out, "registered")
+        order = np.argsort(d["scene"], kind="stable")  # scenes arrive unordered; within one, in order
+        return {k: v[order] for k, v in d.items() if isinstance(v, np.ndarray)}
+
+    a = gen(tmp_path / "local")
+    b = gen(tmp_path / "ray", "--backend", "ray", "--workers", "2")
+    assert len(a["labels"]) > 0 and set(a) == set(b)
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k

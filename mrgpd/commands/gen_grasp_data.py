@@ -22,7 +22,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--execute", type=int, default=1,
                         help="grasps of each class per scene also executed in PyBullet")
     parser.add_argument("--samples", type=int, default=150, help="candidate samples per object (GPD samples)")
-    parser.add_argument("--workers", type=int, default=1, help="scenes in parallel processes")
+    parser.add_argument("--workers", type=int, default=1, help="scenes in parallel processes (or Ray actors)")
+    parser.add_argument("--backend", choices=("local", "ray"), default="local",
+                        help="local: a process pool here; ray: Ray actors (pip install -e '.[ray]')")
+    parser.add_argument("--address", default=None,
+                        help="with --backend ray: the cluster (auto, or HOST:PORT); default: a private local Ray")
     parser.add_argument("--shard-size", type=int, default=4000, help="samples per shard file")
     parser.add_argument("--json", default=None, metavar="PATH", help="also write the summary JSON here")
 
@@ -47,6 +51,8 @@ def run(args, cfg) -> int:
     for name in ("scenes", "per_class", "max_candidates", "samples", "workers", "shard_size"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')}: must be at least 1, got {getattr(args, name)}")
+    if args.address and args.backend != "ray":
+        raise InputError("--address: only with --backend ray")
     if args.execute < 0:
         raise InputError(f"--execute: must be at least 0, got {args.execute}")
     out = Path(args.out)
@@ -74,9 +80,15 @@ def run(args, cfg) -> int:
                 "seconds": round(time.perf_counter() - t0, 1), "config": cfg.to_dict()}
 
     ctx = mp.get_context("spawn")
-    pool = ctx.Pool(args.workers) if args.workers > 1 else None
+    pool = ctx.Pool(args.workers) if args.workers > 1 and args.backend == "local" else None
+    results = None
     try:
-        results = pool.imap_unordered(_one, jobs) if pool else map(_one, jobs)
+        if args.backend == "ray":
+            from ..eval.backends import ray_map_unordered
+
+            results = ray_map_unordered(_one, jobs, args.workers, args.address)
+        else:
+            results = pool.imap_unordered(_one, jobs) if pool else map(_one, jobs)
         bar = progress_bar(len(jobs), "scenes", "scene")
         for s in results:
             counts["scenes"] += 1
@@ -95,6 +107,8 @@ def run(args, cfg) -> int:
     finally:
         if pool:
             pool.terminate()
+        if hasattr(results, "close"):  # a Ray generator: its session ends here
+            results.close()
     doc = summary()
     write_summary(out, doc)
     if args.json:

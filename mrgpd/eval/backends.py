@@ -1,5 +1,5 @@
-"""Where the clutter-removal rounds run: `ray`, over a Ray cluster (the `local` process pool
-lives in mrgpd.eval.trials).
+"""Work on a Ray cluster: sim-trials rounds and gen-grasp-data scenes with `--backend ray`
+(the `local` process pools live in mrgpd.eval.trials and commands/gen_grasp_data.py).
 
     for round_index, attempts in ray_round_results(cfg, spec, jobs, workers=4, address="auto"):
         ...
@@ -12,10 +12,12 @@ config) once and then takes rounds from the driver, one at a time, as it finishe
 the config and spec go through the object store once. Each round makes its PyBullet world
 from the round's seed, as the local backend does, since reusing one world would change the
 scenes. Every Ray node needs mrgpd installed (`pip install -e '.[ray]'`), as the actors
-import it and read its weights and meshes there.
+import it and read its weights and meshes there. gen-grasp-data's scenes go to one-CPU actors
+that apply its per-scene function (`ray_map_unordered`), unordered as its process pool is.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 from typing import Iterator
 
@@ -40,6 +42,16 @@ class RoundWorker:
         return round_index, run_round(self.cfg, self.spec, seed, self.planner, round_index)
 
 
+class CallWorker:
+    """A Ray actor that applies one picklable module-level function to each job it is given."""
+
+    def __init__(self, fn) -> None:
+        self.fn = fn
+
+    def run(self, job):
+        return self.fn(job)
+
+
 def _import_ray():
     try:
         import ray
@@ -48,42 +60,65 @@ def _import_ray():
     return ray
 
 
-def ray_round_results(cfg: Config, spec, jobs: list[tuple[int, int]], workers: int,
-                      address: str | None = None) -> Iterator[tuple[int, list[dict]]]:
-    """(round_index, attempts) of every job, in the order the rounds finish, from `workers`
-    Ray actors. address None starts a private local Ray with `workers` x threads CPUs (and
-    stops it at the end); "auto" or "HOST:PORT" joins a running cluster (`ray start --head`)."""
+@contextlib.contextmanager
+def ray_session(address: str | None, num_cpus: int):
+    """Ray, joined at `address` ("auto" or "HOST:PORT": a cluster from `ray start --head`), or
+    with address None a private local Ray of `num_cpus` CPUs, stopped on leaving. A Ray the
+    caller already initialised is used as it is and left running."""
     ray = _import_ray()
-    if workers < 1:
-        raise InputError(f"--workers {workers}: must be at least 1")
-    threads = max(1, cfg.runtime.threads // workers)
     started = False
     if not ray.is_initialized():
         try:
             if address:
-                ray.init(address=address, logging_level="warning", log_to_driver=True)
+                ray.init(address=address, logging_level="warning")
             else:
-                ray.init(num_cpus=workers * threads, include_dashboard=False, logging_level="warning")
+                ray.init(num_cpus=num_cpus, include_dashboard=False, logging_level="warning")
         except ConnectionError as e:
             raise InputError(f"--address {address}: no Ray cluster there ({e})") from None
         started = True
     try:
-        cfg_ref, spec_ref = ray.put(cfg), ray.put(spec)
-        actor = ray.remote(num_cpus=threads)(RoundWorker)
-        pool = [actor.remote(cfg_ref, spec_ref, threads) for _ in range(min(workers, len(jobs)))]
-        pending = list(jobs)
-        running = {}
-        for a in pool:  # one round in flight per actor: the next goes to whichever finishes first
-            if pending:
-                index, seed = pending.pop(0)
-                running[a.run.remote(index, seed)] = a
-        while running:
-            done, _ = ray.wait(list(running), num_returns=1)
-            a = running.pop(done[0])
-            if pending:
-                index, seed = pending.pop(0)
-                running[a.run.remote(index, seed)] = a
-            yield ray.get(done[0])
+        yield ray
     finally:
         if started:
             ray.shutdown()
+
+
+def _drain(ray, actors: list, jobs: list, submit) -> Iterator:
+    """Results of `submit(actor, job)` for every job, as they finish; one job in flight per actor,
+    the next going to whichever actor finishes first."""
+    pending = list(jobs)
+    running = {}
+    for a in actors:
+        if pending:
+            running[submit(a, pending.pop(0))] = a
+    while running:
+        done, _ = ray.wait(list(running), num_returns=1)
+        a = running.pop(done[0])
+        if pending:
+            running[submit(a, pending.pop(0))] = a
+        yield ray.get(done[0])
+
+
+def ray_round_results(cfg: Config, spec, jobs: list[tuple[int, int]], workers: int,
+                      address: str | None = None) -> Iterator[tuple[int, list[dict]]]:
+    """(round_index, attempts) of every (round_index, seed) job, in the order the rounds finish,
+    from `workers` actors of cfg.runtime.threads // workers threads each (see ray_session)."""
+    if workers < 1:
+        raise InputError(f"--workers {workers}: must be at least 1")
+    threads = max(1, cfg.runtime.threads // workers)
+    with ray_session(address, workers * threads) as ray:
+        cfg_ref, spec_ref = ray.put(cfg), ray.put(spec)   # once, for every actor
+        actor = ray.remote(num_cpus=threads)(RoundWorker)
+        actors = [actor.remote(cfg_ref, spec_ref, threads) for _ in range(min(workers, len(jobs)))]
+        yield from _drain(ray, actors, jobs, lambda a, job: a.run.remote(*job))
+
+
+def ray_map_unordered(fn, jobs: list, workers: int, address: str | None = None) -> Iterator:
+    """fn(job) of every job, in the order they finish, from `workers` one-CPU actors (gen-grasp-data's
+    scenes; `fn` a module-level function, as for a process pool)."""
+    if workers < 1:
+        raise InputError(f"--workers {workers}: must be at least 1")
+    with ray_session(address, workers) as ray:
+        actor = ray.remote(num_cpus=1)(CallWorker)
+        actors = [actor.remote(fn) for _ in range(min(workers, len(jobs)))]
+        yield from _drain(ray, actors, jobs, lambda a, job: a.run.remote(job))
