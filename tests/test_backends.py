@@ -67,3 +67,16 @@ def test_gen_grasp_data_on_ray_matches_local(tmp_path):
     assert len(a["labels"]) > 0 and set(a) == set(b)
     for k in a:
         assert np.array_equal(a[k], b[k]), k
+
+
+@pytest.mark.slow
+def test_record_on_ray_matches_local(tmp_path):
+    pytest.importorskip("ray")
+    common = ["--scenes", "3", "--scene-type", "pile", "--objects", "3", "--seed", "5"]
+    assert main(["record", "--out", str(tmp_path / "local"), *common]) == 0
+    assert main(["record", "--out", str(tmp_path / "ray"), *common, "--backend", "ray", "--workers", "2"]) == 0
+    files = sorted(p.relative_to(tmp_path / "local") for p in (tmp_path / "local").rglob("*") if p.is_file())
+    assert len(files) >= 3 * 5
+    assert files == sorted(p.relative_to(tmp_path / "ray") for p in (tmp_path / "ray").rglob("*") if p.is_file())
+    for f in files:  # each scene from whichever actor took it, on a World that held other scenes or none
+        assert (tmp_path / "local" / f).read_bytes() == (tmp_path / "ray" / f).read_bytes(), f

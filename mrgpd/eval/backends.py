@@ -13,7 +13,8 @@ the config and spec go through the object store once. Each round makes its PyBul
 from the round's seed, as the local backend does, since reusing one world would change the
 scenes. Every Ray node needs mrgpd installed (`pip install -e '.[ray]'`), as the actors
 import it and read its weights and meshes there. gen-grasp-data's scenes go to one-CPU actors
-that apply its per-scene function (`ray_map_unordered`), unordered as its process pool is.
+that apply its per-scene function (`ray_map_unordered`), unordered as its process pool is;
+`record`'s scenes are rendered by actors that each hold one World and written by the driver.
 """
 from __future__ import annotations
 
@@ -40,6 +41,22 @@ class RoundWorker:
         from .trials import run_round
 
         return round_index, run_round(self.cfg, self.spec, seed, self.planner, round_index)
+
+
+class RecordWorker:
+    """One Ray actor's World (made once), rendering `record`'s scenes by index."""
+
+    def __init__(self, cfg: Config, seed: int, scene_type: str, num_objects: int, split: str) -> None:
+        from ..sim.world import World
+
+        self.world = World(cfg, 0)
+        self.args = (seed, scene_type, num_objects, split)
+
+    def run(self, index: int):
+        from ..sim.record import render_scene
+
+        seed, scene_type, num_objects, split = self.args
+        return index, render_scene(self.world, seed, index, scene_type, num_objects, split)
 
 
 class CallWorker:
@@ -122,3 +139,17 @@ def ray_map_unordered(fn, jobs: list, workers: int, address: str | None = None) 
         actor = ray.remote(num_cpus=1)(CallWorker)
         actors = [actor.remote(fn) for _ in range(min(workers, len(jobs)))]
         yield from _drain(ray, actors, jobs, lambda a, job: a.run.remote(job))
+
+
+def ray_recorded_frames(cfg: Config, num_scenes: int, scene_type: str, num_objects: int, seed: int, split: str,
+                        workers: int, address: str | None = None) -> Iterator:
+    """(index, frame) of `record`'s scenes 0..num_scenes-1, as they finish, from `workers` one-CPU
+    actors each holding one World; the frames come back to the driver, which writes them."""
+    if workers < 1:
+        raise InputError(f"--workers {workers}: must be at least 1")
+    with ray_session(address, workers) as ray:
+        actor = ray.remote(num_cpus=1)(RecordWorker)
+        cfg_ref = ray.put(cfg)
+        actors = [actor.remote(cfg_ref, seed, scene_type, num_objects, split)
+                  for _ in range(min(workers, num_scenes))]
+        yield from _drain(ray, actors, list(range(num_scenes)), lambda a, i: a.run.remote(i))

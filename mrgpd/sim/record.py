@@ -21,11 +21,21 @@ def scene_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
 
 
+def render_scene(world: World, seed: int, index: int, scene_type: str, num_objects: int, split: str):
+    """Scene `index` of a recording with base `seed`, rendered on `world` (reset with the scene's own
+    seed, so the frame does not depend on what the world held before)."""
+    world.rng = np.random.default_rng(scene_seed(seed, index))
+    world.reset_scene(scene_type, num_objects, split)
+    return world.render()
+
+
 def record_scenes(out_dir: str | Path, num_scenes: int, scene_type: str, num_objects: int, seed: int,
-                  split: str, cfg: Config, progress: bool = True) -> list[Path]:
+                  split: str, cfg: Config, progress: bool = True, frames=None) -> list[Path]:
     """Write `num_scenes` scene folders `out_dir/scene_00000`, ... (color, depth, camera,
     instances.png, objects.json, plus sim.json with the scene's seed and settings).
-    One World is reused; each scene resets it with its own seed. Returns the folders."""
+    One World is reused; each scene resets it with its own seed. `frames`, when given, yields
+    (index, frame) pairs of `render_scene` made elsewhere (Ray actors), in any order, instead.
+    Returns the folders in index order."""
     if num_scenes < 0:
         raise InputError(f"--scenes {num_scenes}: must be >= 0")
     if scene_type not in SCENE_TYPES:
@@ -39,11 +49,10 @@ def record_scenes(out_dir: str | Path, num_scenes: int, scene_type: str, num_obj
     try:
         world.object_set.instances(split)  # a bad split fails before any work
         bar = progress_bar(num_scenes, "record", "scene", enabled=progress)
-        for i in range(num_scenes):
+        if frames is None:
+            frames = ((i, render_scene(world, seed, i, scene_type, num_objects, split)) for i in range(num_scenes))
+        for i, frame in frames:
             s = scene_seed(seed, i)
-            world.rng = np.random.default_rng(s)
-            world.reset_scene(scene_type, num_objects, split)
-            frame = world.render()
             path = write_scene(out / f"scene_{i:05d}", frame, cfg.camera.depth_scale)
             (path / "sim.json").write_text(json.dumps({
                 "seed": s, "base_seed": int(seed), "index": i, "scene_type": scene_type,
@@ -53,4 +62,4 @@ def record_scenes(out_dir: str | Path, num_scenes: int, scene_type: str, num_obj
         bar.close()
     finally:
         world.close()
-    return paths
+    return sorted(paths)
