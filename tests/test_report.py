@@ -130,5 +130,6 @@ def test_evaluate_writes_pr_curve_ap_by_friction_and_report(tmp_path):
     by_mu = doc["grasps"]["ap_by_friction"]
     assert list(by_mu) == ["0.2", "0.4", "0.6", "0.8", "1.0", "1.2"]
     assert np.mean(list(by_mu.values())) == pytest.approx(doc["grasps"]["ap"])
-    assert all(a <= b + 1e-12 for a, b in zip(list(by_mu.values()), list(by_mu.values())[1:]))  # more friction, more pass
+    aps = list(by_mu.values())
+    assert all(a <= b + 1e-12 for a, b in zip(aps, aps[1:]))  # a wider friction cone passes more grasps
     assert "grasp AP at friction 0.2" in page.read_text()
