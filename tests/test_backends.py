@@ -80,3 +80,12 @@ def test_record_on_ray_matches_local(tmp_path):
     assert files == sorted(p.relative_to(tmp_path / "ray") for p in (tmp_path / "ray").rglob("*") if p.is_file())
     for f in files:  # each scene from whichever actor took it, on a World that held other scenes or none
         assert (tmp_path / "local" / f).read_bytes() == (tmp_path / "ray" / f).read_bytes(), f
+
+
+@pytest.mark.parametrize("address, message", [("127.0.0.1:1", "no Ray head answers there"),
+                                              ("nonsense", "expected auto, HOST:PORT")])
+def test_an_unreachable_ray_address_is_a_one_line_error(tmp_path, capsys, address, message):
+    pytest.importorskip("ray")
+    assert main(_trials(tmp_path / "t.json", "--backend", "ray", "--address", address)) == 2
+    err = capsys.readouterr().err
+    assert message in err and not (tmp_path / "t.json").exists()

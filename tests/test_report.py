@@ -133,3 +133,14 @@ def test_evaluate_writes_pr_curve_ap_by_friction_and_report(tmp_path):
     aps = list(by_mu.values())
     assert all(a <= b + 1e-12 for a, b in zip(aps, aps[1:]))  # a wider friction cone passes more grasps
     assert "grasp AP at friction 0.2" in page.read_text()
+
+
+def test_runs_of_one_name_from_two_folders_get_their_folder_names(tmp_path):
+    (tmp_path / "packed").mkdir()
+    (tmp_path / "pile").mkdir()
+    a = _write_run(tmp_path / "packed", "r", ATTEMPTS)
+    b = _write_run(tmp_path / "pile", "r", ATTEMPTS[:4])
+    assert main(["report", str(a), str(b), "--out", str(tmp_path / "r.html")]) == 0
+    page = (tmp_path / "r.html").read_text()
+    assert "<th>packed/r</th><th>pile/r</th>" in page
+    assert "0.667 [0.208, 0.939] (2/3)" in page  # pile/r: round 0 alone, 2 of 3 grasps

@@ -77,6 +77,21 @@ def _import_ray():
     return ray
 
 
+def _check_reachable(address: str) -> None:
+    """A HOST:PORT (or ray://HOST:PORT) that nothing answers on fails here, in seconds, with one line;
+    Ray itself keeps retrying for minutes."""
+    import socket
+
+    hostport = address.split("://", 1)[-1]
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        raise InputError(f"--address {address}: expected auto, HOST:PORT or ray://HOST:PORT")
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError as e:
+        raise InputError(f"--address {address}: no Ray head answers there ({e})") from None
+
+
 @contextlib.contextmanager
 def ray_session(address: str | None, num_cpus: int):
     """Ray, joined at `address` ("auto" or "HOST:PORT": a cluster from `ray start --head`), or
@@ -87,6 +102,8 @@ def ray_session(address: str | None, num_cpus: int):
     if not ray.is_initialized():
         try:
             if address:
+                if address != "auto":
+                    _check_reachable(address)
                 ray.init(address=address, logging_level="warning")
             else:
                 ray.init(num_cpus=num_cpus, include_dashboard=False, logging_level="warning")

@@ -193,12 +193,12 @@ def result_kind(doc: dict) -> str:
     raise InputError("not a sim-trials or evaluate result (neither 'outcomes' nor 'segmentation' is there)")
 
 
-def load_trials(path: Path, attempts_file: Path, doc: dict | None = None) -> TrialStats:
+def load_trials(path: Path, attempts_file: Path, doc: dict | None = None, name: str | None = None) -> TrialStats:
     """A sim-trials run from its summary JSON `path` and its attempts JSONL `attempts_file`."""
     doc = _read_json(path) if doc is None else doc
     meta = {k: doc[k] for k in ("rounds", "attempts", "scene_type", "split", "seed", "segmenter", "screening")
             if k in doc}
-    return trial_stats(read_attempts(attempts_file), path.stem, meta)
+    return trial_stats(read_attempts(attempts_file), name or path.stem, meta)
 
 
 # ---- figures ----------------------------------------------------------------------------
@@ -425,17 +425,20 @@ def write_report(paths: list[Path], out: Path, attempts_of: Callable[[Path], Pat
         raise InputError("report: give at least one result .json")
     trials: list[TrialStats] = []
     evals: list[tuple[str, dict]] = []
+    stems = [Path(p).stem for p in paths]
+    unique = len(set(stems)) == len(stems)  # else r.json from two folders: columns named folder/r
     for p in paths:
         p = Path(p)
+        name = p.stem if unique else f"{p.parent.name}/{p.stem}"
         doc = _read_json(p)
         try:
             kind = result_kind(doc)
         except InputError as e:
             raise InputError(f"{p}: {e}") from None
         if kind == "sim-trials":
-            trials.append(load_trials(p, attempts_of(p), doc))
+            trials.append(load_trials(p, attempts_of(p), doc, name))
         else:
-            evals.append((p.stem, doc))
+            evals.append((name, doc))
     out = Path(out)
     if out.is_dir():
         raise InputError(f"--out {out}: is a folder; give the HTML file to write")
