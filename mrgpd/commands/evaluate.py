@@ -1,7 +1,10 @@
 """`mrgpd evaluate DATASET [DATASET ...] --json OUT [--vis DIR]`: offline evaluation over recorded scenes."""
 from __future__ import annotations
 
-from .common import add_pipeline_arguments, apply_pipeline_arguments, write_json
+from pathlib import Path
+
+from ..progress import progress_bar
+from .common import add_pipeline_arguments, apply_pipeline_arguments, sidecar_path, write_json
 
 
 def add_arguments(p) -> None:
@@ -11,11 +14,11 @@ def add_arguments(p) -> None:
     add_pipeline_arguments(p)
     p.add_argument("--limit", type=int, default=0, help="evaluate only the first N scenes of each dataset")
     p.add_argument("--segmentation-only", action="store_true", help="segmentation metrics only, no grasps")
+    p.add_argument("--report", default=None, metavar="HTML",
+                   help="also write the HTML report (PR curves, AP by friction; PNGs beside it), as `mrgpd report`")
 
 
 def run(args, cfg) -> int:
-    from tqdm import tqdm
-
     from .. import io
     from ..eval.offline import evaluate_scenes
     from ..pipeline import GraspPipeline
@@ -26,12 +29,16 @@ def run(args, cfg) -> int:
         found = io.list_scenes(dataset)
         scenes += found[:args.limit] if args.limit > 0 else found
     pipeline = GraspPipeline(cfg)
-    bar = tqdm(total=len(scenes), desc="scenes", unit="scene")
+    bar = progress_bar(len(scenes), "scenes", "scene")
     doc = evaluate_scenes(scenes, cfg, pipeline, args.vis, progress=lambda: bar.update(1),
                           grasps=not args.segmentation_only)
     bar.close()
     doc["config"] = cfg.to_dict()
     write_json(args.json, doc)
+    if args.report:
+        from ..eval.report import write_report
+
+        write_report([Path(args.json)], Path(args.report), lambda p: sidecar_path(p, ".attempts.jsonl"))
     s, g = doc["segmentation"], doc["grasps"]
     print(f"scenes {doc['scenes']}  mask AP {s.get('mask_ap')}  AP50 {s.get('mask_ap50')}  "
           f"precision {s.get('precision')}  recall {s.get('recall')}")
