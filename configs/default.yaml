@@ -136,3 +136,4 @@ runtime:
   precision: bf16
   device: auto
   threads: 2
+  max_image_pixels: 8388608   # per image, checked from the PNG header before decoding

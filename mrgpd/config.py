@@ -220,6 +220,9 @@ class RuntimeConfig:
     precision: str = "bf16"           # bf16 | fp32 (CPU autocast)
     device: str = "auto"              # auto | cpu | cuda
     threads: int = 2
+    # Largest image (pixels of each of colour, depth, instances) read or accepted: checked from the
+    # PNG header before decoding (a 2 MB zero-filled PNG can decode to gigabytes). 2^23 holds 4K UHD.
+    max_image_pixels: int = 8_388_608
 
 
 @dataclass

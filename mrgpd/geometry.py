@@ -40,6 +40,53 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
 
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def finite_number(value, where: str, positive: bool = False) -> float:
+    """A JSON/YAML/Python number as float: bools, strings and NaN/inf are refused (one-line
+    InputError naming `where`), as are values <= 0 when `positive`. The one number check that
+    camera.json, requests and the API share."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise InputError(f"{where}: expected a number, got {_short(value)}")
+    v = float(value)
+    if not np.isfinite(v):
+        raise InputError(f"{where}: must be finite, got {_short(value)}")
+    if positive and v <= 0:
+        raise InputError(f"{where}: must be positive, got {_short(value)}")
+    return v
+
+
+def _plain_numbers(value, depth: int) -> bool:
+    """True when `value` is a `depth`-deep nest of lists/tuples of int/float leaves (no bools, strings)."""
+    if depth == 0:
+        return not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, float, np.integer, np.floating))
+    return isinstance(value, (list, tuple)) and all(_plain_numbers(v, depth - 1) for v in value)
+
+
+def rigid_transform(value, where: str) -> np.ndarray:
+    """A 4x4 rigid transform (nested lists or an array) as float64 (4,4), or a one-line InputError
+    naming `where`: not numbers (bools and strings included), not 4x4, NaN/inf, or not rigid
+    (scale, shear, reflection, last row not 0 0 0 1). The one check CLI, API and service share."""
+    if isinstance(value, np.ndarray):
+        ok = value.dtype.kind in "fiu"
+    else:
+        ok = _plain_numbers(value, 2)
+    if not ok:
+        raise InputError(f"{where}: not a 4x4 matrix of numbers")
+    T = np.asarray(value, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise InputError(f"{where}: expected a 4x4 matrix, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise InputError(f"{where}: contains NaN or infinite values")
+    if not is_rigid(T):
+        raise InputError(f"{where}: not a rigid transform (rotation not orthonormal with determinant +1, "
+                         "or last row not 0 0 0 1)")
+    return T
+
+
 def is_rigid(T: np.ndarray, atol: float = 1e-4) -> bool:
     """True when T (4,4) is a proper rigid transform (orthonormal, det +1, last row 0 0 0 1)."""
     T = np.asarray(T, dtype=np.float64)
@@ -169,13 +216,7 @@ class CameraIntrinsics:
         for key in ("width", "height", "fx", "fy", "cx", "cy"):
             if key not in d:
                 raise InputError(f"{source}: missing field '{key}'")
-            try:
-                v = float(d[key])
-            except (TypeError, ValueError):
-                raise InputError(f"{source}: field '{key}' is not a number: {d[key]!r}") from None
-            if not np.isfinite(v) or v <= 0:
-                raise InputError(f"{source}: field '{key}' must be a positive finite number, got {d[key]!r}")
-            vals[key] = v
+            vals[key] = finite_number(d[key], f"{source}: field '{key}'", positive=True)
         for key in ("width", "height"):
             if vals[key] != int(vals[key]):
                 raise InputError(f"{source}: field '{key}' must be an integer, got {d[key]!r}")

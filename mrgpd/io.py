@@ -7,8 +7,11 @@ non-rigid `T_world_camera`, NaNs.
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
+import stat
+import struct
 import uuid
 from pathlib import Path
 
@@ -16,7 +19,7 @@ import cv2
 import numpy as np
 
 from .errors import InputError
-from .geometry import CameraIntrinsics, is_rigid
+from .geometry import CameraIntrinsics, finite_number, rigid_transform
 from .types import ObjectInfo, RGBDFrame
 
 CLOUD_SUFFIXES = (".pcd", ".ply")
@@ -26,37 +29,138 @@ def is_cloud_path(path: str | Path) -> bool:
     return Path(path).suffix.lower() in CLOUD_SUFFIXES
 
 
-def _read_image(path: Path, flags: int) -> np.ndarray:
-    if not path.exists():
-        raise InputError(f"{path}: file not found")
-    img = cv2.imread(str(path), flags)
+# Size limits of the files we read (a camera.json that is /dev/zero, a 10 GB "PNG"): a file over
+# its limit is refused before it is read, and reads stop at the limit whatever stat() said.
+MAX_JSON_BYTES = 64 * 1024 * 1024
+MAX_CLOUD_BYTES = 2 * 1024 ** 3
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _default_max_pixels() -> int:
+    from .config import RuntimeConfig
+
+    return RuntimeConfig.max_image_pixels
+
+
+def check_file(path: Path, what: str = "file") -> os.stat_result:
+    """stat() a file we are about to read: missing, a symlink loop, a folder or a device
+    (e.g. /dev/zero) are one-line InputErrors naming the path."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise InputError(f"{path}: file not found") from None
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise InputError(f"{path}: symbolic link loop (the link points back at itself)") from None
+        raise InputError(f"{path}: cannot read {what} ({e.strerror})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise InputError(f"{path}: is a folder, expected a {what}")
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"{path}: not a regular file (a device or pipe), expected a {what}")
+    return st
+
+
+def read_bytes_limited(path: str | Path, limit: int, what: str = "file") -> bytes:
+    """The bytes of a regular file of at most `limit` bytes (check_file's errors, or 'over N bytes')."""
+    path = Path(path)
+    st = check_file(path, what)
+    if st.st_size > limit:
+        raise InputError(f"{path}: {what} is {st.st_size} bytes, over the {limit}-byte limit")
+    try:
+        with open(path, "rb") as f:
+            data = f.read(limit + 1)
+    except OSError as e:
+        raise InputError(f"{path}: cannot read {what} ({e.strerror})") from None
+    if len(data) > limit:  # grew while we read it
+        raise InputError(f"{path}: {what} is over the {limit}-byte limit")
+    return data
+
+
+def png_header(data: bytes, source: str) -> tuple[int, int, int, int]:
+    """(width, height, bit depth, colour type) from a PNG's IHDR chunk, without decoding it."""
+    if len(data) < 26 or not data.startswith(_PNG_SIGNATURE) or data[12:16] != b"IHDR":
+        raise InputError(f"{source}: not a PNG image")
+    width, height = struct.unpack(">II", data[16:24])
+    return width, height, data[24], data[25]
+
+
+def check_image_budget(data: bytes, source: str, max_pixels: int | None = None) -> tuple[int, int]:
+    """Refuse a PNG whose header says more than `max_pixels` (runtime.max_image_pixels) pixels,
+    before it is decoded: a small zero-filled PNG can inflate to gigabytes. Returns (width, height)."""
+    max_pixels = _default_max_pixels() if max_pixels is None else max_pixels
+    width, height, _, _ = png_header(data, source)
+    if width == 0 or height == 0:
+        raise InputError(f"{source}: PNG header says {width}x{height} pixels")
+    if width * height > max_pixels:
+        raise InputError(f"{source}: {width}x{height} = {width * height} pixels is over the limit of {max_pixels} "
+                         "(runtime.max_image_pixels)")
+    return width, height
+
+
+def _read_image(path: Path, flags: int, max_pixels: int | None = None) -> np.ndarray:
+    max_pixels = _default_max_pixels() if max_pixels is None else max_pixels
+    # A PNG is at most a little larger than its raw pixels (8 bytes each at most here).
+    data = read_bytes_limited(path, 8 * max_pixels + (1 << 20), "PNG image")
+    check_image_budget(data, str(path), max_pixels)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if img is None:
         raise InputError(f"{path}: not a readable PNG image")
     return img
 
 
-def _read_json(path: Path):
-    if not path.exists():
-        raise InputError(f"{path}: file not found")
+def _read_json(path: Path, limit: int = MAX_JSON_BYTES):
+    data = read_bytes_limited(path, limit, "JSON file")
     try:
-        with open(path) as f:
-            return json.load(f)
+        return json.loads(data)
     except json.JSONDecodeError as e:
         raise InputError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not valid JSON (not UTF-8 text)") from None
+    except RecursionError:
+        raise InputError(f"{path}: JSON nested too deeply") from None
 
 
 def _matrix(value, where: str) -> np.ndarray:
+    return rigid_transform(value, where)
+
+
+def finite_points(value, where: str, max_points: int | None = None) -> np.ndarray:
+    """Points (N,3) as float64 with the NaN/inf rows dropped, from an array or nested lists of
+    numbers (bools and strings refused); a one-line InputError naming `where` for a wrong shape,
+    more than `max_points` rows, or no finite point. The one check CLI, API and service share."""
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind not in "fiu":
+            raise InputError(f"{where}: expected numbers [[x,y,z], ...], got an array of {value.dtype}")
+    elif not isinstance(value, (list, tuple)):
+        raise InputError(f"{where}: expected a list of [x,y,z] points")
+    if max_points is not None and len(value) > max_points:
+        raise InputError(f"{where}: {len(value)} points, over the limit of {max_points}")
     try:
-        T = np.asarray(value, dtype=np.float64)
+        points = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InputError(f"{where}: not a 4x4 matrix of numbers") from None
-    if T.shape != (4, 4):
-        raise InputError(f"{where}: expected a 4x4 matrix, got shape {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise InputError(f"{where}: contains NaN or infinite values")
-    if not is_rigid(T):
-        raise InputError(f"{where}: not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)")
-    return T
+        raise InputError(f"{where}: expected numbers [[x,y,z], ...]") from None
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise InputError(f"{where}: expected shape (N,3) with N >= 1, got {points.shape}")
+    if not isinstance(value, np.ndarray) and any(isinstance(v, bool) for row in value for v in row):
+        raise InputError(f"{where}: expected numbers [[x,y,z], ...], got true/false")
+    keep = np.all(np.isfinite(points), axis=1)
+    if not np.any(keep):
+        raise InputError(f"{where}: every point is NaN or infinite")
+    return points if keep.all() else points[keep]
+
+
+def check_cloud_scale(points_camera: np.ndarray, where: str) -> None:
+    """A camera-frame cloud (N,3) must be in metres: a tabletop camera sees things within 10 m
+    (the depth images' plausibility check, for clouds). A cloud in millimetres would otherwise
+    give no objects, silently."""
+    median = float(np.median(np.linalg.norm(points_camera, axis=1)))
+    extent = float(np.linalg.norm(points_camera.max(axis=0) - points_camera.min(axis=0)))
+    if median > 10.0:
+        raise InputError(f"{where}: median distance from the camera {median:.4g} is implausible in metres; "
+                         "is the cloud in millimetres? (points must be in metres, camera frame)")
+    if extent < 1e-3 and len(points_camera) > 1:
+        raise InputError(f"{where}: the cloud spans {extent:.3g} m; is it in metres? (points must be in "
+                         "metres, camera frame)")
 
 
 def parse_camera(d: dict, source: str) -> tuple[CameraIntrinsics, float, np.ndarray]:
@@ -66,12 +170,7 @@ def parse_camera(d: dict, source: str) -> tuple[CameraIntrinsics, float, np.ndar
     intr = CameraIntrinsics.from_dict(d, source)
     if "depth_scale" not in d:
         raise InputError(f"{source}: missing field 'depth_scale'")
-    try:
-        depth_scale = float(d["depth_scale"])
-    except (TypeError, ValueError):
-        raise InputError(f"{source}: field 'depth_scale' is not a number") from None
-    if not np.isfinite(depth_scale) or depth_scale <= 0:
-        raise InputError(f"{source}: field 'depth_scale' must be positive, got {d['depth_scale']!r}")
+    depth_scale = finite_number(d["depth_scale"], f"{source}: field 'depth_scale'", positive=True)
     if "T_world_camera" not in d:
         raise InputError(f"{source}: missing field 'T_world_camera'")
     T = _matrix(d["T_world_camera"], f"{source}: field 'T_world_camera'")
@@ -111,10 +210,7 @@ def parse_objects(data, source: str) -> list[ObjectInfo]:
         iid = o["instance_id"]
         if isinstance(iid, bool) or not isinstance(iid, int) or iid <= 0:
             raise InputError(f"{where}: field 'instance_id' must be a positive integer, got {iid!r}")
-        try:
-            scale = float(o["scale"])
-        except (TypeError, ValueError):
-            raise InputError(f"{where}: field 'scale' is not a number") from None
+        scale = finite_number(o["scale"], f"{where}: field 'scale'", positive=True)
         T = _matrix(o["T_world_object"], f"{where}: field 'T_world_object'")
         objects.append(ObjectInfo(iid, str(o["class"]), str(o["mesh"]), scale, T))
     ids = [o.instance_id for o in objects]
@@ -165,16 +261,20 @@ def build_frame(bgr: np.ndarray, depth_raw: np.ndarray, camera: dict, names: dic
     return RGBDFrame(color, depth_m, intr, T_world_camera, instances, objects or [], name=name)
 
 
-def decode_png(data: bytes, source: str) -> np.ndarray:
-    """PNG bytes to an array with its bit depth kept."""
+def decode_png(data: bytes, source: str, max_pixels: int | None = None) -> np.ndarray:
+    """PNG bytes to an array with its bit depth kept; the pixel budget is checked first."""
+    check_image_budget(data, source, max_pixels)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(f"{source}: not a readable PNG image")
     return img
 
 
-def read_scene(path: str | Path) -> RGBDFrame:
-    """Read a recorded scene folder (CONTRACTS section 2) into an `RGBDFrame`."""
+def read_scene(path: str | Path, max_pixels: int | None = None) -> RGBDFrame:
+    """Read a recorded scene folder (CONTRACTS section 2) into an `RGBDFrame`.
+
+    Each image may hold at most `max_pixels` pixels (default runtime.max_image_pixels), checked
+    from its PNG header before it is decoded."""
     root = Path(path)
     if not root.exists():
         raise InputError(f"{root}: scene folder not found")
@@ -183,9 +283,9 @@ def read_scene(path: str | Path) -> RGBDFrame:
     cam_path, color_path, depth_path = root / "camera.json", root / "color.png", root / "depth.png"
     inst_path, obj_path = root / "instances.png", root / "objects.json"
     camera = _read_json(cam_path)
-    bgr = _read_image(color_path, cv2.IMREAD_UNCHANGED)
-    depth_raw = _read_image(depth_path, cv2.IMREAD_UNCHANGED)
-    instances = _read_image(inst_path, cv2.IMREAD_UNCHANGED) if inst_path.exists() else None
+    bgr = _read_image(color_path, cv2.IMREAD_UNCHANGED, max_pixels)
+    depth_raw = _read_image(depth_path, cv2.IMREAD_UNCHANGED, max_pixels)
+    instances = _read_image(inst_path, cv2.IMREAD_UNCHANGED, max_pixels) if inst_path.exists() else None
     objects = parse_objects(_read_json(obj_path), str(obj_path)) if obj_path.exists() else []
     names = {"color": str(color_path), "depth": str(depth_path), "camera": str(cam_path),
              "instances": str(inst_path), "scene": str(root)}
@@ -466,11 +566,7 @@ def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, np.ndar
     p = Path(path)
     if p.suffix.lower() not in CLOUD_SUFFIXES:
         raise InputError(f"{p}: unsupported point cloud type '{p.suffix}' (use .pcd or .ply)")
-    if not p.exists():
-        raise InputError(f"{p}: point cloud file not found")
-    if not p.is_file():
-        raise InputError(f"{p}: not a file")
-    data = p.read_bytes()
+    data = read_bytes_limited(p, MAX_CLOUD_BYTES, "point cloud file")
     points, colors, normals = (_read_pcd if p.suffix.lower() == ".pcd" else _read_ply)(p, data)
     if points.shape[0] == 0:
         raise InputError(f"{p}: no points could be read")

@@ -203,11 +203,16 @@ class GraspPipeline:
             raise InputError("target: a point cloud has no classes; --target needs an RGB-D scene")
         timing: dict = {"segmentation": 0.0}
         t0 = time.perf_counter()
-        T_world_camera = np.eye(4) if T_world_camera is None else np.asarray(T_world_camera, dtype=np.float64)
+        from .io import check_cloud_scale, finite_points
+        from .geometry import rigid_transform
+
+        # The checks the service and the CLI make too: a rigid pose, finite points in metres.
+        T_world_camera = np.eye(4) if T_world_camera is None else rigid_transform(T_world_camera, "T_world_camera")
+        points = finite_points(points, "points")
+        check_cloud_scale(points, "points")
         # Voxels, normals (towards the camera at the origin) and clusters in the camera frame,
         # where the table is found without knowing which way is up; then into the world.
-        points = np.asarray(points, dtype=np.float64)
-        finite = points[np.all(np.isfinite(points), axis=1)]
+        finite = points
         viewpoint = np.zeros(3)
         if len(finite) and np.all(finite.min(axis=0) < 0) and np.all(finite.max(axis=0) > 0):
             # The camera sits inside the cloud's box: a complete (merged) scan of an object, not one

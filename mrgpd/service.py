@@ -14,13 +14,17 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+import sys
 import threading
+import traceback
+import uuid
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 
 from .config import Config
 from .errors import InputError
+from .geometry import rigid_transform
 
 MAX_BODY_BYTES = 32 * 1024 * 1024
 MAX_POINTS = 2_000_000
@@ -105,26 +109,19 @@ class GraspService:
         if frame_out not in ("world", "camera"):
             raise RequestError(422, f"field 'frame': expected 'world' or 'camera', got {frame_out!r}")
         target = body.get("target")
-        if target is not None and not (isinstance(target, str) or
-                                       (isinstance(target, list) and all(isinstance(t, str) for t in target))):
-            raise RequestError(422, "field 'target': expected a class name or a list of class names")
+        if target is not None and not (isinstance(target, str) and target.strip() or
+                                       (isinstance(target, list) and target and
+                                        all(isinstance(t, str) and t.strip() for t in target))):
+            raise RequestError(422, "field 'target': expected a class name or a non-empty list of class names")
         all_grasps = body.get("all", False)
         if not isinstance(all_grasps, bool):
             raise RequestError(422, "field 'all': expected true or false")
         try:
             if "points" in body:
-                pts = body["points"]
-                if not isinstance(pts, list) or len(pts) > MAX_POINTS:
-                    raise RequestError(422, f"field 'points': expected a list of at most {MAX_POINTS} [x,y,z]")
-                try:
-                    points = np.asarray(pts, dtype=np.float64)
-                except (TypeError, ValueError):
-                    raise RequestError(422, "field 'points': expected numbers [[x,y,z], ...]") from None
-                if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
-                    raise RequestError(422, f"field 'points': expected shape (N,3), got {points.shape}")
-                T = np.asarray(body.get("T_world_camera", np.eye(4).tolist()), dtype=np.float64)
-                if T.shape != (4, 4):
-                    raise RequestError(422, "field 'T_world_camera': expected a 4x4 matrix")
+                # The checks the CLI and GraspPipeline.run_cloud make, named after the request's fields.
+                points = io.finite_points(body["points"], "field 'points'", MAX_POINTS)
+                io.check_cloud_scale(points, "field 'points'")
+                T = rigid_transform(body.get("T_world_camera", np.eye(4)), "field 'T_world_camera'")
                 with self.lock:
                     result = self.pipeline.run_cloud(points, T, target=target)
                 return detect_document(result, T, frame_out, all_grasps)
@@ -133,40 +130,59 @@ class GraspService:
                     raise RequestError(422, f"field '{key}' is missing (or send 'points')")
             if not isinstance(body["camera"], dict):
                 raise RequestError(422, "field 'camera': expected the camera.json object")
-            bgr = io.decode_png(_b64(body, "color_png"), "field 'color_png'")
-            depth_raw = io.decode_png(_b64(body, "depth_png"), "field 'depth_png'")
+            color_data, depth_data = _b64(body, "color_png"), _b64(body, "depth_png")
+            max_pixels = self.cfg.runtime.max_image_pixels
+            # Pixel budget from the PNG headers before anything is decoded; decoding under the lock,
+            # so concurrent requests never hold more than one request's images at a time.
+            io.check_image_budget(color_data, "field 'color_png'", max_pixels)
+            io.check_image_budget(depth_data, "field 'depth_png'", max_pixels)
             names = {"color": "field 'color_png'", "depth": "field 'depth_png'", "camera": "field 'camera'",
                      "instances": "field 'instances_png'", "scene": "request"}
-            frame = io.build_frame(bgr, depth_raw, body["camera"], names)
             with self.lock:
+                bgr = io.decode_png(color_data, "field 'color_png'", max_pixels)
+                depth_raw = io.decode_png(depth_data, "field 'depth_png'", max_pixels)
+                frame = io.build_frame(bgr, depth_raw, body["camera"], names)
+                del bgr, depth_raw
                 result = self.pipeline.run(frame, target)
             return detect_document(result, frame.T_world_camera, frame_out, all_grasps)
         except InputError as e:
             raise RequestError(422, str(e)) from None
 
 
+READ_TIMEOUT_S = 30.0      # a client that sends nothing for this long is dropped (slowloris)
+MAX_CONNECTIONS = 64       # connections served at once; more are answered 503 and closed
+
+
 def make_handler(service: GraspService):
     class Handler(BaseHTTPRequestHandler):
         server_version = "mrgpd/1"
+        timeout = READ_TIMEOUT_S  # socket timeout of every read and write on the connection
 
         def log_message(self, fmt, *args):  # quiet by default; errors still reach the client
             pass
 
-        def _send(self, status: int, doc: dict) -> None:
+        def _send(self, status: int, doc: dict, body: bool = True) -> None:
             data = json.dumps(doc).encode()
             self.send_response(status)
             self.send_header("Content-Type", "application/json")
             self.send_header("Content-Length", str(len(data)))
             self.end_headers()
-            self.wfile.write(data)
+            if body:
+                self.wfile.write(data)
+
+        def _get(self, body: bool) -> None:
+            if self.path == "/v1/health":
+                self._send(200, {"status": "ok"}, body)
+            elif self.path == "/openapi.json":
+                self._send(200, OPENAPI, body)
+            else:
+                self._send(404, {"error": f"no such path {self.path}"}, body)
 
         def do_GET(self):
-            if self.path == "/v1/health":
-                self._send(200, {"status": "ok"})
-            elif self.path == "/openapi.json":
-                self._send(200, OPENAPI)
-            else:
-                self._send(404, {"error": f"no such path {self.path}"})
+            self._get(True)
+
+        def do_HEAD(self):
+            self._get(False)
 
         def do_POST(self):
             try:
@@ -186,15 +202,25 @@ def make_handler(service: GraspService):
                     self.close_connection = True  # don't read a body we refuse
                     raise RequestError(413, f"request body over {MAX_BODY_BYTES} bytes")
                 raw = self.rfile.read(n)
+                if len(raw) < n:  # the client closed the connection half way
+                    self.close_connection = True
+                    return
                 try:
                     body = json.loads(raw)
                 except (json.JSONDecodeError, UnicodeDecodeError):
                     raise RequestError(400, "body is not valid JSON") from None
+                except RecursionError:
+                    raise RequestError(400, "body is JSON nested too deeply") from None
                 self._send(200, service.handle(body))
             except RequestError as e:
                 self._send(e.status, {"error": str(e)})
-            except Exception as e:  # keep serving; report what failed
-                self._send(500, {"error": f"internal error: {type(e).__name__}: {e}"})
+            except (OSError, TimeoutError):  # the client went away or stalled: nothing to answer
+                self.close_connection = True
+            except Exception:  # keep serving; the details go to the server's log, not to the client
+                ref = uuid.uuid4().hex[:8]
+                print(f"mrgpd serve: internal error {ref} on {self.command} {self.path}:\n"
+                      f"{traceback.format_exc()}", file=sys.stderr, flush=True)
+                self._send(500, {"error": f"internal error (reference {ref} in the server log)"})
 
         def do_PUT(self):
             self._send(405, {"error": "method not allowed"})
@@ -204,5 +230,42 @@ def make_handler(service: GraspService):
     return Handler
 
 
-def make_server(service: GraspService, host: str = "127.0.0.1", port: int = 8080) -> ThreadingHTTPServer:
-    return ThreadingHTTPServer((host, port), make_handler(service))
+class PlannerServer(ThreadingHTTPServer):
+    """ThreadingHTTPServer with a bound on the connections served at once and no traceback
+    printed when a client disconnects or times out."""
+
+    daemon_threads = True
+
+    def __init__(self, *args, max_connections: int = MAX_CONNECTIONS, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.slots = threading.BoundedSemaphore(max_connections)
+
+    def process_request(self, request, client_address):
+        if not self.slots.acquire(blocking=False):
+            try:  # answer at once (no thread) and close
+                request.settimeout(1.0)
+                body = b'{"error": "too many connections open"}'
+                request.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
+                                b"Content-Length: %d\r\nConnection: close\r\n\r\n%s" % (len(body), body))
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            return
+        super().process_request(request, client_address)
+
+    def process_request_thread(self, request, client_address):
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self.slots.release()
+
+    def handle_error(self, request, client_address):
+        exc = sys.exc_info()[1]
+        if isinstance(exc, (OSError, TimeoutError)):  # disconnects, resets, read timeouts: routine
+            return
+        print(f"mrgpd serve: error serving {client_address[0]}: {type(exc).__name__}", file=sys.stderr, flush=True)
+
+
+def make_server(service: GraspService, host: str = "127.0.0.1", port: int = 8080,
+                max_connections: int = MAX_CONNECTIONS) -> ThreadingHTTPServer:
+    return PlannerServer((host, port), make_handler(service), max_connections=max_connections)

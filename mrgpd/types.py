@@ -232,7 +232,7 @@ class GraspSet:
         path = Path(path)
         if not path.exists():
             raise InputError(f"{path}: grasp file not found")
-        with np.load(path) as d:
+        with np.load(path, allow_pickle=False) as d:  # data only: no pickled objects
             for key in ("poses", "widths"):
                 if key not in d:
                     raise InputError(f"{path}: missing array '{key}'")

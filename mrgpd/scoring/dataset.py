@@ -256,7 +256,7 @@ def load_shards(data_dir: str | Path, label: str = "registered") -> dict[str, np
     parts: dict[str, list] = {"images": [], "labels": [], "scene": []}
     for f in files:
         try:
-            with np.load(f) as z:
+            with np.load(f, allow_pickle=False) as z:  # data only: no pickled objects
                 parts["images"].append(z["images"])
                 parts["scene"].append(z["scene"])
                 parts["labels"].append(z[key])

@@ -80,6 +80,24 @@ def predict(net: nn.Module, images: np.ndarray, idx: np.ndarray, device: torch.d
     return out
 
 
+CHECKPOINT_KEYS = ("model", "optimizer", "epoch", "best", "history", "channels", "image_size")
+
+
+def load_checkpoint(path: Path) -> dict:
+    """A training checkpoint (last.ckpt), read as data only: `weights_only=True` unpickles
+    tensors, dicts, lists, strings and numbers, never code, so a crafted file cannot run anything."""
+    if not path.is_file():
+        raise InputError(f"--resume {path}: checkpoint not found")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a foreign pickle (one that needs code), truncated or not a torch file
+        raise InputError(f"--resume {path}: not an mrgpd scorer checkpoint (refused or unreadable: "
+                         f"{type(e).__name__})") from None
+    if not isinstance(ck, dict) or any(k not in ck for k in CHECKPOINT_KEYS):
+        raise InputError(f"--resume {path}: not an mrgpd scorer checkpoint (needs {', '.join(CHECKPOINT_KEYS)})")
+    return ck
+
+
 def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weights_out: str | Path,
                  resume: str | Path | None = None, device: torch.device | None = None,
                  data_summary: dict | None = None, log=print) -> dict:
@@ -102,9 +120,7 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
     start_epoch, best, history = 0, {}, []
     if resume:
         rp = Path(resume)
-        if not rp.exists():
-            raise InputError(f"--resume {rp}: checkpoint not found")
-        ck = torch.load(rp, map_location="cpu", weights_only=False)
+        ck = load_checkpoint(rp)
         if (ck.get("channels"), ck.get("image_size")) != (C, S):
             raise InputError(f"--resume {rp}: checkpoint is for {ck.get('channels')}x{ck.get('image_size')} images, "
                              f"data are {C}x{S}")
