@@ -275,19 +275,75 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     return value
 
 
-def _apply(obj: Any, d: dict, where: str) -> None:
+def _apply(obj: Any, d: dict, source: str, path: str = "") -> None:
+    """Set `obj`'s fields from the mapping `d`; errors read '<source>: <dotted key>: <problem>'."""
+    where = f"{source}: {path}" if path else source
     if not isinstance(d, dict):
         raise InputError(f"{where}: expected a mapping, got {d!r}")
     hints = typing.get_type_hints(type(obj))
     names = {f.name for f in dataclasses.fields(obj)}
     for key, value in d.items():
+        dotted = f"{path}.{key}" if path else str(key)
         if key not in names:
             raise InputError(f"{where}: unknown key '{key}' (known: {', '.join(sorted(names))})")
         current = getattr(obj, key)
         if dataclasses.is_dataclass(current):
-            _apply(current, value, f"{where}.{key}")
+            _apply(current, value, source, dotted)
         else:
-            setattr(obj, key, _coerce(value, hints[key], f"{where}.{key}"))
+            setattr(obj, key, _coerce(value, hints[key], f"{source}: {dotted}"))
+
+
+# Value rules beyond the type: every number finite; these may be negative; these must be > 0;
+# these are fractions in [0, 1]. Anything else numeric must be >= 0.
+_SIGNED = {"azimuth_deg", "table_height"}
+_POSITIVE = {
+    "camera": {"width", "height", "fx", "fy", "cx", "cy", "near", "far", "depth_scale", "distance", "gamma_shape",
+               "gp_scale"},
+    "sim": {"time_step", "workspace_size", "hand_speed", "hand_step", "solver_iterations", "pile_box_size",
+            "packed_attempts"},
+    "perception": {"voxel_size", "normal_radius", "normal_max_nn"},
+    "candidates": {"num_samples", "num_orientations", "num_finger_placements", "frame_radius", "axis_radius",
+                   "approach_step", "table_distance"},
+    "descriptors": {"image_size", "shadow_resolution", "shadow_pixel_deg"},
+    "scoring": {"batch_size"},
+    "segmentation": {"input_width", "input_height", "max_detections", "rpn_pre_nms_top_n", "rpn_post_nms_top_n",
+                     "box_batch_size_per_image", "mask_head_channels", "mask_head_layers", "cluster_eps",
+                     "cluster_voxel", "cluster_density", "plane_distance"},
+    "runtime": {"threads", "max_image_pixels"},
+}
+_FRACTIONS = {"gp_rate", "success_min_gap_frac", "table_min_fraction", "score_thresh", "mask_thresh", "nms_thresh",
+              "min_exclusive_fraction", "iou_i", "iou_j", "depth_tolerance"}
+
+
+def validate(cfg: "Config", source: str) -> None:
+    """Refuse values that would run but answer wrongly (NaN thresholds, negative voxel sizes or
+    sample counts, an empty workspace); errors read '<source>: <section.key>: <problem>'."""
+    import math
+
+    for section in dataclasses.fields(cfg):
+        sub = getattr(cfg, section.name)
+        for f in dataclasses.fields(sub):
+            value, where = getattr(sub, f.name), f"{source}: {section.name}.{f.name}"
+            if isinstance(value, list) and f.name.startswith("workspace_"):
+                if len(value) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                              and math.isfinite(v) for v in value):
+                    raise InputError(f"{where}: expected 3 finite numbers [x, y, z], got {value!r}")
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                continue
+            if not math.isfinite(value):
+                raise InputError(f"{where}: must be finite, got {value}")
+            if f.name in _POSITIVE.get(section.name, ()) and value <= 0:
+                raise InputError(f"{where}: must be positive, got {value}")
+            if f.name not in _SIGNED and value < 0:
+                raise InputError(f"{where}: must not be negative, got {value}")
+            if f.name in _FRACTIONS and value > 1:
+                raise InputError(f"{where}: must be a fraction in [0, 1], got {value}")
+    if cfg.camera.near >= cfg.camera.far:
+        raise InputError(f"{source}: camera.near {cfg.camera.near} must be below camera.far {cfg.camera.far}")
+    lo, hi = cfg.perception.workspace_min, cfg.perception.workspace_max
+    if not all(a < b for a, b in zip(lo, hi)):
+        raise InputError(f"{source}: perception.workspace_min {lo} must lie below workspace_max {hi} on every axis")
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -295,6 +351,8 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if "=" not in text:
         raise InputError(f"--set {text!r}: expected KEY=VALUE, e.g. candidates.num_samples=200")
     key, raw = text.split("=", 1)
+    if not key.strip() or any(not k for k in key.strip().split(".")):
+        raise InputError(f"--set {text!r}: expected KEY=VALUE with a dotted key, e.g. candidates.num_samples=200")
     try:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError:
@@ -302,23 +360,32 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return key.strip().split("."), value
 
 
+MAX_CONFIG_BYTES = 1 << 20
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
     """Defaults, then the YAML file at `path` (if any), then `a.b=value` overrides."""
     cfg = Config()
     if path:
         p = Path(path)
-        if not p.exists():
-            raise InputError(f"{p}: config file not found")
         try:
-            with open(p) as f:
-                d = yaml.safe_load(f) or {}
+            st = p.stat()
+        except OSError:
+            raise InputError(f"{p}: config file not found (or a symbolic link loop)") from None
+        if not p.is_file() or st.st_size > MAX_CONFIG_BYTES:
+            raise InputError(f"{p}: not a config file (a folder, a device, or over {MAX_CONFIG_BYTES} bytes)")
+        try:
+            with open(p, "rb") as f:
+                d = yaml.safe_load(f.read(MAX_CONFIG_BYTES)) or {}
         except yaml.YAMLError as e:
             raise InputError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
         _apply(cfg, d, str(p))
+        validate(cfg, str(p))
     for text in overrides or []:
         keys, value = parse_override(text)
         nested: Any = value
         for k in reversed(keys):
             nested = {k: nested}
         _apply(cfg, nested, f"--set {text}")
+        validate(cfg, f"--set {text}")
     return cfg

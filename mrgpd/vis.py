@@ -6,6 +6,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .errors import InputError
 from .geometry import invert, project, transform_points
 from .gripper import GripperGeometry
 from .types import GraspSet, InstanceMasks, RGBDFrame
@@ -71,13 +72,19 @@ def draw_scene(frame: RGBDFrame, masks: InstanceMasks | None, grasps: GraspSet, 
 def save_rgb(path: str | Path, rgb: np.ndarray) -> Path:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(p), np.ascontiguousarray(rgb[:, :, ::-1]))
+    _imwrite(p, np.ascontiguousarray(rgb[:, :, ::-1]))
     return p
+
+
+def _imwrite(p: Path, img: np.ndarray) -> None:
+    """cv2.imwrite, whose False (an unwritable place, an unknown suffix) becomes a one-line error."""
+    if not cv2.imwrite(str(p), img):
+        raise InputError(f"{p}: could not write the image (unwritable place, or not a .png/.jpg name)")
 
 
 def save_png16(path: str | Path, ids: np.ndarray) -> Path:
     """Write an (H,W) instance-id image as a 16-bit PNG (0 = background)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(p), np.asarray(ids, np.uint16))
+    _imwrite(p, np.asarray(ids, np.uint16))
     return p

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .common import config_dict, sidecar_path, write_json
+from .common import check_output_path, config_dict, sidecar_path, write_json
 
 STAGES = ("preprocess", "candidates", "descriptors", "scoring")
 
@@ -168,6 +168,7 @@ def run(args, cfg) -> int:
     if threads < 1:
         raise InputError(f"--threads: expected a positive integer, got {threads}")
     viewpoint = parse_viewpoint(args.viewpoint)
+    check_output_path(args.json, "--json")
     _set_threads(threads)
     points, _, _ = io.read_cloud(args.cloud)
     gripper = GripperGeometry.load(cfg.sim.gripper)

@@ -2,11 +2,13 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
 
 from ..config import Config
+from ..errors import InputError
 
 
 def add_pipeline_arguments(p) -> None:
@@ -24,11 +26,73 @@ def apply_pipeline_arguments(args, cfg: Config) -> None:
 
 
 def parse_targets(text: str | None):
-    """'mug' -> 'mug'; 'mug,bowl' -> ['mug', 'bowl'] (a grasping order); None -> None."""
-    if not text:
+    """'mug' -> 'mug'; 'mug,bowl' -> ['mug', 'bowl'] (a grasping order); None -> None.
+    A --target that names nothing ('', ',,') is an error, not "every object"."""
+    if text is None:
         return None
-    parts = [t.strip() for t in text.split(",") if t.strip()]
+    parts = [t.strip() for t in text.split(",")]
+    if not text.strip() or not all(parts):
+        raise InputError(f"--target {text!r}: expected a class name or a comma list of class names "
+                         "(no empty names)")
     return parts[0] if len(parts) == 1 else parts
+
+
+def check_output_path(path, flag: str, folder: bool = False) -> Path | None:
+    """Check, before any work, that an output can be written: not '', not a folder (a file is
+    wanted) or not a file (`folder=True`), and its nearest existing parent a writable folder
+    (missing folders below it are made when writing). None passes (the output was not asked for)."""
+    if path is None:
+        return None
+    if not str(path).strip():
+        raise InputError(f"{flag}: empty path")
+    p = Path(path)
+    if folder:
+        if p.exists() and not p.is_dir():
+            raise InputError(f"{flag} {p}: exists and is not a folder")
+    elif p.is_dir():
+        raise InputError(f"{flag} {p}: is a folder; give a file path")
+    parent = p if folder and p.exists() else p.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"{flag} {p}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"{flag} {p}: cannot write in {parent} (permission denied)")
+    return p
+
+
+class OutputLock:
+    """An exclusive lock on an output (a lock file `OUT.lock` beside it, flock'ed), so two runs
+    writing one output are refused with a clear error instead of overwriting each other. The
+    kernel drops the lock when the holder dies, even by SIGKILL: a stale file does not block."""
+
+    def __init__(self, output, flag: str) -> None:
+        self.path = sidecar_path(output, ".lock")
+        self.flag, self.output = flag, output
+        self.fd: int | None = None
+
+    def __enter__(self) -> "OutputLock":
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise InputError(f"{self.flag} {self.output}: another run (pid {holder}) is writing this output "
+                             f"(lock {self.path})") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.fd is not None:
+            self.path.unlink(missing_ok=True)
+            os.close(self.fd)
+            self.fd = None
 
 
 def sidecar_path(json_out: str | Path, suffix: str) -> Path:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 
-from .common import add_pipeline_arguments, apply_pipeline_arguments, write_json
+from .common import add_pipeline_arguments, apply_pipeline_arguments, check_output_path, write_json
 
 
 def add_arguments(parser) -> None:
@@ -29,6 +29,8 @@ def run(args, cfg) -> int:
     from ..vis import draw_scene, save_rgb
 
     apply_pipeline_arguments(args, cfg)
+    check_output_path(args.vis, "--vis")
+    check_output_path(args.json, "--json")
     pipeline = GraspPipeline(cfg)
     first = {}
 

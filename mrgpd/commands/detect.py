@@ -6,7 +6,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .common import add_pipeline_arguments, apply_pipeline_arguments, detect_document, parse_targets, write_json
+from .common import (add_pipeline_arguments, apply_pipeline_arguments, check_output_path, detect_document,
+                     parse_targets, write_json)
 
 
 def add_arguments(p) -> None:
@@ -27,19 +28,22 @@ def run(args, cfg) -> int:
     apply_pipeline_arguments(args, cfg)
     path = Path(args.input)
     target = parse_targets(args.target)
+    for flag in ("json", "vis", "masks"):  # before any work: not after minutes of it
+        check_output_path(getattr(args, flag), f"--{flag}")
     if io.is_cloud_path(path):
         if args.masks:
             raise InputError(f"--masks: {path} is a point cloud; instance masks need an RGB-D scene")
         if args.vis:
             raise InputError(f"--vis: {path} is a point cloud; the picture needs an RGB-D scene")
         points, _, _ = io.read_cloud(path)
+        io.check_cloud_scale(points, str(path))
         cfg.segmentation.kind = "geometric"
         pipeline = GraspPipeline(cfg)
         result = pipeline.run_cloud(points, target=target)
         T_world_camera = np.eye(4)
         frame = None
     else:
-        frame = io.read_scene(path)
+        frame = io.read_scene(path, cfg.runtime.max_image_pixels)
         pipeline = GraspPipeline(cfg)
         result = pipeline.run(frame, target)
         T_world_camera = frame.T_world_camera

@@ -50,7 +50,10 @@ def run(args, cfg) -> int:
             raise InputError(f"--{name.replace('_', '-')}: must be at least 1, got {getattr(args, name)}")
     if args.execute < 0:
         raise InputError(f"--execute: must be at least 0, got {args.execute}")
-    out = Path(args.out)
+    from .common import check_output_path
+
+    out = check_output_path(args.out, "--out", folder=True)
+    check_output_path(args.json, "--json")
     if out.exists() and any(out.glob("shard_*.npz")):
         raise InputError(f"{out}: already holds shards; choose a new --out folder")
     cfg.candidates.num_samples = args.samples

@@ -1,16 +1,20 @@
 """`mrgpd record`: render recorded RGB-D scenes with ground truth from the simulator."""
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
+
+from ..errors import InputError
+from .common import check_output_path, write_json
+
+MAX_OBJECTS = 30  # more do not fit the 30 cm workspace: placement would only try and drop them
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, help="output dataset folder (one scene folder per scene)")
     parser.add_argument("--scenes", type=int, default=20, help="number of scenes")
     parser.add_argument("--scene-type", choices=["pile", "packed"], default="pile")
-    parser.add_argument("--objects", type=int, default=5, help="objects per scene")
+    parser.add_argument("--objects", type=int, default=5, help=f"objects per scene (1 to {MAX_OBJECTS})")
     parser.add_argument("--seed", type=int, default=0, help="base seed (scene i gets its own derived seed)")
     parser.add_argument("--split", default="train",
                         help="train | test | unseen | random_train, or several joined with '+'")
@@ -20,6 +24,10 @@ def add_arguments(parser) -> None:
 def run(args, cfg) -> int:
     from ..sim.record import record_scenes
 
+    if not 1 <= args.objects <= MAX_OBJECTS:
+        raise InputError(f"--objects {args.objects}: must be between 1 and {MAX_OBJECTS} (the workspace holds no more)")
+    check_output_path(args.out, "--out", folder=True)
+    check_output_path(args.json, "--json")
     t0 = time.perf_counter()
     paths = record_scenes(args.out, args.scenes, args.scene_type, args.objects, args.seed, args.split, cfg)
     seconds = time.perf_counter() - t0
@@ -28,6 +36,5 @@ def run(args, cfg) -> int:
                "config": cfg.to_dict()}
     print(f"recorded {len(paths)} scenes to {args.out} in {seconds:.1f} s")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(summary, indent=1))
+        write_json(args.json, summary)
     return 0

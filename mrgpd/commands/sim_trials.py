@@ -1,11 +1,19 @@
-"""`mrgpd sim-trials`: the clutter-removal benchmark in PyBullet (CONTRACTS sections 4, 5)."""
+"""`mrgpd sim-trials`: the clutter-removal benchmark in PyBullet (CONTRACTS sections 4, 5).
+
+Each finished round's attempts are appended to `OUT.attempts.jsonl` (flushed and fsync'ed) as
+it finishes; the summary `OUT` is written atomically from that file at the end. A killed run
+keeps its finished rounds: `--resume` runs only the rounds missing from the file. Two runs
+writing one `--json` are refused (`OUT.lock`).
+"""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from ..errors import InputError
-from .common import add_pipeline_arguments, apply_pipeline_arguments, parse_targets, sidecar_path, write_json
+from .common import (OutputLock, add_pipeline_arguments, apply_pipeline_arguments, check_output_path,
+                     parse_targets, sidecar_path, write_json)
+
+MAX_OBJECTS = 30  # more do not fit the 30 cm workspace: placement would only drop them
 
 
 def add_arguments(p) -> None:
@@ -18,30 +26,86 @@ def add_arguments(p) -> None:
     add_pipeline_arguments(p)
     p.add_argument("--split", choices=("train", "test", "unseen"), default="test")
     p.add_argument("--target", default=None, help="a class, or a comma list giving the grasping order")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the rounds already in OUT.attempts.jsonl (a killed run) and run the rest")
+
+
+def _run_params(args, cfg, spec) -> dict:
+    """What must match for a resumed run to continue the same experiment (not --rounds or
+    --workers, nor runtime settings, which do not change results)."""
+    config = cfg.to_dict()
+    config.pop("runtime", None)
+    return {"seed": args.seed, "scene_type": spec.scene_type, "objects": spec.num_objects, "split": spec.split,
+            "target": spec.target, "max_consecutive_failures": spec.max_consecutive_failures, "config": config}
+
+
+def _check_resume(params_path: Path, params: dict, log, rounds: int, seed: int) -> None:
+    import json
+
+    from ..eval.trials import round_seed
+
+    if params_path.exists():
+        try:
+            old = json.loads(params_path.read_text())
+        except ValueError:
+            raise InputError(f"{params_path}: unreadable; cannot tell which run --resume continues") from None
+        diff = sorted(k for k in params if k != "config" and old.get(k) != params[k])
+        diff += sorted(f"config.{s}.{k}" for s, v in params["config"].items() if isinstance(v, dict)
+                       for k in v if old.get("config", {}).get(s, {}).get(k) != v[k])
+        if diff:
+            raise InputError(f"--resume: {log.path} was written by a run with other settings "
+                             f"({', '.join(diff[:6])}{' ...' if len(diff) > 6 else ''} differ)")
+    for i, recs in log.rounds.items():
+        if i >= rounds:
+            raise InputError(f"--resume: {log.path} holds round {i}, beyond --rounds {rounds}")
+        if any(r.get("seed") != round_seed(seed, i) for r in recs):
+            raise InputError(f"--resume: {log.path} round {i} was run with another --seed")
 
 
 def run(args, cfg) -> int:
     from tqdm import tqdm
 
-    from ..eval.trials import TrialSpec, run_trials, summarize
+    from ..eval.trials import AttemptsLog, TrialSpec, run_trials, summarize
 
     if args.rounds < 1 or args.objects < 1 or args.workers < 1:
         raise InputError("--rounds, --objects and --workers must be at least 1")
+    if args.objects > MAX_OBJECTS:
+        raise InputError(f"--objects {args.objects}: at most {MAX_OBJECTS} objects fit the workspace")
+    out = check_output_path(args.json, "--json")
     apply_pipeline_arguments(args, cfg)
     # The config written with the results must be the one that ran.
     cfg.sim.scene_type, cfg.sim.objects, cfg.sim.split = args.scene_type, args.objects, args.split
     spec = TrialSpec(args.scene_type, args.objects, args.split, target=parse_targets(args.target))
-    bar = tqdm(total=args.rounds, desc="rounds", unit="round")
-    attempts = run_trials(cfg, spec, args.rounds, args.seed, args.workers, progress=lambda _: bar.update(1))
-    bar.close()
-    summary = summarize(attempts, args.rounds, cfg)
-    summary.update(scene_type=args.scene_type, split=args.split, seed=args.seed,
-                   segmenter=cfg.segmentation.kind, screening=cfg.screening.enabled)
-    out = Path(args.json)
-    write_json(out, summary)
-    with open(sidecar_path(out, ".attempts.jsonl"), "w") as f:
-        for r in attempts:
-            f.write(json.dumps(r) + "\n")
+    attempts_path = sidecar_path(out, ".attempts.jsonl")
+    params_path = sidecar_path(out, ".params.json")
+    params = _run_params(args, cfg, spec)
+    with OutputLock(out, "--json"):
+        if not args.resume:
+            if attempts_path.exists() and attempts_path.stat().st_size and not out.exists():
+                raise InputError(f"{attempts_path}: holds the attempts of an unfinished run; finish it with "
+                                 "--resume, or delete the file to start again")
+            out.unlink(missing_ok=True)  # a summary never sits beside another run's attempts
+        log = AttemptsLog(attempts_path, resume=args.resume)
+        try:
+            if args.resume:
+                _check_resume(params_path, params, log, args.rounds, args.seed)
+            import json
+
+            from ..io import atomic_write_bytes
+
+            atomic_write_bytes(params_path, json.dumps(params, indent=1).encode())
+            done = set(log.rounds)
+            bar = tqdm(total=args.rounds, initial=len(done), desc="rounds", unit="round")
+            run_trials(cfg, spec, args.rounds, args.seed, args.workers, progress=lambda _: bar.update(1),
+                       skip_rounds=done, on_round=log.append_round)
+            bar.close()
+        finally:
+            log.close()
+        attempts = log.finish()
+        summary = summarize(attempts, args.rounds, cfg)
+        summary.update(scene_type=args.scene_type, split=args.split, seed=args.seed,
+                       segmenter=cfg.segmentation.kind, screening=cfg.screening.enabled)
+        write_json(out, summary)
     print(f"{'rounds':>8} {'attempts':>8} {'success':>8} {'declutter':>9} {'plan s (median)':>15}")
     pt = summary["planning_time_s"]["median"]
     print(f"{summary['rounds']:>8} {summary['attempts']:>8} {summary['success_rate']:>8.3f} "

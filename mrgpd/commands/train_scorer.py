@@ -45,6 +45,11 @@ def run(args, cfg) -> int:
         raise InputError("--epochs, --batch-size and --threads must be at least 1")
     if not args.lr > 0:
         raise InputError(f"--lr: must be positive, got {args.lr}")
+    from .common import check_output_path
+
+    check_output_path(args.out, "--out", folder=True)
+    check_output_path(args.json, "--json")
+    check_output_path(args.weights_out, "--weights-out")
     torch.set_num_threads(args.threads)
     data = load_shards(args.data, args.label)
     C, S = data["images"].shape[1:3]

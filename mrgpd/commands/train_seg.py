@@ -44,6 +44,11 @@ def run(args, cfg) -> int:
             raise InputError(f"--{name.replace('_', '-')}: must be positive, got {getattr(args, name)}")
     if not args.resume and not args.data and not args.coco:
         raise InputError("train-seg: give training data with --data DIR and/or --coco FILE.json --images DIR")
+    from .common import check_output_path
+
+    check_output_path(args.out, "--out", folder=True)
+    check_output_path(args.json, "--json")
+    check_output_path(args.export or None, "--export")
     torch.set_num_threads(cfg.runtime.threads)
     opts = TrainOptions(
         data=list(args.data), coco=args.coco, images=args.images, out=args.out, steps=args.steps,

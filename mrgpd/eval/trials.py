@@ -14,14 +14,16 @@ the same loop.
 from __future__ import annotations
 
 import copy
+import json
+import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
 from ..config import Config
+from ..errors import InputError
 from ..geometry import matrix_to_quat_xyzw
 from ..types import RGBDFrame
 
@@ -133,6 +135,71 @@ def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
     }
 
 
+# ---- the attempts file: appended as rounds finish, so a killed run keeps them -----------------
+class AttemptsLog:
+    """The attempts JSONL of a run, kept on disk as it grows.
+
+    Each finished round's lines are appended in one write, flushed and fsync'ed, so a run killed
+    (Ctrl-C, SIGKILL, power) loses at most the rounds in flight. A round is written whole because
+    its lines carry its end (`objects_cleared_in_round`). `resume=True` keeps the rounds already
+    there (a torn last write, and the round it belongs to, are dropped); otherwise the file starts
+    empty. `finish()` rewrites it sorted by round (atomically), so a resumed run's file equals an
+    uninterrupted one's, and returns the attempts for the summary.
+    """
+
+    def __init__(self, path, resume: bool) -> None:
+        from pathlib import Path
+
+        self.path = Path(path)
+        self.rounds: dict[int, list[dict]] = {}
+        if resume and self.path.exists():
+            self.rounds = self._read_complete_rounds()
+        self._rewrite()  # the file now holds exactly the kept rounds (or nothing)
+        self.file = open(self.path, "ab")
+
+    def _read_complete_rounds(self) -> dict[int, list[dict]]:
+        data = self.path.read_bytes()
+        end = data.rfind(b"\n") + 1
+        torn = end < len(data)
+        rounds: dict[int, list[dict]] = {}
+        order: list[int] = []
+        for n, line in enumerate(data[:end].splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+                r = int(rec["round"])
+            except (ValueError, KeyError, TypeError):
+                raise InputError(f"{self.path}: line {n} is not an attempt record; cannot resume from it") from None
+            rounds.setdefault(r, []).append(rec)
+            order.append(r)
+        if torn and order:
+            # The torn write was one round's lines: those of it before the tear went with it.
+            rounds.pop(order[-1], None)
+        return rounds
+
+    def _rewrite(self) -> None:
+        from ..io import atomic_write_bytes
+
+        atomic_write_bytes(self.path, b"".join(json.dumps(r).encode() + b"\n"
+                                                for i in sorted(self.rounds) for r in self.rounds[i]))
+
+    def append_round(self, round_index: int, attempts: list[dict]) -> None:
+        self.file.write(b"".join(json.dumps(r).encode() + b"\n" for r in attempts))
+        self.file.flush()
+        os.fsync(self.file.fileno())
+        self.rounds[round_index] = attempts
+
+    def close(self) -> None:
+        if not self.file.closed:
+            self.file.close()
+
+    def finish(self) -> list[dict]:
+        self.close()
+        self._rewrite()
+        return [r for i in sorted(self.rounds) for r in self.rounds[i]]
+
+
 # ---- parallel rounds: each worker builds its pipeline once ------------------------------
 _WORKER: dict = {}
 
@@ -144,36 +211,87 @@ def _pipeline_planner(cfg: Config, target) -> Planner:
     return lambda frame: pipeline.run(frame, target)
 
 
-def _init_worker(cfg: Config, spec: TrialSpec, threads: int) -> None:
+def _die_with_parent() -> None:
+    """A worker process ends when the process that started it does, even on SIGKILL (which runs no
+    clean-up): Linux's PR_SET_PDEATHSIG, and a watchdog thread for other systems."""
+    import os
+    import signal
+    import sys
+    import threading
+
+    parent = os.getppid()
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent:
+                os._exit(1)
+            time.sleep(1.0)
+
+    threading.Thread(target=watch, daemon=True).start()
+    if os.getppid() != parent:  # the parent died before the death signal was armed
+        os._exit(1)
+
+
+def _init_worker(cfg: Config, spec: TrialSpec, threads: int, child: bool = False) -> None:
+    if child:
+        import signal
+
+        _die_with_parent()
+        # Ctrl-C reaches the whole process group: the driver stops the pool, workers stay quiet.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     cfg = copy.deepcopy(cfg)
     cfg.runtime.threads = max(1, threads)  # this worker's share; the pipeline applies it
     _WORKER["cfg"], _WORKER["spec"] = cfg, spec
     _WORKER["planner"] = _pipeline_planner(cfg, spec.target)
 
 
-def _worker_round(args: tuple[int, int]) -> list[dict]:
+def _worker_round(args: tuple[int, int]) -> tuple[int, list[dict]]:
     round_index, seed = args
-    return run_round(_WORKER["cfg"], _WORKER["spec"], seed, _WORKER["planner"], round_index)
+    return round_index, run_round(_WORKER["cfg"], _WORKER["spec"], seed, _WORKER["planner"], round_index)
 
 
-def run_trials(cfg: Config, spec: TrialSpec, rounds: int, seed: int, workers: int = 1, progress=None) -> list[dict]:
-    """All rounds, in parallel over `workers` processes; attempts in round order."""
-    jobs = [(i, round_seed(seed, i)) for i in range(rounds)]
+def run_trials(cfg: Config, spec: TrialSpec, rounds: int, seed: int, workers: int = 1, progress=None,
+               skip_rounds=(), on_round=None) -> list[dict]:
+    """All rounds (except `skip_rounds`, e.g. those a resumed run already has), in parallel over
+    `workers` processes; returns their attempts in round order.
+
+    on_round(round_index, attempts) is called in the driver as each round finishes (in the order
+    they finish), so a caller can keep every finished round even if the run is killed later.
+    Worker processes end with the driver (Ctrl-C, SIGTERM or SIGKILL)."""
+    skip = set(skip_rounds)
+    jobs = [(i, round_seed(seed, i)) for i in range(rounds) if i not in skip]
     results: dict[int, list[dict]] = {}
-    if workers <= 1:
-        _init_worker(cfg, spec, cfg.runtime.threads)
+
+    def done(i: int, res: list[dict]) -> None:
+        results[i] = res
+        if on_round:
+            on_round(i, res)
+        if progress:
+            progress(res)
+
+    if workers <= 1 or len(jobs) <= 1:
+        if jobs:
+            _init_worker(cfg, spec, cfg.runtime.threads)
         for job in jobs:
-            results[job[0]] = _worker_round(job)
-            if progress:
-                progress(results[job[0]])
+            done(*_worker_round(job))
     else:
         import multiprocessing as mp
 
         threads = max(1, cfg.runtime.threads // workers)
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                 initargs=(cfg, spec, threads)) as ex:
-            for job, res in zip(jobs, ex.map(_worker_round, jobs)):
-                results[job[0]] = res
-                if progress:
-                    progress(res)
-    return [r for i in range(rounds) for r in results[i]]
+        pool = mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=_init_worker,
+                                            initargs=(cfg, spec, threads, True))
+        try:
+            for i, res in pool.imap_unordered(_worker_round, jobs):
+                done(i, res)
+            pool.close()
+            pool.join()
+        finally:
+            pool.terminate()  # on an exception or Ctrl-C: no worker outlives the run
+    return [r for i in sorted(results) for r in results[i]]
