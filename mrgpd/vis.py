@@ -78,7 +78,11 @@ def save_rgb(path: str | Path, rgb: np.ndarray) -> Path:
 
 def _imwrite(p: Path, img: np.ndarray) -> None:
     """cv2.imwrite, whose False (an unwritable place, an unknown suffix) becomes a one-line error."""
-    if not cv2.imwrite(str(p), img):
+    try:
+        ok = cv2.imwrite(str(p), img)
+    except cv2.error:  # no encoder for the suffix
+        ok = False
+    if not ok:
         raise InputError(f"{p}: could not write the image (unwritable place, or not a .png/.jpg name)")
 
 
