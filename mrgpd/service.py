@@ -153,10 +153,10 @@ READ_TIMEOUT_S = 30.0      # a client that sends nothing for this long is droppe
 MAX_CONNECTIONS = 64       # connections served at once; more are answered 503 and closed
 
 
-def make_handler(service: GraspService):
+def make_handler(service: GraspService, read_timeout: float = READ_TIMEOUT_S):
     class Handler(BaseHTTPRequestHandler):
         server_version = "mrgpd/1"
-        timeout = READ_TIMEOUT_S  # socket timeout of every read and write on the connection
+        timeout = read_timeout  # socket timeout of every read and write on the connection
 
         def log_message(self, fmt, *args):  # quiet by default; errors still reach the client
             pass
@@ -267,5 +267,7 @@ class PlannerServer(ThreadingHTTPServer):
 
 
 def make_server(service: GraspService, host: str = "127.0.0.1", port: int = 8080,
-                max_connections: int = MAX_CONNECTIONS) -> ThreadingHTTPServer:
-    return PlannerServer((host, port), make_handler(service), max_connections=max_connections)
+                max_connections: int = MAX_CONNECTIONS, read_timeout: float = READ_TIMEOUT_S) -> ThreadingHTTPServer:
+    """The service's HTTP server: a client silent for `read_timeout` seconds is dropped, and at
+    most `max_connections` are served at once (more get a 503)."""
+    return PlannerServer((host, port), make_handler(service, read_timeout), max_connections=max_connections)

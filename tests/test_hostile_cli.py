@@ -530,3 +530,25 @@ def test_sim_trials_killed_keeps_rounds_and_resumes(tmp_path):
     proc = _start(ref, 1)
     assert proc.wait(timeout=600) == 0, proc.stderr.read()
     assert resumed == _attempts(ref.with_name("ref.attempts.jsonl"))
+
+
+# ---- 10. masks of added clusters are filled, not one pixel per voxel --------------------------
+def test_added_cluster_mask_is_filled_not_dotted():
+    from mrgpd.config import Config
+    from mrgpd.segmentation.geometric import add_unexplained_clusters
+    from mrgpd.types import InstanceMasks, ObjectCloud
+
+    # Seen from straight above at 1 px per mm: a table and a 5 cm box top, one point per 5 mm voxel.
+    g = np.arange(-0.15, 0.15, 0.005)
+    x, y = [a.ravel() for a in np.meshgrid(g, g)]
+    top = (np.abs(x) < 0.025) & (np.abs(y) < 0.025)
+    pts = np.c_[x, y, np.where(top, 0.05, 0.0)]
+    pix = np.round((y + 0.15) / 0.001).astype(np.int64) * 300 + np.round((x + 0.15) / 0.001).astype(np.int64)
+    scene = ObjectCloud(0, "scene", pts, None, pix)
+    out = add_unexplained_clusters(InstanceMasks.empty(300, 300), scene, Config().segmentation, (300, 300))
+    assert len(out) == 1
+    box = np.zeros((300, 300), bool)
+    box[pix[top].min() // 300: pix[top].max() // 300 + 1, pix[top].min() % 300: pix[top].max() % 300 + 1] = True
+    m = out.masks[0]
+    assert (m & box).sum() > 0.97 * box.sum()  # filled (a 3x3 dilation of the voxel pixels: 37 %)
+    assert (m & ~box).sum() < 0.15 * box.sum()

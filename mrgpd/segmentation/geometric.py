@@ -124,6 +124,18 @@ class GeometricSegmenter:
 UNEXPLAINED_LABEL = "object"
 
 
+def _pixel_spacing(px: np.ndarray, W: int) -> int:
+    """Median distance (pixels, rounded up, 1..15) from each of the flat pixel indices `px` to
+    its nearest other one."""
+    from scipy.spatial import cKDTree
+
+    if len(px) < 2:
+        return 1
+    uv = np.c_[px % W, px // W].astype(np.float64)
+    d, _ = cKDTree(uv).query(uv, k=2)
+    return int(np.clip(np.ceil(np.median(d[:, 1])), 1, 15))
+
+
 def add_unexplained_clusters(masks: InstanceMasks, scene: ObjectCloud, cfg: SegmentationConfig,
                              shape: tuple[int, int], seed: int = 0) -> InstanceMasks:
     """`masks` plus one mask (label "object", score 0) per cluster of the scene points that no
@@ -158,14 +170,18 @@ def add_unexplained_clusters(masks: InstanceMasks, scene: ObjectCloud, cfg: Segm
     if labels.max(initial=-1) < 0:
         return masks
     next_id = int(masks.instance_ids.max(initial=0)) + 1
-    kernel = np.ones((3, 3), np.uint8)
     new = []
     for k in range(int(labels.max()) + 1):
         px = pix[free[labels == k]]
+        px = px[px >= 0]
         m = np.zeros(H * W, np.uint8)
-        m[px[px >= 0]] = 1
-        m = cv2.dilate(m.reshape(H, W), kernel).reshape(-1).astype(bool) & ~covered
-        new.append(m.reshape(H, W))
+        m[px] = 1
+        # The scene cloud holds one point per voxel, a pixel every few pixels: close the gaps
+        # (a kernel as wide as the points' typical spacing) so the mask is filled, not dotted.
+        r = _pixel_spacing(px, W)
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        m = cv2.dilate(cv2.morphologyEx(m.reshape(H, W), cv2.MORPH_CLOSE, disc), np.ones((3, 3), np.uint8))
+        new.append((m.reshape(-1).astype(bool) & ~covered).reshape(H, W))
     ids = np.r_[masks.instance_ids, np.arange(next_id, next_id + len(new))]
     return InstanceMasks(np.concatenate([masks.masks, np.stack(new)]), ids,
                          list(masks.labels) + [UNEXPLAINED_LABEL] * len(new), np.r_[masks.scores, np.zeros(len(new))])
