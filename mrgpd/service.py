@@ -136,6 +136,7 @@ class GraspService:
             # so concurrent requests never hold more than one request's images at a time.
             io.check_image_budget(color_data, "field 'color_png'", max_pixels)
             io.check_image_budget(depth_data, "field 'depth_png'", max_pixels)
+            io.parse_camera(body["camera"], "field 'camera'")  # a bad camera need not wait for the lock
             names = {"color": "field 'color_png'", "depth": "field 'depth_png'", "camera": "field 'camera'",
                      "instances": "field 'instances_png'", "scene": "request"}
             with self.lock:
