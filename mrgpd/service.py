@@ -215,7 +215,7 @@ def make_handler(service: GraspService, read_timeout: float = READ_TIMEOUT_S):
                 self._send(200, service.handle(body))
             except RequestError as e:
                 self._send(e.status, {"error": str(e)})
-            except (OSError, TimeoutError):  # the client went away or stalled: nothing to answer
+            except (ConnectionError, TimeoutError):  # the client went away or stalled: nothing to answer
                 self.close_connection = True
             except Exception:  # keep serving; the details go to the server's log, not to the client
                 ref = uuid.uuid4().hex[:8]
@@ -262,7 +262,7 @@ class PlannerServer(ThreadingHTTPServer):
 
     def handle_error(self, request, client_address):
         exc = sys.exc_info()[1]
-        if isinstance(exc, (OSError, TimeoutError)):  # disconnects, resets, read timeouts: routine
+        if isinstance(exc, (ConnectionError, TimeoutError)):  # disconnects, resets, read timeouts: routine
             return
         print(f"mrgpd serve: error serving {client_address[0]}: {type(exc).__name__}", file=sys.stderr, flush=True)
 
