@@ -341,7 +341,8 @@ def list_scenes(dataset: str | Path) -> list[Path]:
         raise InputError(f"{root}: dataset folder not found")
     if (root / "camera.json").exists():
         return [root]
-    scenes = sorted(p for p in root.iterdir() if (p / "camera.json").exists())
+    # Hidden folders are scenes still being written (record's .scene_NNNNN.partial).
+    scenes = sorted(p for p in root.iterdir() if not p.name.startswith(".") and (p / "camera.json").exists())
     if not scenes:
         raise InputError(f"{root}: no scene folders (with camera.json) inside")
     return scenes

@@ -552,3 +552,22 @@ def test_added_cluster_mask_is_filled_not_dotted():
     m = out.masks[0]
     assert (m & box).sum() > 0.97 * box.sum()  # filled (a 3x3 dilation of the voxel pixels: 37 %)
     assert (m & ~box).sum() < 0.15 * box.sum()
+
+
+def test_record_resume_keeps_complete_scenes_and_redoes_partial_ones(tmp_path, capsys):
+    out = tmp_path / "ds"
+    argv = ["record", "--out", out, "--scenes", 2, "--scene-type", "packed", "--objects", 2, "--seed", 3,
+            "--split", "train"]
+    assert cli(capsys, *argv)[0] == 0
+    first, second = (out / "scene_00000"), (out / "scene_00001")
+    depth = second.joinpath("depth.png").read_bytes()
+    mtime = first.joinpath("sim.json").stat().st_mtime_ns
+    shutil.rmtree(second)  # killed while writing scene 1: only its partial folder is left
+    (out / ".scene_00001.partial").mkdir()
+    (out / ".scene_00001.partial" / "camera.json").write_text("{")
+    assert [p.name for p in io.list_scenes(out)] == ["scene_00000"]
+    assert cli(capsys, *argv, "--resume")[0] == 0
+    assert first.joinpath("sim.json").stat().st_mtime_ns == mtime  # kept, not re-rendered
+    assert second.joinpath("depth.png").read_bytes() == depth and not (out / ".scene_00001.partial").exists()
+    rc, err = cli(capsys, *[a if a != 3 else 4 for a in argv], "--resume")
+    assert_one_line_error(rc, err, "scene_00000", "other settings")

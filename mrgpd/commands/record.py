@@ -5,7 +5,7 @@ import time
 from pathlib import Path
 
 from ..errors import InputError
-from .common import check_output_path, write_json
+from .common import OutputLock, check_output_path, write_json
 
 MAX_OBJECTS = 30  # more do not fit the 30 cm workspace: placement would only try and drop them
 
@@ -19,6 +19,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--split", default="train",
                         help="train | test | unseen | random_train, or several joined with '+'")
     parser.add_argument("--json", default=None, metavar="PATH", help="write a summary JSON here")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the complete scenes already in --out (a killed run) and record the rest")
 
 
 def run(args, cfg) -> int:
@@ -29,7 +31,9 @@ def run(args, cfg) -> int:
     check_output_path(args.out, "--out", folder=True)
     check_output_path(args.json, "--json")
     t0 = time.perf_counter()
-    paths = record_scenes(args.out, args.scenes, args.scene_type, args.objects, args.seed, args.split, cfg)
+    with OutputLock(args.out, "--out"):
+        paths = record_scenes(args.out, args.scenes, args.scene_type, args.objects, args.seed, args.split, cfg,
+                              resume=args.resume)
     seconds = time.perf_counter() - t0
     summary = {"out": str(Path(args.out)), "scenes": len(paths), "scene_type": args.scene_type,
                "objects": args.objects, "seed": args.seed, "split": args.split, "seconds": round(seconds, 3),

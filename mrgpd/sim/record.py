@@ -22,11 +22,32 @@ def scene_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
 
 
+def _finished_scene(path: Path, settings: dict) -> bool:
+    """True when `path` is a complete scene of this recording (its sim.json, written last, says
+    so); a scene of other settings is an error, not something to overwrite silently."""
+    sim = path / "sim.json"
+    if not sim.is_file():
+        return False
+    try:
+        old = json.loads(sim.read_text())
+    except ValueError:
+        return False
+    diff = [k for k, v in settings.items() if old.get(k) != v]
+    if diff:
+        raise InputError(f"--resume: {path} was recorded with other settings ({', '.join(diff)} differ)")
+    return True
+
+
 def record_scenes(out_dir: str | Path, num_scenes: int, scene_type: str, num_objects: int, seed: int,
-                  split: str, cfg: Config, progress: bool = True) -> list[Path]:
+                  split: str, cfg: Config, progress: bool = True, resume: bool = False) -> list[Path]:
     """Write `num_scenes` scene folders `out_dir/scene_00000`, ... (color, depth, camera,
     instances.png, objects.json, plus sim.json with the scene's seed and settings).
-    One World is reused; each scene resets it with its own seed. Returns the folders."""
+    One World is reused; each scene resets it with its own seed. Returns the folders.
+
+    Each scene is written into a hidden `.scene_NNNNN.partial` folder and renamed when complete,
+    so a killed run leaves only whole scenes; `resume=True` keeps the complete ones there."""
+    import shutil
+
     if num_scenes < 0:
         raise InputError(f"--scenes {num_scenes}: must be >= 0")
     if scene_type not in SCENE_TYPES:
@@ -41,14 +62,23 @@ def record_scenes(out_dir: str | Path, num_scenes: int, scene_type: str, num_obj
         world.object_set.instances(split)  # a bad split fails before any work
         for i in tqdm(range(num_scenes), desc="record", unit="scene", disable=not progress):
             s = scene_seed(seed, i)
+            settings = {"seed": s, "base_seed": int(seed), "index": i, "scene_type": scene_type,
+                        "num_objects": num_objects, "split": split, "noise": cfg.camera.noise}
+            final = out / f"scene_{i:05d}"
+            if resume and _finished_scene(final, settings):
+                paths.append(final)
+                continue
             world.rng = np.random.default_rng(s)
             world.reset_scene(scene_type, num_objects, split)
             frame = world.render()
-            path = write_scene(out / f"scene_{i:05d}", frame, cfg.camera.depth_scale)
-            (path / "sim.json").write_text(json.dumps({
-                "seed": s, "base_seed": int(seed), "index": i, "scene_type": scene_type,
-                "num_objects": num_objects, "split": split, "noise": cfg.camera.noise}, indent=1))
-            paths.append(path)
+            tmp = out / f".scene_{i:05d}.partial"
+            shutil.rmtree(tmp, ignore_errors=True)
+            write_scene(tmp, frame, cfg.camera.depth_scale)
+            (tmp / "sim.json").write_text(json.dumps(settings, indent=1))
+            if final.exists():
+                shutil.rmtree(final)
+            tmp.rename(final)
+            paths.append(final)
     finally:
         world.close()
     return paths
