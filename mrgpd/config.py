@@ -386,6 +386,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         nested: Any = value
         for k in reversed(keys):
             nested = {k: nested}
-        _apply(cfg, nested, f"--set {text}")
-        validate(cfg, f"--set {text}")
+        source = f"--set {text if text.isprintable() else repr(text)}"  # one line, whatever was typed
+        _apply(cfg, nested, source)
+        validate(cfg, source)
     return cfg

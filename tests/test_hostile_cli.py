@@ -199,7 +199,7 @@ json_value = st.recursive(json_leaf, lambda c: st.lists(c, max_size=5) | st.dict
                                                                                           max_size=4), max_leaves=20)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)
 @given(fields=st.dictionaries(st.sampled_from(["width", "height", "fx", "fy", "cx", "cy", "depth_scale",
                                                "T_world_camera"]), json_value))
 def test_fuzz_camera_json_either_valid_or_one_line_error(fields):
@@ -214,7 +214,7 @@ def test_fuzz_camera_json_either_valid_or_one_line_error(fields):
     assert not isinstance(cam["fx"], bool) and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-3)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200, deadline=None, derandomize=True)
 @given(value=json_value)
 def test_fuzz_points_either_finite_or_one_line_error(value):
     try:
@@ -240,7 +240,7 @@ def test_pixel_budget_is_configurable(tmp_path, capsys):
     assert_one_line_error(rc, err, "color.png", "640x480", "over the limit of 1000")
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=200, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.binary(max_size=64) | st.builds(lambda w, h, tail: png_header_only(w, h)[:33] + tail,
                                                 st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 1),
                                                 st.binary(max_size=32)))
@@ -351,7 +351,7 @@ def test_set_values_validated(capsys, tmp_path, override, needle):
     assert_one_line_error(rc, err, f"--set {override}" if "KEY" not in needle else "--set", needle)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200, deadline=None, derandomize=True)
 @given(key=st.sampled_from(["screening.iou_i", "perception.voxel_size", "candidates.num_samples",
                             "segmentation.score_thresh", "camera.depth_scale", "runtime.threads"]),
        raw=st.one_of(st.floats(allow_nan=True).map(repr), st.integers().map(str), st.text(max_size=6)))

@@ -208,7 +208,7 @@ json_value = st.recursive(json_leaf, lambda c: st.lists(c, max_size=4) | st.dict
                                                                                           max_size=4), max_leaves=16)
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=150, deadline=None, derandomize=True)
 @given(body=st.dictionaries(st.sampled_from(["points", "T_world_camera", "target", "frame", "all", "color_png",
                                              "depth_png", "camera"]), json_value, max_size=5))
 def test_fuzz_request_bodies_get_4xx_or_200(service, body):
