@@ -50,7 +50,8 @@ OPENAPI = {
                           "411": {"description": "Content-Length missing"},
                           "413": {"description": "request too large"},
                           "415": {"description": "not application/json"},
-                          "422": {"description": "well-formed but invalid content"}}}},
+                          "422": {"description": "well-formed but invalid content"},
+                          "503": {"description": "too many connections open"}}}},
     },
     "components": {"schemas": {
         "GraspRequest": {"type": "object", "properties": {
