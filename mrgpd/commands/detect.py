@@ -10,7 +10,8 @@ import numpy as np
 from ..errors import InputError
 from ..formats import FORMATS
 from ..gripper import POSE_KINDS
-from .common import add_pipeline_arguments, apply_pipeline_arguments, output_document, parse_targets, write_json
+from .common import (add_pipeline_arguments, apply_pipeline_arguments, check_output_path, output_document,
+                     parse_targets, write_json)
 
 
 def add_arguments(p) -> None:
@@ -45,6 +46,8 @@ def run(args, cfg) -> int:
     apply_pipeline_arguments(args, cfg)
     path = Path(args.input)
     target = parse_targets(args.target)
+    for flag in ("json", "vis", "masks", "vis3d"):  # before any work: not after minutes of it
+        check_output_path(getattr(args, flag), f"--{flag}")
     pose, frame_out = formats.resolve_output(args.out_format, args.pose, args.frame)
     if args.out_format == "graspnet" and Path(args.json).suffix != ".npy":
         raise InputError(f"--json {args.json}: --format graspnet writes a .npy array; name the file *.npy")
@@ -60,13 +63,14 @@ def run(args, cfg) -> int:
         if args.vis:
             raise InputError(f"--vis: {path} is a point cloud; the picture needs an RGB-D scene")
         points, _, _ = io.read_cloud(path)
+        io.check_cloud_scale(points, str(path))
         cfg.segmentation.kind = "geometric"
         pipeline = GraspPipeline(cfg)
         result = pipeline.run_cloud(points, target=target)
         T_world_camera = np.eye(4)
         frame = None
     else:
-        frame = io.read_scene(path)
+        frame = io.read_scene(path, cfg.runtime.max_image_pixels)
         masks_in = io.read_instance_masks(args.masks_in, args.labels, frame.shape) if args.masks_in else None
         pipeline = GraspPipeline(cfg)
         result = pipeline.run(frame, target, masks=masks_in)

@@ -1,16 +1,20 @@
 """`mrgpd record`: render recorded RGB-D scenes with ground truth from the simulator."""
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
+
+from ..errors import InputError
+from .common import OutputLock, check_output_path, write_json
+
+MAX_OBJECTS = 30  # more do not fit the 30 cm workspace: placement would only try and drop them
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, help="output dataset folder (one scene folder per scene)")
     parser.add_argument("--scenes", type=int, default=20, help="number of scenes")
     parser.add_argument("--scene-type", choices=["pile", "packed"], default="pile")
-    parser.add_argument("--objects", type=int, default=5, help="objects per scene")
+    parser.add_argument("--objects", type=int, default=5, help=f"objects per scene (1 to {MAX_OBJECTS})")
     parser.add_argument("--seed", type=int, default=0, help="base seed (scene i gets its own derived seed)")
     parser.add_argument("--split", default="train",
                         help="train | test | unseen | random_train, or several joined with '+'")
@@ -20,6 +24,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="with --backend ray: actors")
     parser.add_argument("--address", default=None,
                         help="with --backend ray: the cluster (auto, or HOST:PORT); default: a private local Ray")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the complete scenes already in --out (a killed run) and record the rest")
 
 
 def run(args, cfg) -> int:
@@ -28,25 +34,26 @@ def run(args, cfg) -> int:
 
     if args.backend != "ray" and (args.address or args.workers != 1):
         raise InputError("--address and --workers: only with --backend ray")
-    frames = None
+    if not 1 <= args.objects <= MAX_OBJECTS:
+        raise InputError(f"--objects {args.objects}: must be between 1 and {MAX_OBJECTS} (the workspace holds no more)")
+    check_output_path(args.out, "--out", folder=True)
+    check_output_path(args.json, "--json")
+    render_frames = None
     if args.backend == "ray":
         from ..eval.backends import ray_recorded_frames
 
-        frames = ray_recorded_frames(cfg, args.scenes, args.scene_type, args.objects, args.seed, args.split,
-                                     args.workers, args.address)
+        def render_frames(indices):
+            return ray_recorded_frames(cfg, indices, args.scene_type, args.objects, args.seed, args.split,
+                                       args.workers, args.address)
     t0 = time.perf_counter()
-    try:
+    with OutputLock(args.out, "--out"):
         paths = record_scenes(args.out, args.scenes, args.scene_type, args.objects, args.seed, args.split, cfg,
-                              frames=frames)
-    finally:
-        if frames is not None:
-            frames.close()  # the Ray session ends here, whatever happened
+                              resume=args.resume, render_frames=render_frames)
     seconds = time.perf_counter() - t0
     summary = {"out": str(Path(args.out)), "scenes": len(paths), "scene_type": args.scene_type,
                "objects": args.objects, "seed": args.seed, "split": args.split, "seconds": round(seconds, 3),
                "config": cfg.to_dict()}
     print(f"recorded {len(paths)} scenes to {args.out} in {seconds:.1f} s")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(summary, indent=1))
+        write_json(args.json, summary)
     return 0

@@ -158,9 +158,9 @@ def ray_map_unordered(fn, jobs: list, workers: int, address: str | None = None) 
         yield from _drain(ray, actors, jobs, lambda a, job: a.run.remote(job))
 
 
-def ray_recorded_frames(cfg: Config, num_scenes: int, scene_type: str, num_objects: int, seed: int, split: str,
+def ray_recorded_frames(cfg: Config, indices: list[int], scene_type: str, num_objects: int, seed: int, split: str,
                         workers: int, address: str | None = None) -> Iterator:
-    """(index, frame) of `record`'s scenes 0..num_scenes-1, as they finish, from `workers` one-CPU
+    """(index, frame) of `record`'s scenes `indices`, as they finish, from `workers` one-CPU
     actors each holding one World; the frames come back to the driver, which writes them."""
     if workers < 1:
         raise InputError(f"--workers {workers}: must be at least 1")
@@ -168,5 +168,5 @@ def ray_recorded_frames(cfg: Config, num_scenes: int, scene_type: str, num_objec
         actor = ray.remote(num_cpus=1)(RecordWorker)
         cfg_ref = ray.put(cfg)
         actors = [actor.remote(cfg_ref, seed, scene_type, num_objects, split)
-                  for _ in range(min(workers, num_scenes))]
-        yield from _drain(ray, actors, list(range(num_scenes)), lambda a, i: a.run.remote(i))
+                  for _ in range(min(workers, len(indices)))]
+        yield from _drain(ray, actors, list(indices), lambda a, i: a.run.remote(i))

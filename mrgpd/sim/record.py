@@ -6,6 +6,7 @@ regenerated alone: `World(cfg, scene_seed(seed, i)).reset_scene(...)` then `rend
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -29,13 +30,33 @@ def render_scene(world: World, seed: int, index: int, scene_type: str, num_objec
     return world.render()
 
 
+def _finished_scene(path: Path, settings: dict) -> bool:
+    """True when `path` is a complete scene of this recording (its sim.json, written last, says
+    so); a scene of other settings is an error, not something to overwrite silently."""
+    sim = path / "sim.json"
+    if not sim.is_file():
+        return False
+    try:
+        old = json.loads(sim.read_text())
+    except ValueError:
+        return False
+    diff = [k for k, v in settings.items() if old.get(k) != v]
+    if diff:
+        raise InputError(f"--resume: {path} was recorded with other settings ({', '.join(diff)} differ)")
+    return True
+
+
 def record_scenes(out_dir: str | Path, num_scenes: int, scene_type: str, num_objects: int, seed: int,
-                  split: str, cfg: Config, progress: bool = True, frames=None) -> list[Path]:
+                  split: str, cfg: Config, progress: bool = True, resume: bool = False,
+                  render_frames=None) -> list[Path]:
     """Write `num_scenes` scene folders `out_dir/scene_00000`, ... (color, depth, camera,
     instances.png, objects.json, plus sim.json with the scene's seed and settings).
-    One World is reused; each scene resets it with its own seed. `frames`, when given, yields
-    (index, frame) pairs of `render_scene` made elsewhere (Ray actors), in any order, instead.
-    Returns the folders in index order."""
+    One World is reused; each scene resets it with its own seed. `render_frames(indices)`, when
+    given, yields (index, frame) pairs of `render_scene` made elsewhere (Ray actors), in any
+    order, instead. Returns the folders in index order.
+
+    Each scene is written into a hidden `.scene_NNNNN.partial` folder and renamed when complete,
+    so a killed run leaves only whole scenes; `resume=True` keeps the complete ones there."""
     if num_scenes < 0:
         raise InputError(f"--scenes {num_scenes}: must be >= 0")
     if scene_type not in SCENE_TYPES:
@@ -44,22 +65,37 @@ def record_scenes(out_dir: str | Path, num_scenes: int, scene_type: str, num_obj
         raise InputError(f"--objects {num_objects}: must be >= 1")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = []
+
+    def settings(i: int) -> dict:
+        return {"seed": scene_seed(seed, i), "base_seed": int(seed), "index": i, "scene_type": scene_type,
+                "num_objects": num_objects, "split": split, "noise": cfg.camera.noise}
+
+    paths = [out / f"scene_{i:05d}" for i in range(num_scenes)
+             if resume and _finished_scene(out / f"scene_{i:05d}", settings(i))]
+    todo = [i for i in range(num_scenes) if out / f"scene_{i:05d}" not in set(paths)]
     world = World(cfg, 0)
+    frames = None
     try:
         world.object_set.instances(split)  # a bad split fails before any work
-        bar = progress_bar(num_scenes, "record", "scene", enabled=progress)
-        if frames is None:
-            frames = ((i, render_scene(world, seed, i, scene_type, num_objects, split)) for i in range(num_scenes))
+        bar = progress_bar(len(todo), "record", "scene", enabled=progress)
+        if render_frames is None:
+            frames = ((i, render_scene(world, seed, i, scene_type, num_objects, split)) for i in todo)
+        else:
+            frames = render_frames(todo)
         for i, frame in frames:
-            s = scene_seed(seed, i)
-            path = write_scene(out / f"scene_{i:05d}", frame, cfg.camera.depth_scale)
-            (path / "sim.json").write_text(json.dumps({
-                "seed": s, "base_seed": int(seed), "index": i, "scene_type": scene_type,
-                "num_objects": num_objects, "split": split, "noise": cfg.camera.noise}, indent=1))
-            paths.append(path)
+            final = out / f"scene_{i:05d}"
+            tmp = out / f".scene_{i:05d}.partial"
+            shutil.rmtree(tmp, ignore_errors=True)
+            write_scene(tmp, frame, cfg.camera.depth_scale)
+            (tmp / "sim.json").write_text(json.dumps(settings(i), indent=1))
+            if final.exists():
+                shutil.rmtree(final)
+            tmp.rename(final)
+            paths.append(final)
             bar.update(1)
         bar.close()
     finally:
+        if frames is not None:
+            frames.close()  # a Ray session ends here, whatever happened
         world.close()
     return sorted(paths)
