@@ -2,6 +2,7 @@ import json
 
 import cv2
 import numpy as np
+import open3d as o3d
 import pytest
 
 from mrgpd import io
@@ -96,24 +97,14 @@ def test_cloud_round_trip_and_nan_points(tmp_path):
         io.read_cloud(tmp_path / "c.xyz")
 
 
-def test_reads_the_shared_bench_cloud():
-    from pathlib import Path
-    path = Path(__file__).resolve().parents[2] / "shared" / "bench" / "scene_cam.pcd"
-    if not path.exists():
-        pytest.skip("shared bench cloud not present")
-    p, c, n = io.read_cloud(path)
+def test_reads_the_shared_bench_cloud(shared_file):
+    p, c, n = io.read_cloud(shared_file("bench/scene_cam.pcd"))
     assert p.shape == (40228, 3) and c.shape == (40228, 3)
 
 
-SHARED = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared"
-
-
 @pytest.mark.parametrize("name", ["bench/scene_cam.pcd", "bench/scene_full.pcd", "real/krylon.pcd"])
-def test_pcd_reader_matches_open3d_on_shared_clouds(name):
-    path = SHARED / name
-    if not path.exists():
-        pytest.skip(f"{path} not present")
-    o3d = pytest.importorskip("open3d")
+def test_pcd_reader_matches_open3d_on_shared_clouds(name, shared_file):
+    path = shared_file(name)
     p, c, n = io.read_cloud(path)
     ref = o3d.io.read_point_cloud(str(path))
     np.testing.assert_array_equal(p, np.asarray(ref.points))
@@ -142,7 +133,7 @@ def test_cloud_round_trip_with_colours_and_normals(tmp_path, suffix):
     np.testing.assert_allclose(p, pts, atol=tol)
     np.testing.assert_allclose(n, nrm, atol=tol)
     np.testing.assert_allclose(c, col, atol=1e-12)
-    o3d = pytest.importorskip("open3d")   # others (PCL, Open3D) read what we write
+    # others (PCL, Open3D) read what we write
     ref = o3d.io.read_point_cloud(str(tmp_path / f"c{suffix}"))
     np.testing.assert_allclose(np.asarray(ref.points), p, atol=1e-12)
     np.testing.assert_allclose(np.asarray(ref.colors), c, atol=1e-12)
@@ -152,7 +143,6 @@ def test_cloud_round_trip_with_colours_and_normals(tmp_path, suffix):
 @pytest.mark.parametrize("ascii_", [True, False])
 @pytest.mark.parametrize("suffix", [".pcd", ".ply"])
 def test_reads_what_open3d_writes_ascii_and_binary(tmp_path, ascii_, suffix):
-    o3d = pytest.importorskip("open3d")
     pts, col, nrm = cloud_with_attributes()
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     pcd.colors, pcd.normals = o3d.utility.Vector3dVector(col), o3d.utility.Vector3dVector(nrm)

@@ -69,7 +69,6 @@ def sphere_and_plane(rng):
 
 
 def test_normals_match_open3d_up_to_sign_on_sphere_and_plane():
-    o3d = pytest.importorskip("open3d")
     pts, n_sphere = sphere_and_plane(np.random.default_rng(0))
     ours = estimate_normals(pts, np.zeros(3), 0.015, 30)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))

@@ -128,10 +128,8 @@ def test_detect_bad_input_exit_2(tmp_path, capsys):
     assert "unknown class 'spaceship'" in capsys.readouterr().err
 
 
-def test_detect_on_real_cloud_closes_across_the_can(tmp_path):
-    path = Path(__file__).resolve().parents[2] / "shared" / "real" / "krylon.pcd"
-    if not path.exists():
-        pytest.skip("shared real cloud not present")
+def test_detect_on_real_cloud_closes_across_the_can(tmp_path, shared_file):
+    path = shared_file("real/krylon.pcd")
     out = tmp_path / "k.json"
     assert main(["detect", str(path), "--json", str(out), "--all", "--set", "scoring.kind=antipodal",
                  "--set", "candidates.num_samples=100"]) == 0
