@@ -323,6 +323,71 @@ def test_metrics_perfect_missing_and_wrong_class():
     json.dumps(u)  # no NaN, JSON-safe
 
 
+def _rect(rows, cols, shape=(40, 40)) -> np.ndarray:
+    m = np.zeros(shape, bool)
+    m[rows[0]:rows[1], cols[0]:cols[1]] = True
+    return m
+
+
+def _masks(masks, labels, scores) -> InstanceMasks:
+    return InstanceMasks(np.stack(masks), np.arange(1, len(masks) + 1), labels, scores)
+
+
+# COCO AP by hand (pycocotools' COCOeval): for each IoU threshold t in 0.50, 0.55, ..., 0.95
+# (a match needs IoU >= t), detections pooled over the images in descending score give a
+# precision-recall curve; precision is made non-increasing from the right and read at the 101
+# recalls 0, 0.01, ..., 1 (0 beyond the last recall reached); AP is the mean over the 101
+# recalls and the 10 thresholds, then over the classes present in the ground truth.
+
+def test_metrics_with_a_false_positive_ranked_above_and_below_the_true_one():
+    box = _rect((0, 10), (0, 10))
+    gt = _masks([box], ["box"], [1.0])
+    stray = _rect((20, 30), (20, 30))           # overlaps nothing
+    # FP (0.9) before TP (0.8): at every threshold the PR curve is (recall 0, precision 0),
+    # (1, 1/2); made non-increasing it is 1/2 at every recall from 0 to 1: AP = 1/2.
+    first = evaluate_segmentation([_masks([stray, box], ["box", "box"], [0.9, 0.8])], [gt], CLASSES)
+    assert first["mask_ap"] == pytest.approx(0.5) and first["mask_ap50"] == pytest.approx(0.5)
+    assert first["precision"] == 0.5 and first["recall"] == 1.0       # 1 match of 2 predictions, 1 object
+    assert first["per_class_ap"] == {"box": pytest.approx(0.5)}        # mug absent from the ground truth
+    # TP first: precision 1 up to recall 1, so AP = 1; precision and recall do not see the order.
+    second = evaluate_segmentation([_masks([stray, box], ["box", "box"], [0.8, 0.9])], [gt], CLASSES)
+    assert second["mask_ap"] == pytest.approx(1.0) and second["precision"] == 0.5 and second["recall"] == 1.0
+
+
+def test_metrics_with_partial_overlaps_between_ap_thresholds():
+    box, mug = _rect((0, 10), (0, 10)), _rect((20, 30), (20, 30))   # 100 pixels each
+    gt = _masks([box, mug], ["box", "mug"], [1, 1])
+    box_pred = _rect((0, 8), (0, 9))                                # 72 pixels inside: IoU 0.72
+    mug_pred = _rect((20, 26), (20, 30)) | _rect((26, 27), (20, 22))  # 62 pixels inside: IoU 0.62
+    m = evaluate_segmentation([_masks([box_pred, mug_pred], ["box", "mug"], [0.9, 0.8])], [gt], CLASSES)
+    # IoU 0.72 matches at 0.50 .. 0.70 (5 of 10 thresholds), 0.62 at 0.50 .. 0.60 (3 of 10).
+    assert m["per_class_ap"] == {"box": pytest.approx(0.5), "mug": pytest.approx(0.3)}
+    assert m["mask_ap"] == pytest.approx(0.4) and m["mask_ap50"] == pytest.approx(1.0)
+    # Class-agnostic, the two objects share one curve: at 0.50 .. 0.60 both match (AP 1); at
+    # 0.65 and 0.70 only the box (0.9) does, then the mug's prediction is a false positive, so
+    # recalls 0 .. 0.50 read precision 1 (51/101); above 0.70 nothing matches.
+    assert m["agnostic_mask_ap"] == pytest.approx((3 * 1 + 2 * 51 / 101) / 10)
+    assert m["precision"] == 1.0 and m["recall"] == 1.0 and m["class_accuracy"] == 1.0
+    # Under IoU 0.5 it is no match: 48 of 100 pixels.
+    low = evaluate_segmentation([_masks([_rect((0, 6), (0, 8))], ["box"], [0.9])], [gt], CLASSES)
+    assert low["precision"] == 0.0 and low["recall"] == 0.0 and low["mask_ap50"] == 0.0
+
+
+def test_metrics_pool_detections_over_scenes():
+    a, b = _rect((0, 10), (0, 10)), _rect((5, 15), (20, 30))
+    stray = _rect((30, 38), (30, 38))
+    gt = [_masks([a], ["box"], [1]), _masks([b], ["box"], [1])]
+    pred = [_masks([a], ["box"], [0.9]),                                  # scene 1: TP 0.9
+            _masks([stray, b], ["box", "box"], [0.8, 0.7])]               # scene 2: FP 0.8, TP 0.7
+    m = evaluate_segmentation(pred, gt, CLASSES)
+    # Pooled: TP .9, FP .8, TP .7 over 2 objects: recall .5 .5 1, precision 1 .5 2/3, made
+    # non-increasing 1 2/3 2/3. Recalls 0 .. 0.50 (51 of the 101) read 1, the other 50 read 2/3;
+    # every IoU is 1, so all thresholds agree. (Averaging the scenes instead would give 0.75.)
+    assert m["mask_ap"] == pytest.approx((51 + 50 * 2 / 3) / 101) and m["mask_ap50"] == pytest.approx(m["mask_ap"])
+    assert m["precision"] == pytest.approx(2 / 3) and m["recall"] == 1.0
+    assert (m["images"], m["gt_instances"], m["pred_instances"]) == (2, 2, 3)
+
+
 # ---- shipped weights ---------------------------------------------------------------------------
 
 SHIPPED_SCENE = FIXTURES / "scene_packed"  # test-split instances of the trained classes
