@@ -3,11 +3,12 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from mrgpd import io
 from mrgpd.cli import main
 from mrgpd.config import load_config
-from mrgpd.eval.ground_truth import scene_ground_truth
+from mrgpd.eval.ground_truth import SurfaceSamples, scene_ground_truth
 from mrgpd.eval.offline import GraspJudge
 from mrgpd.geometry import make_transform
 from mrgpd.gripper import GripperGeometry
@@ -39,6 +40,63 @@ def test_judge_on_true_geometry():
     assert ok[0]
 
 
+def _grid_face(u, v):
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    return uu.ravel(), vv.ravel()
+
+
+def block_and_wedge() -> SurfaceSamples:
+    """Two objects' side faces, 2 mm samples, outward normals, world frame (table z = 0):
+    1: a 3 x 4 x 6 cm block at the origin, faces y = +-2 cm (normals +-y);
+    2: at x = 0.15 a wedge 6 cm tall whose faces y = +-(3.5 cm - z tan 25 deg) lean in by
+       25 degrees (normals (0, +-cos 25, sin 25)), 3 cm long in x."""
+    x, z = _grid_face(np.arange(-0.015, 0.01501, 0.002), np.arange(0.0, 0.06001, 0.002))
+    tilt = np.radians(25.0)
+    pts, nrm, ids = [], [], []
+    for sign in (1.0, -1.0):
+        pts.append(np.c_[x, np.full(len(x), sign * 0.02), z])
+        nrm.append(np.tile([0.0, sign, 0.0], (len(x), 1)))
+        ids.append(np.full(len(x), 1))
+        pts.append(np.c_[x + 0.15, sign * (0.035 - z * np.tan(tilt)), z])
+        nrm.append(np.tile([0.0, sign * np.cos(tilt), np.sin(tilt)], (len(x), 1)))
+        ids.append(np.full(len(x), 2))
+    return SurfaceSamples(np.concatenate(pts), np.concatenate(nrm), np.concatenate(ids))
+
+
+def test_grasp_ap_and_top1_on_a_handmade_ranking():
+    """GraspNet AP: for each friction coefficient mu in 0.2 .. 1.2 the precision of the top k
+    for k = 1..50 (missing grasps are failures), averaged over k, then over mu."""
+    cfg = load_config()
+    gripper = GripperGeometry.load("panda")
+    judge = GraspJudge(block_and_wedge(), gripper, cfg)
+    # Top-down, closing along y, fingertips at z = 1.5 cm, palm above the 6 cm tops.
+    wedge = make_transform(R_DOWN, [0.15, 0.0, 0.04])    # contacts lean 25 deg off the pad: mu >= tan 25 (0.47)
+    through_table = make_transform(R_DOWN, [0.0, 0.0, 0.01])  # antipodal on the block, fingertips 1.5 cm under the table
+    block = make_transform(R_DOWN, [0.0, 0.0, 0.04])     # flat opposite faces: antipodal at every mu
+    air = make_transform(R_DOWN, [0.4, 0.4, 0.1])         # nothing between the fingers
+    ranked = GraspSet(np.stack([wedge, through_table, block, air]), np.full(4, 0.08))
+    np.testing.assert_array_equal(judge.collision_free(ranked), [True, False, True, True])
+    # Default friction cone 20 deg: the 25 deg wedge fails; at 30 deg it holds.
+    np.testing.assert_array_equal(judge.success(ranked), [False, False, True, False])
+    np.testing.assert_array_equal(judge.success(ranked, friction_deg=30.0), [True, False, True, False])
+
+    k = np.arange(1, 51)
+    hits_mu_high = np.zeros(50)
+    hits_mu_high[[0, 2]] = 1      # mu 0.6, 0.8, 1.0, 1.2 (atan mu >= 31 deg): the wedge and the block
+    hits_mu_low = np.zeros(50)
+    hits_mu_low[2] = 1            # mu 0.2, 0.4 (11, 22 deg): the block only
+    precision_high = np.mean(np.cumsum(hits_mu_high) / k)   # (1 + 1/2 + 2/3 + sum_{k>=4} 2/k) / 50
+    precision_low = np.mean(np.cumsum(hits_mu_low) / k)     # (sum_{k>=3} 1/k) / 50
+    expected = (4 * precision_high + 2 * precision_low) / 6
+    assert precision_high == pytest.approx((1 + 1 / 2 + 2 / 3 + sum(2 / j for j in range(4, 51))) / 50)
+    assert judge.average_precision(ranked) == pytest.approx(expected, rel=1e-12)
+    # The block alone: a hit at k = 1 for every mu, the harmonic number H_50 / 50.
+    assert judge.average_precision(ranked[2:3]) == pytest.approx(sum(1 / j for j in range(1, 51)) / 50)
+    assert judge.average_precision(GraspSet.empty()) == 0.0
+    # Top-1 (evaluate's top1_success): the best-ranked grasp alone decides.
+    assert not judge.success(ranked[:1])[0] and judge.success(ranked[2:][:1])[0]
+
+
 def test_evaluate_command_json(tmp_path):
     out = tmp_path / "e.json"
     assert main(["evaluate", str(FIXTURE.parent), "--json", str(out), "--set", "segmentation.kind=oracle",
@@ -47,10 +105,29 @@ def test_evaluate_command_json(tmp_path):
     assert doc["scenes"] == 1
     seg = doc["segmentation"]
     assert seg["mask_ap50"] == 1.0 and seg["precision"] == 1.0 and seg["recall"] == 1.0  # oracle masks
+    # The grasp figures, recomputed here from the same (seeded) pipeline run: top-1 is the best
+    # grasp's success on the true meshes, AP the GraspNet formula over the ranked candidates
+    # (written out again below), collision-free the share of the chosen grasps.
+    from mrgpd.pipeline import GraspPipeline
+
+    cfg = load_config(None, ["segmentation.kind=oracle", "scoring.kind=antipodal", "candidates.num_samples=120"])
+    frame = io.read_scene(FIXTURE)
+    result = GraspPipeline(cfg).run(frame)
+    judge = GraspJudge(scene_ground_truth(frame.objects, np.random.default_rng(0)), GripperGeometry.load("panda"), cfg)
+    top = result.candidates[:50]
+    free = judge.collision_free(top)
+    precisions = []
+    for mu in (0.2, 0.4, 0.6, 0.8, 1.0, 1.2):
+        hits = np.zeros(50)
+        hits[:len(top)] = judge.antipodal(top, float(np.degrees(np.arctan(mu)))) & free
+        precisions.append(np.mean(np.cumsum(hits) / np.arange(1, 51)))
     g = doc["grasps"]
-    for k in ("top1_success", "ap", "collision_free"):
-        assert 0.0 <= g[k] <= 1.0
-    assert "total" in doc["timing_s"]
+    assert len(result.grasps) == 4 and len(result.candidates) >= 50
+    assert g["top1_success"] == float(judge.success(result.grasps[:1])[0])
+    assert g["ap"] == pytest.approx(np.mean(precisions), abs=1e-12) and 0.0 < g["ap"] < 1.0
+    assert g["collision_free"] == pytest.approx(judge.collision_free(result.grasps).mean())
+    assert g["collision_free_candidates"] == pytest.approx(judge.collision_free(result.candidates).mean())
+    assert doc["per_scene"][0]["found"] == 4 and "total" in doc["timing_s"]
 
 
 def test_evaluate_segmentation_only(tmp_path):

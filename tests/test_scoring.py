@@ -12,7 +12,9 @@ from mrgpd.scoring.heuristic import AntipodalHeuristicScorer
 from mrgpd.scoring.train import binary_metrics, split_by_scene
 from mrgpd.types import GraspSet, ObjectCloud
 
+import grasp_fixtures
 from grasp_fixtures import VIEWPOINT, air_grasp, box_cloud, edge_grasp, good_grasp
+from mrgpd.geometry import make_transform
 
 GRIPPER = GripperGeometry.load("panda")
 SHIPPED = default_weights_path(15)
@@ -78,7 +80,44 @@ def test_shipped_weights_load_by_default_small_and_fp16():
     assert SHIPPED.stat().st_size < 1_000_000
     scorer = load_scorer(Config())
     assert isinstance(scorer, CNNScorer) and scorer.weights_path == SHIPPED
-    assert scorer.meta["heldout"]["accuracy"] > 0.7   # the training run's own held-out figure
+
+
+def _yaw(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def labelled_box_grasps() -> tuple[GraspSet, np.ndarray]:
+    """12 good and 12 bad grasps on the 5 x 5 x 8 cm box fixture, labelled from its geometry.
+
+    Good: top-down across opposite faces (either pair: the box is square), 6 cm open,
+    fingertips 3.5 to 4.5 cm below the 8 cm top. Bad: over bare table, fingertips above the
+    top (nothing between them), a finger inside the box, and the corner grasp."""
+    R_down = grasp_fixtures.R_DOWN
+    good = [make_transform(_yaw(yaw) @ R_down, [0.0, 0.0, z])
+            for yaw in (0.0, np.pi / 2, np.pi, 3 * np.pi / 2) for z in (0.06, 0.065, 0.07)]
+    bad = [make_transform(_yaw(yaw) @ R_down, [x, y, 0.03])
+           for yaw in (0.0, np.pi / 2) for x, y in ((0.0, 0.1), (0.1, 0.0), (-0.1, 0.05), (0.08, 0.08))]
+    bad += [make_transform(R_down, [0.0, 0.0, 0.115]), make_transform(_yaw(np.pi / 2) @ R_down, [0.0, 0.0, 0.12])]
+    bad += [make_transform(R_down, [0.0, 0.025, 0.075])]   # the -y finger at y = -2 cm: inside the box
+    bad += [edge_grasp()[0]]
+    poses = np.stack(good + bad)
+    return GraspSet(poses, np.full(len(poses), 0.06)), np.r_[np.ones(len(good)), np.zeros(len(bad))]
+
+
+@pytest.mark.parametrize("channels", [15, 3])
+def test_shipped_weights_classify_a_labelled_set(channels):
+    """Accuracy at 0.5 on a balanced labelled set, computed here (not the training run's figure)."""
+    cfg = Config()
+    cfg.descriptors.channels = channels
+    cfg.runtime.precision = "fp32"
+    grasps, labels = labelled_box_grasps()
+    scores = load_scorer(cfg).score(fixture_images(cfg, grasps), grasps)
+    accuracy = np.mean((scores >= 0.5) == labels)
+    # Measured at this commit: 24/24 with either weights file (good ones 0.85-1.0, bad ones
+    # at most 0.44); the floor is the old held-out requirement.
+    assert accuracy > 0.7, (accuracy, np.round(scores, 2))
+    assert scores[labels == 1].min() > scores[labels == 0][:8].max()  # every good grasp above bare table
 
 
 @pytest.mark.parametrize("channels,precision", [(15, "bf16"), (15, "fp32"), (3, "bf16")])
