@@ -1,13 +1,17 @@
 """The planner service answers valid requests, rejects bad ones with 4xx and keeps serving."""
 import base64
+import http.client
 import json
+import socket
 import threading
 import urllib.error
 import urllib.request
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from mrgpd import io
 from mrgpd.config import load_config
 from mrgpd.service import MAX_BODY_BYTES, GraspService, make_server
 
@@ -79,14 +83,114 @@ def test_bad_requests_get_4xx_then_service_still_answers(url, body, status, word
     elif body == "depth_8bit":
         body = scene_body(depth_png=scene_body()["color_png"])
     got, doc = request(url, "/v1/grasps", body)
-    assert got == status and words in doc["error"]
+    assert got == status and words in error_of(doc)
     assert request(url, "/v1/health")[0] == 200
+
+
+def error_of(doc) -> str:
+    """The contract's error body: exactly {"error": "<one line>"}."""
+    assert isinstance(doc, dict) and set(doc) == {"error"}, doc
+    assert isinstance(doc["error"], str) and doc["error"] and "\n" not in doc["error"]
+    return doc["error"]
+
+
+def raw_exchange(url, head: bytes, body: bytes = b"") -> tuple[int, dict]:
+    """Send `head` (request line and headers) and `body` over a plain socket, as sent; read the
+    reply while the body is still going out (a server may answer before it has read it)."""
+    host, port = url.rsplit("/", 1)[-1].split(":")
+    sock = socket.create_connection((host, int(port)), timeout=60)
+    try:
+        sock.sendall(head)
+
+        def send_body():
+            try:
+                sock.sendall(body)
+            except OSError:  # the server closed the connection without reading all of it
+                pass
+
+        sender = threading.Thread(target=send_body, daemon=True)
+        sender.start()
+        reply = http.client.HTTPResponse(sock)
+        reply.begin()
+        doc = json.loads(reply.read())
+        sender.join(timeout=60)
+        return reply.status, doc
+    finally:
+        sock.close()
 
 
 def test_oversized_and_wrong_type_and_unknown_path(url):
-    got, doc = request(url, "/v1/grasps", b"{}", headers={"Content-Length": str(MAX_BODY_BYTES + 1)})
-    assert got == 413
-    got, _ = request(url, "/v1/grasps", b"{}", headers={"Content-Type": "text/plain"})
-    assert got == 415
-    assert request(url, "/v2/nothing")[0] == 404
+    got, doc = request(url, "/v1/grasps", b"{}", headers={"Content-Type": "text/plain"})
+    assert got == 415 and "application/json" in error_of(doc)
+    got, doc = request(url, "/v2/nothing")
+    assert got == 404 and "/v2/nothing" in error_of(doc)
+    got, doc = request(url, "/v2/nothing", b"{}")
+    assert got == 404 and "/v2/nothing" in error_of(doc)
+    got, doc = request(url, "/v1/grasps", b"{}", method="PUT")
+    assert got == 405 and error_of(doc)
     assert request(url, "/v1/health")[0] == 200
+
+
+def test_a_body_over_the_limit_is_refused_unread_with_413(url):
+    body = b"[" + b" " * MAX_BODY_BYTES + b"]"      # real bytes: a valid JSON array 2 bytes over the limit
+    head = (f"POST /v1/grasps HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(body)}\r\n\r\n").encode()
+    status, doc = raw_exchange(url, head, body)
+    assert len(body) == MAX_BODY_BYTES + 2 and status == 413 and "bytes" in error_of(doc)
+    assert request(url, "/v1/health")[0] == 200
+
+
+def test_missing_or_bad_content_length(url):
+    status, doc = raw_exchange(url, b"POST /v1/grasps HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                                    b"Connection: close\r\n\r\n")
+    assert status == 411 and "Content-Length" in error_of(doc)
+    status, doc = raw_exchange(url, b"POST /v1/grasps HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                                    b"Content-Length: ten\r\nConnection: close\r\n\r\n")
+    assert status == 400 and "Content-Length" in error_of(doc)
+    assert request(url, "/v1/health")[0] == 200
+
+
+# ---- a point cloud through the service ---------------------------------------------------
+
+def fixture_cloud():
+    """The shipped view as a camera-frame cloud, deprojected here from depth.png and the
+    intrinsics (x = (u - cx) z / fx, y = (v - cy) z / fy), cropped to the table's 40 cm square
+    and thinned to every third point; with its T_world_camera and the objects' true positions."""
+    frame = io.read_scene(FIXTURE)
+    K = frame.intrinsics
+    v, u = np.nonzero(frame.depth_m > 0)
+    z = frame.depth_m[v, u].astype(np.float64)
+    points = np.c_[(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z]
+    T = np.asarray(frame.T_world_camera)
+    world = points @ T[:3, :3].T + T[:3, 3]
+    near = np.all(np.abs(world[:, :2]) < 0.2, axis=1) & (world[:, 2] > -0.02)
+    centres = np.array([o.T_world_object[:3, 3] for o in frame.objects])
+    return points[near][::3], T, centres
+
+
+def test_valid_points_request_in_world_and_camera_frames_and_all(url):
+    points, T, centres = fixture_cloud()
+    status, world = request(url, "/v1/grasps", {"points": points.round(5).tolist(), "T_world_camera": T.tolist()})
+    assert status == 200, world
+    assert world["frame"] == "world" and np.allclose(world["T_world_camera"], T)
+    # The geometric segmenter's objects ("object"), one best grasp per object, each on one of
+    # the four true objects and above the table: T_world_camera took them into the world.
+    assert 3 <= len(world["objects"]) <= 5 and {o["label"] for o in world["objects"]} == {"object"}
+    positions = np.array([g["position"] for g in world["grasps"]])
+    assert len(positions) == len({g["instance_id"] for g in world["grasps"]}) >= 3
+    nearest = np.linalg.norm(positions[:, None, :2] - centres[None, :, :2], axis=2).min(axis=1)
+    assert np.all(nearest < 0.06) and np.all(positions[:, 2] > 0.0), positions
+    # The same request, answered in the camera frame and with every candidate.
+    status, camera = request(url, "/v1/grasps", {"points": points.round(5).tolist(), "T_world_camera": T.tolist(),
+                                                 "frame": "camera", "all": True})
+    assert status == 200 and camera["frame"] == "camera"
+    cam = np.array([g["position"] for g in camera["grasps"]])
+    assert len(cam) > len(positions)
+    in_world = cam @ T[:3, :3].T + T[:3, 3]
+    for p in positions:  # each chosen grasp is among all the candidates, seen from the camera
+        assert np.linalg.norm(in_world - p, axis=1).min() < 1e-6
+    # A point cloud has no classes: a target is refused.
+    status, doc = request(url, "/v1/grasps", {"points": points[:100].tolist(), "target": "mug"})
+    assert status == 422 and "target" in error_of(doc)
+    status, doc = request(url, "/v1/grasps", {"points": points[:100].tolist(), "T_world_camera": [[1, 0], [0, 1]]})
+    assert status == 422 and "T_world_camera" in error_of(doc)
