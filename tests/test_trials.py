@@ -1,0 +1,70 @@
+"""The clutter-removal loop: a seed fixes the attempts, worker processes do not change them,
+and the summary's rates are the attempts' counts."""
+import json
+
+import pytest
+
+from mrgpd.cli import main
+
+FAST = ["--segmenter", "oracle", "--set", "scoring.kind=antipodal", "--set", "candidates.num_samples=40",
+        "--set", "runtime.threads=2"]
+TIMING = ("planning_time_s", "stage_times_s")   # wall-clock, the only fields allowed to differ
+
+
+def run_trials(tmp_path, name, objects, seed, workers):
+    out = tmp_path / f"{name}.json"
+    assert main(["sim-trials", "--scene-type", "packed", "--objects", str(objects), "--rounds", "2",
+                 "--seed", str(seed), "--workers", str(workers), "--json", str(out), "--split", "test"] + FAST) == 0
+    attempts = [json.loads(x) for x in (tmp_path / f"{name}.attempts.jsonl").read_text().splitlines()]
+    return json.loads(out.read_text()), attempts
+
+
+def without_timing(attempts):
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in attempts]
+
+
+def check_rates_are_the_counts(summary, attempts):
+    """success = successes / attempts and declutter = objects cleared / objects placed, counted
+    here from the attempt records (one record per grasp executed; `no_grasp` ends a round)."""
+    executed = [r for r in attempts if r["reason"] != "no_grasp"]
+    successes = sum(r["success"] for r in executed)
+    assert (summary["attempts"], summary["successes"]) == (len(executed), successes)
+    assert summary["success_rate"] == pytest.approx(successes / len(executed))
+    placed = {r["round"]: r["objects_placed"] for r in attempts}
+    # Each success removes its object, and in these seeded rounds nothing else leaves the table,
+    # so the objects cleared are the successes (the round's own count agrees).
+    per_round = {i: sum(r["success"] for r in executed if r["round"] == i) for i in placed}
+    for r in attempts:
+        assert r["objects_cleared_in_round"] == per_round[r["round"]]
+    assert summary["objects_total"] == sum(placed.values())
+    assert summary["declutter_rate"] == pytest.approx(sum(per_round.values()) / sum(placed.values()))
+    assert sum(summary["outcomes"].values()) == len(attempts)
+    # An attempt follows the one before: the objects left drop by one after each success.
+    for a, b in zip(attempts, attempts[1:]):
+        if a["round"] == b["round"]:
+            assert b["attempt"] == a["attempt"] + 1
+            assert b["objects_left"] == a["objects_left"] - int(a["success"])
+
+
+def test_two_rounds_same_attempts_with_one_and_two_worker_processes(tmp_path):
+    """Seed 3, one object per round: round 1 slips once, then succeeds (3 attempts, 2 successes).
+    The two-worker run goes through the process pool (spawned workers, each its own pipeline)."""
+    one, a1 = run_trials(tmp_path, "w1", objects=1, seed=3, workers=1)
+    two, a2 = run_trials(tmp_path, "w2", objects=1, seed=3, workers=2)
+    assert [r["round"] for r in a1] == [0, 1, 1]
+    assert [r["reason"] for r in a1] == ["success", "slipped", "success"]
+    assert without_timing(a1) == without_timing(a2)
+    assert {k: v for k, v in one.items() if "time" not in k} == {k: v for k, v in two.items() if "time" not in k}
+    check_rates_are_the_counts(one, a1)
+    assert one["success_rate"] == pytest.approx(2 / 3) and one["declutter_rate"] == 1.0
+
+
+@pytest.mark.slow
+def test_a_seeded_run_repeats_and_workers_do_not_matter_with_two_objects(tmp_path):
+    first, a1 = run_trials(tmp_path, "a", objects=2, seed=5, workers=1)
+    again, a2 = run_trials(tmp_path, "b", objects=2, seed=5, workers=1)
+    pooled, a3 = run_trials(tmp_path, "c", objects=2, seed=5, workers=2)
+    assert len(a1) >= 4 and without_timing(a1) == without_timing(a2) == without_timing(a3)
+    check_rates_are_the_counts(first, a1)
+    other, a4 = run_trials(tmp_path, "d", objects=2, seed=6, workers=1)
+    assert without_timing(a4) != without_timing(a1)   # the seed is what fixes them
