@@ -104,3 +104,29 @@ def test_checking_in_rank_blocks_chooses_what_checking_all_would():
     b, fb = select_best_per_target(grasps, prefer=full)
     np.testing.assert_array_equal(a.poses, b.poses)
     np.testing.assert_array_equal(fa, fb)
+
+
+def test_a_wall_between_the_checked_ends_is_found_by_the_finger_thickness_steps():
+    """At 4 % the scene moves up to 2.08 cm along x (0.04 x 0.52 m across the approach), checked
+    in ceil(2.08 / 1.0) = 3 steps: 0.69, 1.39, 2.08 cm each way. The open +x finger spans
+    x in [4, 5] cm (4 cm half opening, 1 cm thick) and each point is a 1.5 mm ball. A 4 mm wall
+    at x in [5.3, 5.7] cm is clear of the finger unmoved (5.15) and at the far end (moved to
+    [6.08, 7.08] - 0.15), but the step at 0.69 cm (finger [4.69, 5.69] + 0.15) sweeps into it:
+    two end checks would pass the grasp, the steps fail it."""
+    box = thin_box()
+    cfg = dataclasses.replace(CandidatesConfig(), depth_tolerance=0.04)
+    grasps = two_grasps()[1:]                       # closing along x, across the 1 cm side
+    shift = sideways_view_shift(grasps.poses, CAMERA, 0.04)[0]
+    np.testing.assert_allclose(shift, [0.04 * 0.6 * np.sin(np.radians(60)), 0.0, 0.0], atol=1e-12)
+    objects = [ObjectCloud(1, "box", box, None, np.full(len(box), -1))]
+    ys, zs = np.arange(-0.015, 0.0151, 0.002), np.arange(0.0, 0.0401, 0.002)
+    for wall_x, tolerant in ((np.arange(0.053, 0.0571, 0.001), False), (np.arange(0.075, 0.0791, 0.001), True)):
+        wall = np.stack(np.meshgrid(wall_x, ys, zs, indexing="ij"), -1).reshape(-1, 3)
+        collider = SceneCollider(np.concatenate([box, wall]), TABLE)
+        ends = grasps.poses.copy().repeat(3, axis=0)
+        ends[1, :3, 3] += shift
+        ends[2, :3, 3] -= shift
+        # Unmoved and at both ends of the shift the hand comes in freely...
+        assert collider.approach_free(ends, GRIPPER, cfg.approach_distance).all()
+        # ...so only the steps between can tell the near wall from the far one.
+        assert depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg)[0] == tolerant
