@@ -1,5 +1,6 @@
 """Segmentation: pre-activation backbone, Mask R-CNN segmenter, training, datasets, metrics,
 oracle and geometric segmenters. Networks run at a tiny 128x96 input to stay fast."""
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -476,6 +477,43 @@ def test_second_detection_of_one_object_is_dropped_and_a_neighbour_kept():
     probs[1, 0, 12:14, 2:12] = 0.8    # now 20 of its 110 pixels are its own
     assert len(detections_to_masks(det, ["bottle", "can"], 0.5, True, 0.0)) == 3
     assert len(detections_to_masks(det, ["bottle", "can"], 0.5, True, 0.5)) == 2
+
+
+def test_unexplained_points_within_1_cm_of_a_masked_object_are_not_a_new_object():
+    """A masked 3 x 3 x 4 cm block on a table (z = 0) and an unmasked wall beside it, two sheets
+    1 mm apart, 3 cm wide and 3 cm tall, 2 mm grid: 8-9 mm from the block's face it is the block's
+    unmasked fringe (all within unexplained_margin 1 cm: no new object), 13-14 mm away it is an
+    object of its own; with a 5 mm margin the near wall is one too."""
+    from mrgpd.segmentation.geometric import add_unexplained_clusters
+    from mrgpd.types import ObjectCloud
+
+    g = np.arange(-0.15, 0.1501, 0.005)
+    table = np.stack(np.meshgrid(g, g, [0.0], indexing="ij"), -1).reshape(-1, 3)
+    s = np.arange(-0.015, 0.01501, 0.002)
+    block = np.stack(np.meshgrid(s, s, np.arange(0.0, 0.0401, 0.002), indexing="ij"), -1).reshape(-1, 3)
+    cfg = Config().segmentation
+    assert cfg.unexplained_margin == 0.01
+    for gap, margin, new_objects in ((0.008, 0.01, 0), (0.013, 0.01, 1), (0.008, 0.005, 1)):
+        x = 0.015 + gap + np.array([0.0, 0.001])
+        wall = np.stack(np.meshgrid(x, s, np.arange(0.006, 0.0361, 0.002), indexing="ij"), -1).reshape(-1, 3)
+        points = np.concatenate([table, block, wall])
+        shape = (100, 100)                       # one pixel per point, in this order
+        pix = np.arange(len(points))
+        scene = ObjectCloud(0, "scene", points, None, pix, frame="world")
+        block_mask = np.zeros(shape[0] * shape[1], bool)
+        block_mask[len(table):len(table) + len(block)] = True
+        masks = InstanceMasks(block_mask.reshape(1, *shape), [1], ["box"], [0.9])
+        out = add_unexplained_clusters(masks, scene, dataclasses.replace(cfg, unexplained_margin=margin), shape)
+        assert len(out) == 1 + new_objects, (gap, margin)
+        if new_objects:
+            wall_pixels = np.zeros(shape[0] * shape[1], bool)
+            wall_pixels[len(table) + len(block):len(points)] = True
+            new = out.masks[1].reshape(-1)
+            assert out.labels[1] == "object" and out.instance_ids[1] == 2
+            # the wall (all of it at this commit), never the block's pixels
+            assert new[wall_pixels].mean() > 0.95 and not (new & block_mask).any()
+        else:
+            assert out is masks
 
 
 def test_unexplained_clusters_find_the_object_a_segmenter_missed():
