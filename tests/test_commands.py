@@ -1,0 +1,127 @@
+"""record, train-seg, serve and demo through the `mrgpd` command, small enough for seconds."""
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import urllib.request
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from mrgpd import io
+from mrgpd.cli import main
+from mrgpd.config import Config
+from mrgpd.sim.objects import resolve_mesh
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """`mrgpd record`: one noiseless packed scene of two test-split objects."""
+    out = tmp_path_factory.mktemp("rec")
+    assert main(["record", "--out", str(out / "ds"), "--scenes", "1", "--scene-type", "packed", "--objects", "2",
+                 "--seed", "4", "--split", "test", "--json", str(out / "rec.json"), "--set", "camera.noise=none"]) == 0
+    return out
+
+
+def test_record_writes_a_scene_the_readers_take(recorded):
+    summary = json.loads((recorded / "rec.json").read_text())
+    assert (summary["scenes"], summary["scene_type"], summary["objects"], summary["split"]) == (1, "packed", 2, "test")
+    (scene,) = io.list_scenes(recorded / "ds")
+    frame = io.read_scene(scene)
+    assert frame.color.shape == (480, 640, 3) and frame.depth_m.shape == (480, 640)
+    assert len(frame.objects) == 2 and all(resolve_mesh(o.mesh).exists() for o in frame.objects)
+    seen = set(np.unique(frame.instances).tolist()) - {0}
+    assert seen <= {o.instance_id for o in frame.objects} and len(seen) >= 1
+    # The camera as configured: 0.6 m from the workspace centre, 60 degrees from vertical.
+    eye = frame.T_world_camera[:3, 3]
+    assert np.linalg.norm(eye) == pytest.approx(0.6, abs=0.1)
+    assert json.loads((Path(scene) / "sim.json").read_text())["scene_type"] == "packed"
+
+
+SMALL_SEG = ["--set", "segmentation.input_width=128", "--set", "segmentation.input_height=96",
+             "--set", "runtime.precision=fp32"]
+
+
+def train_one_step(recorded, tmp_path):
+    run, weights = tmp_path / "run", tmp_path / "seg.pt"
+    assert main(["train-seg", "--data", str(recorded / "ds"), "--out", str(run), "--steps", "1", "--batch", "1",
+                 "--val", str(recorded / "ds"), "--val-scenes", "1", "--val-every", "1", "--checkpoint-every", "1",
+                 "--warmup", "1", "--export", str(weights), "--json", str(tmp_path / "r.json")] + SMALL_SEG) == 0
+    return run, weights
+
+
+def test_train_seg_a_step_on_the_recorded_scene_and_export(recorded, tmp_path):
+    import torch
+
+    from mrgpd.segmentation.datasets import object_set_class_names
+
+    run, weights = train_one_step(recorded, tmp_path)
+    result = json.loads((tmp_path / "r.json").read_text())
+    assert result["step"] == 1 and Path(result["exported"]) == weights and (run / "last.pt").exists()
+    log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    val = [x["val"] for x in log if "val" in x]
+    assert val and {"mask_ap", "precision", "recall"} <= set(val[0])
+    exported = torch.load(weights, weights_only=True)
+    assert exported["class_names"] == object_set_class_names(Config())
+    assert all(v.dtype == torch.float16 for v in exported["state_dict"].values() if v.is_floating_point())
+
+
+@pytest.mark.slow
+def test_train_seg_weights_drive_detect_and_resume_only_exports(recorded, tmp_path):
+    run, weights = train_one_step(recorded, tmp_path)
+    (scene,) = io.list_scenes(recorded / "ds")
+    out = tmp_path / "d.json"
+    assert main(["detect", str(scene), "--json", str(out), "--set", f"segmentation.weights={weights}",
+                 "--set", "scoring.kind=antipodal", "--set", "candidates.num_samples=40"] + SMALL_SEG) == 0
+    assert {"frame", "objects", "grasps"} <= set(json.loads(out.read_text()))
+    assert main(["train-seg", "--resume", str(run / "last.pt"), "--steps", "0", "--export", str(tmp_path / "w2.pt"),
+                 "--out", str(run)] + SMALL_SEG) == 0
+    assert (tmp_path / "w2.pt").exists()
+
+
+def test_serve_command_listens_answers_and_stops_on_interrupt():
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-m", "mrgpd.cli", "serve", "--port", "0",
+                             "--set", "segmentation.kind=geometric", "--set", "scoring.kind=antipodal"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+    try:
+        line = proc.stdout.readline()
+        match = re.search(r"listening on (http://127\.0\.0\.1:\d+)", line)
+        assert match, (line, proc.stderr.read() if proc.poll() is not None else "")
+        with urllib.request.urlopen(match.group(1) + "/v1/health", timeout=60) as r:
+            assert r.status == 200 and json.loads(r.read()) == {"status": "ok"}
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+
+def test_demo_command_one_object_writes_its_picture_and_json(tmp_path):
+    vis, out = tmp_path / "demo.png", tmp_path / "demo.json"
+    assert main(["demo", "--objects", "1", "--seed", "3", "--segmenter", "oracle", "--vis", str(vis),
+                 "--json", str(out), "--set", "scoring.kind=antipodal", "--set", "candidates.num_samples=40"]) == 0
+    doc = json.loads(out.read_text())
+    attempts = doc["attempts_list"]
+    executed = [a for a in attempts if a["reason"] != "no_grasp"]
+    assert doc["rounds"] == 1 and doc["objects_total"] == 1 and doc["attempts"] == len(executed) >= 1
+    assert doc["successes"] == sum(a["success"] for a in executed)
+    picture = cv2.imread(str(vis))
+    assert picture is not None and picture.shape == (480, 640, 3)
+
+
+@pytest.mark.slow
+def test_demo_command_as_make_demo_runs_it(tmp_path):
+    """The shipped Mask R-CNN at the default precision: minutes on a CPU without bf16 support."""
+    out = tmp_path / "demo.json"
+    assert main(["demo", "--vis", str(tmp_path / "demo.png"), "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["objects_total"] == 5 and doc["attempts"] >= 1
