@@ -1,4 +1,5 @@
 import numpy as np
+import open3d as o3d
 import pytest
 
 from mrgpd.config import PerceptionConfig

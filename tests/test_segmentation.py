@@ -172,11 +172,16 @@ def test_training_step_finite_losses_with_and_without_objects(tiny_model):
     tiny_model.eval()
 
 
-def test_train_resume_export_load(tmp_path):
+# bf16 autocast is emulated on CPUs without AVX512-BF16 (25x slower than fp32 per convolution
+# on an AVX2 machine): the bf16 run of the whole train/resume/export path is `make test-slow`'s,
+# bf16 training steps stay in make test (test_training_step_finite_losses_with_and_without_objects).
+@pytest.mark.parametrize("precision", ["fp32", pytest.param("bf16", marks=pytest.mark.slow)])
+def test_train_resume_export_load(tmp_path, precision):
     data = tmp_path / "data"
     io.write_scene(data / "s0", make_frame(96, 128))
     io.write_scene(data / "s1", make_frame(96, 128, objects=False))
     cfg = tiny_cfg()
+    cfg.runtime.precision = precision
     opts = TrainOptions(data=[str(data)], out=str(tmp_path / "run"), steps=1, batch=2, val=[str(data)], val_scenes=2,
                         val_every=100, checkpoint_every=100, log_every=1, warmup=1, class_names=CLASSES)
     res = train_segmentation(opts, cfg, progress=False)
