@@ -12,7 +12,9 @@ from mrgpd.scoring.heuristic import AntipodalHeuristicScorer
 from mrgpd.scoring.train import binary_metrics, split_by_scene
 from mrgpd.types import GraspSet, ObjectCloud
 
+import grasp_fixtures
 from grasp_fixtures import VIEWPOINT, air_grasp, box_cloud, edge_grasp, good_grasp
+from mrgpd.geometry import make_transform
 
 GRIPPER = GripperGeometry.load("panda")
 SHIPPED = default_weights_path(15)
@@ -78,7 +80,44 @@ def test_shipped_weights_load_by_default_small_and_fp16():
     assert SHIPPED.stat().st_size < 1_000_000
     scorer = load_scorer(Config())
     assert isinstance(scorer, CNNScorer) and scorer.weights_path == SHIPPED
-    assert scorer.meta["heldout"]["accuracy"] > 0.7   # the training run's own held-out figure
+
+
+def _yaw(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def labelled_box_grasps() -> tuple[GraspSet, np.ndarray]:
+    """12 good and 12 bad grasps on the 5 x 5 x 8 cm box fixture, labelled from its geometry.
+
+    Good: top-down across opposite faces (either pair: the box is square), 6 cm open,
+    fingertips 3.5 to 4.5 cm below the 8 cm top. Bad: over bare table, fingertips above the
+    top (nothing between them), a finger inside the box, and the corner grasp."""
+    R_down = grasp_fixtures.R_DOWN
+    good = [make_transform(_yaw(yaw) @ R_down, [0.0, 0.0, z])
+            for yaw in (0.0, np.pi / 2, np.pi, 3 * np.pi / 2) for z in (0.06, 0.065, 0.07)]
+    bad = [make_transform(_yaw(yaw) @ R_down, [x, y, 0.03])
+           for yaw in (0.0, np.pi / 2) for x, y in ((0.0, 0.1), (0.1, 0.0), (-0.1, 0.05), (0.08, 0.08))]
+    bad += [make_transform(R_down, [0.0, 0.0, 0.115]), make_transform(_yaw(np.pi / 2) @ R_down, [0.0, 0.0, 0.12])]
+    bad += [make_transform(R_down, [0.0, 0.025, 0.075])]   # the -y finger at y = -2 cm: inside the box
+    bad += [edge_grasp()[0]]
+    poses = np.stack(good + bad)
+    return GraspSet(poses, np.full(len(poses), 0.06)), np.r_[np.ones(len(good)), np.zeros(len(bad))]
+
+
+@pytest.mark.parametrize("channels", [15, 3])
+def test_shipped_weights_classify_a_labelled_set(channels):
+    """Accuracy at 0.5 on a balanced labelled set, computed here (not the training run's figure)."""
+    cfg = Config()
+    cfg.descriptors.channels = channels
+    cfg.runtime.precision = "fp32"
+    grasps, labels = labelled_box_grasps()
+    scores = load_scorer(cfg).score(fixture_images(cfg, grasps), grasps)
+    accuracy = np.mean((scores >= 0.5) == labels)
+    # Measured at this commit: 24/24 with either weights file (good ones 0.85-1.0, bad ones
+    # at most 0.44); the floor is the old held-out requirement.
+    assert accuracy > 0.7, (accuracy, np.round(scores, 2))
+    assert scores[labels == 1].min() > scores[labels == 0][:8].max()  # every good grasp above bare table
 
 
 @pytest.mark.parametrize("channels,precision", [(15, "bf16"), (15, "fp32"), (3, "bf16")])
@@ -125,6 +164,43 @@ def test_metrics_and_scene_split():
     assert m["auc"] == 0.75   # positives 0.9, 0.6 vs negatives 0.8, 0.2: 3 of 4 pairs ordered
     tr, va, te = split_by_scene(np.array([0, 0, 1, 5, 10, 11, 15]), 10)
     assert list(va) == [0, 1, 4] and list(te) == [3, 6] and list(tr) == [2, 5]
+
+
+def test_tiny_gen_grasp_data_train_scorer_and_resume_through_the_commands(tmp_path):
+    """Seconds, not minutes: six one-object scenes (scene 0 validates, scene 5 tests, as
+    split_by_scene says for holdout_every 10), three samples of each class per scene, one grasp
+    of each class executed; one epoch, then a resume to the second."""
+    import json
+
+    from mrgpd.cli import main
+    from mrgpd.scoring.dataset import load_shards
+
+    data = tmp_path / "data"
+    assert main(["gen-grasp-data", "--out", str(data), "--scenes", "6", "--seed", "3", "--per-class", "3",
+                 "--samples", "12", "--max-candidates", "60", "--execute", "1", "--set", "sim.objects=1"]) == 0
+    d = load_shards(data)
+    assert d["images"].dtype == np.uint8 and d["images"].shape[1:] == (15, 60, 60)
+    assert len(d["labels"]) == len(d["scene"]) == len(d["images"])
+    for scene in np.unique(d["scene"]):                    # balanced within every scene
+        labels = d["labels"][d["scene"] == scene]
+        assert labels.sum() * 2 == len(labels) == 6
+    assert {0, 5} <= set(d["scene"].tolist())
+    summary = json.loads((data / "summary.json").read_text())
+    assert summary["samples"] == len(d["labels"]) and summary["positives"] == int(d["labels"].sum())
+    assert summary["physical"]["executed"] == summary["physical"]["executed_positive"] * 2 > 0
+    assert main(["gen-grasp-data", "--out", str(data), "--scenes", "1"]) == 2   # refuses to mix runs
+    run, w = tmp_path / "run", tmp_path / "w.pt"
+    assert main(["train-scorer", "--data", str(data), "--out", str(run), "--epochs", "1", "--weights-out", str(w)]) == 0
+    first = json.loads((run / "log.jsonl").read_text())
+    assert first["epoch"] == 1 and first["lr"] == 1e-3 and first["test"]["n"] == 6 and first["val"]["n"] == 6
+    assert main(["train-scorer", "--data", str(data), "--out", str(run), "--epochs", "2",
+                 "--resume", str(run / "last.ckpt"), "--weights-out", str(w)]) == 0
+    log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    # Continued, not restarted: epoch 2 of 2 on the cosine schedule, lr 1e-3 (1 + cos(pi / 2)) / 2.
+    assert [x["epoch"] for x in log] == [1, 2] and log[1]["lr"] == pytest.approx(5e-4) and log[0] == first
+    ck = torch.load(run / "last.ckpt", map_location="cpu", weights_only=False)
+    assert ck["epoch"] == 2 and len(ck["history"]) == 2
+    assert CNNScorer(w, "fp32", "cpu").score(d["images"][:4]).shape == (4,)
 
 
 @pytest.mark.slow
