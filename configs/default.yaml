@@ -133,7 +133,7 @@ screening:
   iou_i: 0.7
   iou_j: 0.1
 runtime:
-  precision: bf16
+  precision: auto
   device: auto
   threads: 2
   max_image_pixels: 8388608   # per image, checked from the PNG header before decoding

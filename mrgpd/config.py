@@ -217,7 +217,7 @@ class ScreeningConfig:
 
 @dataclass
 class RuntimeConfig:
-    precision: str = "bf16"           # bf16 | fp32 (CPU autocast)
+    precision: str = "auto"           # auto (bf16 where the hardware has it) | bf16 | fp32 (torch_utils)
     device: str = "auto"              # auto | cpu | cuda
     threads: int = 2
     # Largest image (pixels of each of colour, depth, instances) read or accepted: checked from the

@@ -21,13 +21,31 @@ def pick_device(device: str) -> torch.device:
     return torch.device(device)
 
 
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """runtime.precision -> 'bf16' or 'fp32'. 'auto' is bf16 only where the hardware runs it
+    natively (CUDA with bf16; a CPU whose oneDNN has bf16 kernels: AVX512-BF16 or AMX). On other
+    CPUs (AVX2 only) bf16 autocast is emulated and about 25x slower than fp32 (the shipped Mask
+    R-CNN: 233 s against 4.3 s per 640x480 view on a 2-core AVX2 EPYC), so 'auto' is fp32 there."""
+    if precision == "auto":
+        if device.type == "cuda":
+            return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+        try:
+            native = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        except (AttributeError, RuntimeError):  # a torch build without oneDNN
+            native = False
+        return "bf16" if native else "fp32"
+    if precision not in ("bf16", "fp32"):
+        raise InputError(f"runtime.precision: expected auto, bf16 or fp32, got {precision!r}")
+    return precision
+
+
 def autocast(device: torch.device, precision: str):
-    """runtime.precision: 'bf16' = bf16 autocast (CPU or CUDA), 'fp32' = none."""
+    """runtime.precision: 'bf16' = bf16 autocast (CPU or CUDA), 'fp32' = none, 'auto' = bf16 where
+    the hardware has it (resolve_precision)."""
+    precision = resolve_precision(precision, device)
     if precision == "bf16":
         return torch.autocast(device.type, dtype=torch.bfloat16)
-    if precision == "fp32":
-        return contextlib.nullcontext()
-    raise InputError(f"runtime.precision: expected bf16 or fp32, got {precision!r}")
+    return contextlib.nullcontext()
 
 
 def fp16_state(state_dict: dict) -> dict:

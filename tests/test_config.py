@@ -45,3 +45,19 @@ def test_file_and_save(tmp_path):
     assert load_config(tmp_path / "out.yaml").candidates.num_samples == 123
     with pytest.raises(InputError, match="not found"):
         load_config(tmp_path / "none.yaml")
+
+
+def test_precision_auto_is_bf16_only_where_the_cpu_has_it():
+    import torch
+
+    from mrgpd.torch_utils import autocast, resolve_precision
+
+    cpu = torch.device("cpu")
+    native = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    assert resolve_precision("auto", cpu) == ("bf16" if native else "fp32")
+    assert resolve_precision("fp32", cpu) == "fp32" and resolve_precision("bf16", cpu) == "bf16"
+    with autocast(cpu, "auto"):
+        y = torch.nn.functional.linear(torch.ones(2, 3), torch.ones(4, 3))
+    assert y.dtype == (torch.bfloat16 if native else torch.float32)
+    with pytest.raises(InputError, match="runtime.precision"):
+        resolve_precision("fp16", cpu)

@@ -22,7 +22,7 @@ from torch import nn
 
 from ..errors import InputError
 from ..parallel import map_in_threads
-from ..torch_utils import autocast, fp16_state, fp32_state, load_file, pick_device, save_atomic
+from ..torch_utils import autocast, fp16_state, fp32_state, load_file, pick_device, resolve_precision, save_atomic
 
 WEIGHTS_FORMAT = "mrgpd-scorer-1"
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
@@ -109,7 +109,7 @@ def load_net(path: str | Path) -> tuple[LeNetScorerNet, dict]:
 class CNNScorer:
     """Scores grasp images with the LeNet-like network; batched, bf16 autocast on CPU or CUDA.
 
-    precision: 'bf16' (autocast) or 'fp32'.  device: 'auto', 'cpu' or 'cuda'.
+    precision: 'bf16' (autocast), 'fp32' or 'auto' (bf16 where native).  device: 'auto', 'cpu' or 'cuda'.
     cpu_threads: torch threads while scoring on CPU (restored afterwards; 0 = leave as is).
     parallel: CPU batches scored side by side in this many Python threads (torch releases
     the GIL), each batch the same as when scored alone: the same scores.
@@ -117,13 +117,12 @@ class CNNScorer:
 
     needs_images = True
 
-    def __init__(self, weights: str | Path, precision: str = "bf16", device: str = "auto",
+    def __init__(self, weights: str | Path, precision: str = "auto", device: str = "auto",
                  batch_size: int = 128, cpu_threads: int = 0, parallel: int = 1) -> None:
-        if precision not in ("bf16", "fp32"):
-            raise InputError(f"runtime.precision: expected bf16 or fp32, got {precision!r}")
         if batch_size < 1:
             raise InputError(f"scoring.batch_size: expected a positive integer, got {batch_size}")
         self.device = pick_device(device)
+        precision = resolve_precision(precision, self.device)
         net, blob = load_net(weights)
         self.net = fused_for_inference(net).to(self.device)
         self.weights_path = Path(weights)

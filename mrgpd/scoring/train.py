@@ -32,7 +32,7 @@ class TrainSettings:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     holdout_every: int = 10          # scenes with index % holdout_every == 0 are held out
-    precision: str = "bf16"          # bf16 autocast | fp32
+    precision: str = "auto"          # auto | bf16 autocast | fp32 (torch_utils.resolve_precision)
     time_limit_s: float = 0.0        # stop after the epoch that passes this (0 = no limit)
     seed: int = 0
 
@@ -145,7 +145,7 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
     for epoch in range(start_epoch, settings.epochs):
         # Cosine schedule over the run's total epochs (computed, so a resumed run may extend it).
         for group in opt.param_groups:
-            group["lr"] = settings.lr * 0.5 * (1 + np.cos(np.pi * epoch / settings.epochs))
+            group["lr"] = float(settings.lr * 0.5 * (1 + np.cos(np.pi * epoch / settings.epochs)))
         net.train()
         order = rng.permutation(tr)
         total, seen = 0.0, 0
@@ -178,9 +178,11 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
                     "split": f"scenes: validation index % {settings.holdout_every} == 0, "
                              f"test index % {settings.holdout_every} == {settings.holdout_every // 2}"}
             save_weights(out_dir / "best_fp16.pt", net, meta)
-        torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(),
-                    "epoch": epoch + 1, "best": best, "history": history, "channels": C, "image_size": S},
-                   out_dir / "last.ckpt")
+        # best and history through JSON: plain floats, not numpy scalars, which a data-only
+        # (weights_only) load refuses.
+        torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
+                    "best": json.loads(json.dumps(best)), "history": json.loads(json.dumps(history)),
+                    "channels": C, "image_size": S}, out_dir / "last.ckpt")
         if settings.time_limit_s and time.perf_counter() - t0 > settings.time_limit_s:
             say(f"time limit reached after epoch {epoch + 1}")
             break

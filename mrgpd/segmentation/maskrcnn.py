@@ -18,7 +18,7 @@ from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredic
 
 from ..config import Config, RuntimeConfig, SegmentationConfig
 from ..errors import InputError
-from ..torch_utils import autocast, fp16_state, fp32_state, load_file, pick_device, save_atomic
+from ..torch_utils import autocast, fp16_state, fp32_state, load_file, pick_device, resolve_precision, save_atomic
 from ..types import InstanceMasks, RGBDFrame
 from .backbone import PreActResNetFPN, norm_factory
 
@@ -152,8 +152,7 @@ class MaskRCNNSegmenter:
                  class_names: list[str] | None = None) -> None:
         self.cfg = cfg
         self.device = pick_device(cfg.runtime.device)
-        self.precision = cfg.runtime.precision
-        autocast(self.device, self.precision)  # validates the setting early
+        self.precision = resolve_precision(cfg.runtime.precision, self.device)
         seg = cfg.segmentation
         if model is not None:
             if class_names is None:
