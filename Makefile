@@ -1,4 +1,4 @@
-# mrgpd: the two commands of the README (CONTRACTS section 1).
+# mrgpd: the two commands of the README (README.md, Quick start).
 #   make demo   sets up if needed, then runs a short simulated clutter-removal trial
 #   make test   sets up if needed, then runs the test suite
 PYTHON ?= python3

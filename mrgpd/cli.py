@@ -1,4 +1,4 @@
-"""The `mrgpd` command (CONTRACTS section 4).
+"""The `mrgpd` command (README.md, "The `mrgpd` command").
 
 Each subcommand lives in `mrgpd/commands/<name>.py` with two functions:
 `add_arguments(parser)` and `run(args, cfg) -> int`. This file only registers

@@ -1,6 +1,6 @@
 """Parallel-jaw gripper geometry, read from `configs/gripper/*.yaml`.
 
-All boxes are given in the grasp frame of CONTRACTS section 3: z = approach,
+All boxes are given in the grasp frame of docs/FORMATS.md ("Frames"): z = approach,
 y = closing direction, x = y cross z, origin = centre of the closing region
 (midway between the pads along y, half the finger depth back from the tips).
 """

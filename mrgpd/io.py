@@ -1,4 +1,4 @@
-"""Recorded RGB-D scenes (CONTRACTS section 2) and .pcd/.ply point clouds.
+"""Recorded RGB-D scenes (docs/FORMATS.md, "Recorded scene") and .pcd/.ply point clouds.
 
 Every reader validates what it reads and raises `InputError` with the file
 and field at fault: a missing file, an 8-bit or all-zero depth PNG,
@@ -174,7 +174,7 @@ def decode_png(data: bytes, source: str) -> np.ndarray:
 
 
 def read_scene(path: str | Path) -> RGBDFrame:
-    """Read a recorded scene folder (CONTRACTS section 2) into an `RGBDFrame`."""
+    """Read a recorded scene folder (docs/FORMATS.md) into an `RGBDFrame`."""
     root = Path(path)
     if not root.exists():
         raise InputError(f"{root}: scene folder not found")
@@ -214,7 +214,7 @@ def _encode_png(img: np.ndarray, path: Path) -> bytes:
 
 
 def write_scene(path: str | Path, frame: RGBDFrame, depth_scale: float = 1000.0) -> Path:
-    """Write `frame` as a scene folder (CONTRACTS section 2); each file written atomically."""
+    """Write `frame` as a scene folder (docs/FORMATS.md); each file written atomically."""
     root = Path(path)
     root.mkdir(parents=True, exist_ok=True)
     if frame.color.shape[:2] != frame.depth_m.shape:

@@ -1,4 +1,4 @@
-"""The planner service (CONTRACTS section 6): HTTP on loopback, OpenAPI at /openapi.json.
+"""The planner service (docs/FORMATS.md, "Planner service"): HTTP on loopback, OpenAPI at /openapi.json.
 
 `POST /v1/grasps` takes a recorded scene's content (base64 colour PNG, base64 depth PNG,
 the camera.json object) or a point cloud (`points`, camera frame, metres), an optional
@@ -39,7 +39,7 @@ OPENAPI = {
             "summary": "grasps for one scene (best per target object unless all=true)",
             "requestBody": {"required": True, "content": {"application/json": {"schema": {
                 "$ref": "#/components/schemas/GraspRequest"}}}},
-            "responses": {"200": {"description": "the detect JSON (CONTRACTS section 5)",
+            "responses": {"200": {"description": "the detect JSON (docs/FORMATS.md)",
                                   "content": {"application/json": {"schema": {
                                       "$ref": "#/components/schemas/DetectResult"}}}},
                           "400": {"description": "malformed request"},

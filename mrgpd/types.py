@@ -18,7 +18,7 @@ from .geometry import CameraIntrinsics, invert, make_transform, matrix_to_quat_x
 
 @dataclass(frozen=True)
 class ObjectInfo:
-    """Ground truth of one object in a scene (CONTRACTS section 2, objects.json)."""
+    """Ground truth of one object in a scene (objects.json, docs/FORMATS.md)."""
 
     instance_id: int
     label: str
@@ -131,7 +131,7 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 
 
 class GraspSet:
-    """Grasps as arrays, one row each (CONTRACTS section 3 grasp frame).
+    """Grasps as arrays, one row each (grasp frame: docs/FORMATS.md, "Frames").
 
     poses: (N,4,4) float64 `T_frame_grasp`.  widths: (N,) opening in metres.
     scores: (N,) float, higher is better.  instance_ids: (N,) int, the object each
@@ -289,7 +289,7 @@ class GraspSet:
         return cls(make_transform(R, t), arr[:, 1], arr[:, 0], arr[:, 16].astype(np.int64), frame)
 
     def to_json_list(self, labels: dict[int, str] | None = None) -> list[dict]:
-        """The `grasps` entries of CONTRACTS section 5."""
+        """The `grasps` entries of the detect JSON (docs/FORMATS.md)."""
         labels = labels or {}
         q = self.quaternions_xyzw()
         return [{"instance_id": int(self.instance_ids[i]), "label": labels.get(int(self.instance_ids[i]), ""),
@@ -298,7 +298,7 @@ class GraspSet:
 
 
 def poses_from_json(grasps: list[dict]) -> np.ndarray:
-    """(N,4,4) poses from CONTRACTS `grasps` entries (position + quaternion_xyzw)."""
+    """(N,4,4) poses from the detect JSON's `grasps` entries (position + quaternion_xyzw)."""
     if not grasps:
         return np.zeros((0, 4, 4))
     q = np.array([g["quaternion_xyzw"] for g in grasps], dtype=np.float64)

@@ -1,6 +1,6 @@
 # Panda-like parallel-jaw hand: the one geometry file that both the simulator
 # (mrgpd.sim.hand) and the grasp sampler (mrgpd.candidates) read.
-# Grasp frame (CONTRACTS section 3): z = approach, y = closing direction,
+# Grasp frame (docs/FORMATS.md): z = approach, y = closing direction,
 # x = y cross z, origin = centre of the closing region.
 name: panda
 max_width: 0.080          # m, largest opening between the finger pads

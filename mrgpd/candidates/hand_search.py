@@ -38,7 +38,7 @@ _INF = np.float32(np.inf)
 
 @dataclass(frozen=True)
 class HandSearchResult:
-    """Hands found: poses (M,4,4) `T_frame_grasp` (CONTRACTS section 3), widths (M,) m,
+    """Hands found: poses (M,4,4) `T_frame_grasp` (docs/FORMATS.md, "Frames"), widths (M,) m,
     sample (M,) index into the frames, orientation (M,) index, closing_points (M,) count."""
 
     poses: np.ndarray

@@ -7,7 +7,7 @@ grasp images of all candidates, scoring of all candidates. Each stage's time is 
 median over `--repeats` runs; `total` is the median of the runs' totals. With `--gt`
 (complete surfaces with outward normals, same frame) it also reports the fraction of
 candidates that are antipodal and collision-free on the true geometry, and that
-fraction among the 50 best-scored. Writes the JSON of CONTRACTS section 5 and
+fraction among the 50 best-scored. Writes the JSON of docs/FORMATS.md and
 `OUT.grasps.npz` (poses, widths, scores).
 """
 from __future__ import annotations

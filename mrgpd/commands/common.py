@@ -32,7 +32,7 @@ def parse_targets(text: str | None):
 
 
 def sidecar_path(json_out: str | Path, suffix: str) -> Path:
-    """CONTRACTS' `OUT<suffix>` beside a JSON result: r.json -> r<suffix> (e.g. r.attempts.jsonl)."""
+    """A side file beside a JSON result (docs/FORMATS.md): r.json -> r<suffix> (e.g. r.attempts.jsonl)."""
     p = Path(json_out)
     return p.with_name((p.stem if p.suffix == ".json" else p.name) + suffix)
 
@@ -48,7 +48,7 @@ def write_json(path: str | Path, doc: dict) -> Path:
 
 
 def detect_document(result, T_world_camera: np.ndarray, frame_out: str, all_grasps: bool) -> dict:
-    """The `detect` JSON of CONTRACTS section 5 from a PipelineResult."""
+    """The `detect` JSON (docs/FORMATS.md) from a PipelineResult."""
     from ..geometry import invert
 
     grasps = result.candidates if all_grasps else result.grasps

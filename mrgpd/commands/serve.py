@@ -1,4 +1,4 @@
-"""`mrgpd serve --host 127.0.0.1 --port 8080`: the planner service (CONTRACTS section 6)."""
+"""`mrgpd serve --host 127.0.0.1 --port 8080`: the planner service (docs/FORMATS.md)."""
 from __future__ import annotations
 
 

@@ -1,4 +1,4 @@
-"""`mrgpd sim-trials`: the clutter-removal benchmark in PyBullet (CONTRACTS sections 4, 5)."""
+"""`mrgpd sim-trials`: the clutter-removal benchmark in PyBullet (docs/FORMATS.md)."""
 from __future__ import annotations
 
 import json

@@ -1,7 +1,7 @@
 """GPD's grasp images, built for every candidate at once.
 
 A grasp image describes the observed geometry inside a hand-aligned volume
-(the "image volume"): a box in the grasp frame (CONTRACTS section 3) that starts
+(the "image volume"): a box in the grasp frame (docs/FORMATS.md) that starts
 at the hand base and reaches `volume_depth` along the approach (z), spans
 `volume_width` across the closing direction (y) and +-`volume_half_height`
 along the hand axis (x). With the defaults derived from the gripper this is

@@ -83,7 +83,7 @@ def timing_summary(timings: dict[str, list[float]]) -> dict:
 
 def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=None,
                     grasps: bool = True) -> dict:
-    """The evaluate JSON (CONTRACTS section 5) over recorded scene folders.
+    """The evaluate JSON (docs/FORMATS.md) over recorded scene folders.
 
     grasps=False evaluates the segmentation alone (no grasp stage, no ground-truth meshes)."""
     from .. import io

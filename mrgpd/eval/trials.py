@@ -103,7 +103,7 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
 
 
 def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
-    """The sim-trials JSON of CONTRACTS section 5."""
+    """The sim-trials JSON (docs/FORMATS.md)."""
     by_round: dict[int, dict] = {}
     for r in attempts:
         by_round[r["round"]] = r

@@ -1,7 +1,7 @@
 """Training data for the segmenter: recorded scenes and COCO-format JSON.
 
 Two sources give raw samples (colour + instance masks + class indices):
-`SceneFolderSource` reads recorded scenes (CONTRACTS section 2: instances.png and the
+`SceneFolderSource` reads recorded scenes (docs/FORMATS.md, "Recorded scene": instances.png and the
 classes in objects.json); `CocoSource` reads COCO instance annotations, polygons or RLE,
 which is what labelme (via labelme2coco), CVAT and most labelling tools export.
 `SegmentationDataset` resizes them to the network's input size, augments them (flip,

@@ -5,7 +5,7 @@ no mask holds and that lie away from every masked object are clustered the same 
 each cluster becomes one more instance, labelled "object". An object the Mask R-CNN missed
 is then still grasped, instead of ending a clutter-removal round with "nothing found".
 
-For depth frames and for bare point clouds (CONTRACTS section 2: `.pcd`/`.ply` input is
+For depth frames and for bare point clouds (docs/FORMATS.md, "Point clouds": `.pcd`/`.ply` input is
 never segmented by Mask R-CNN). The table is the dominant plane, found by RANSAC; what
 lies above it is clustered with Open3D's DBSCAN (Euclidean clustering with a density
 floor). Clustering runs on voxel centroids, not raw points, so its cost does not grow

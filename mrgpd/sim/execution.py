@@ -76,7 +76,7 @@ def _wait_fingers(world, max_steps: int = 240) -> None:
 def execute_grasp(world, T_world_grasp: np.ndarray, width: float) -> Outcome:
     """One grasp trial in `world` (a `mrgpd.sim.World`); see the module docstring.
 
-    T_world_grasp: (4,4) grasp pose (CONTRACTS section 3).  width: the grasp's opening in metres.
+    T_world_grasp: (4,4) grasp pose (docs/FORMATS.md, "Frames").  width: the grasp's opening in metres.
     """
     T_world_grasp = np.asarray(T_world_grasp, dtype=np.float64)
     if T_world_grasp.shape != (4, 4) or not np.all(np.isfinite(T_world_grasp)) or not is_rigid(T_world_grasp):

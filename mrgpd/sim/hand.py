@@ -2,7 +2,7 @@
 
 The YAML is the single source of the geometry: the palm and finger boxes here are the ones
 `GripperGeometry.palm_box()` / `finger_boxes()` describe, so the simulator and the grasp
-sampler see the same hand. The body frame is the grasp frame of CONTRACTS section 3 (z =
+sampler see the same hand. The body frame is the grasp frame of docs/FORMATS.md (z =
 approach, y = closing, origin = centre of the closing region). Two prismatic fingers (link 0
 at -y, link 1 at +y) whose joint value is half the gap between the pads, coupled by a gear
 constraint. The hand is moved by a fixed constraint to the world whose target pose is updated

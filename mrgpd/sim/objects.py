@@ -51,7 +51,7 @@ class ObjectSpec:
 
 
 def mesh_ref(path: Path) -> str:
-    """A mesh path as CONTRACTS section 2 stores it: relative to meshes/ if inside it, else absolute."""
+    """A mesh path as objects.json stores it (docs/FORMATS.md): relative to meshes/ if inside it, else absolute."""
     path = Path(path).resolve()
     try:
         return str(path.relative_to(MESHES_DIR))

@@ -1,4 +1,4 @@
-"""Recorded scenes from the simulator (CONTRACTS section 2) with full ground truth.
+"""Recorded scenes from the simulator (docs/FORMATS.md, "Recorded scene") with full ground truth.
 
 Scene i of a recording comes from its own seed, `scene_seed(seed, i)`, so any one scene can be
 regenerated alone: `World(cfg, scene_seed(seed, i)).reset_scene(...)` then `render()`.
