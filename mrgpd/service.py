@@ -19,8 +19,11 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 
+from . import io
 from .config import Config
 from .errors import InputError
+from .pipeline import GraspPipeline
+from .results import detect_document
 
 MAX_BODY_BYTES = 32 * 1024 * 1024
 MAX_POINTS = 2_000_000
@@ -88,17 +91,12 @@ class GraspService:
     """Holds the pipeline (models loaded once) and answers parsed requests."""
 
     def __init__(self, cfg: Config, pipeline=None) -> None:
-        from .pipeline import GraspPipeline
-
         self.cfg = cfg
         self.pipeline = pipeline or GraspPipeline(cfg)
         self.point_pipeline = None
         self.lock = threading.Lock()
 
     def handle(self, body) -> dict:
-        from . import io
-        from .commands.common import detect_document
-
         if not isinstance(body, dict):
             raise RequestError(422, "body: expected a JSON object")
         frame_out = body.get("frame", "world")

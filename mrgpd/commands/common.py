@@ -1,10 +1,8 @@
-"""Pieces the subcommands share: JSON output, the detect result document, target parsing."""
+"""Pieces the subcommands share: JSON output, side-file names, target parsing, stage flags."""
 from __future__ import annotations
 
 import json
 from pathlib import Path
-
-import numpy as np
 
 from ..config import Config
 
@@ -41,31 +39,27 @@ def write_json(path: str | Path, doc: dict) -> Path:
     """Write JSON atomically (a reader never sees half a file)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    from ..io import atomic_write_bytes
+    from ..io import atomic_write_bytes  # here: mrgpd.io loads OpenCV, which `mrgpd --help` does not need
 
     atomic_write_bytes(p, json.dumps(doc, indent=1).encode())
     return p
 
 
-def detect_document(result, T_world_camera: np.ndarray, frame_out: str, all_grasps: bool) -> dict:
-    """The `detect` JSON (docs/FORMATS.md) from a PipelineResult."""
-    from ..geometry import invert
-
-    grasps = result.candidates if all_grasps else result.grasps
-    if frame_out == "camera":
-        grasps = grasps.transformed(invert(T_world_camera), "camera")
-    labels = result.labels()
-    timing = {k: float(result.timing_s.get(k, 0.0)) for k in
-              ("segmentation", "cloud", "candidates", "descriptors", "scoring", "screening", "total")}
-    return {
-        "frame": frame_out,
-        "T_world_camera": np.asarray(T_world_camera).tolist(),
-        "timing_s": timing,
-        "objects": [{"instance_id": int(o.instance_id), "label": o.label, "score": float(o.score),
-                     "num_points": len(o)} for o in result.objects],
-        "grasps": grasps.to_json_list(labels),
-    }
-
-
 def config_dict(cfg: Config) -> dict:
     return cfg.to_dict()
+
+
+def plan_of(result):
+    """A PipelineResult as the trial loop's `Plan` (mrgpd.eval.trials)."""
+    from ..eval.trials import Plan  # here: the trial loop loads PyBullet, which most subcommands do not need
+
+    return Plan(result.grasps, result.grasps_depth_tolerant, result.labels(), result.timing_s)
+
+
+def pipeline_plan(cfg: Config, target=None):
+    """The trial loop's planner factory (eval.trials.PlannerFactory): a GraspPipeline built from
+    `cfg`, planning for `target`. Module-level, so that spawned trial workers can import it."""
+    from ..pipeline import GraspPipeline
+
+    pipeline = GraspPipeline(cfg)
+    return lambda frame: plan_of(pipeline.run(frame, target))

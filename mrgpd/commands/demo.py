@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 
-from .common import add_pipeline_arguments, apply_pipeline_arguments, write_json
+from .common import add_pipeline_arguments, apply_pipeline_arguments, plan_of, write_json
 
 
 def add_arguments(parser) -> None:
@@ -32,15 +32,15 @@ def run(args, cfg) -> int:
     pipeline = GraspPipeline(cfg)
     first = {}
 
-    def planner(frame):
+    def plan(frame):
         result = pipeline.run(frame)
         if not first:
             first["picture"] = draw_scene(frame, result.masks, result.grasps, pipeline.gripper, result.labels())
-        return result
+        return plan_of(result)
 
     t0 = time.perf_counter()
     spec = TrialSpec(args.scene_type, args.objects, args.split)
-    attempts = run_round(cfg, spec, args.seed, planner)
+    attempts = run_round(cfg, spec, args.seed, plan)
     for a in attempts:
         print(f"  attempt {a['attempt']}: {a['label'] or '-':<10} {a['reason']:<20} "
               f"planning {a['planning_time_s']:.2f} s")

@@ -6,7 +6,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .common import add_pipeline_arguments, apply_pipeline_arguments, detect_document, parse_targets, write_json
+from ..results import detect_document
+from .common import add_pipeline_arguments, apply_pipeline_arguments, parse_targets, write_json
 
 
 def add_arguments(p) -> None:

@@ -1,6 +1,6 @@
 """`mrgpd gen-grasp-data`: labelled grasp images from simulated scenes (train split only).
 
-See mrgpd.scoring.dataset for what a sample is and how it is labelled. Scenes run
+See mrgpd.graspdata for what a sample is and how it is labelled. Scenes run
 in `--workers` processes; shards and summary.json are rewritten as scenes finish,
 so an interrupted run leaves usable data.
 """
@@ -32,7 +32,7 @@ def _one(job):
     import torch
 
     torch.set_num_threads(1)
-    from ..scoring.dataset import scene_samples
+    from ..graspdata import scene_samples  # here: it loads PyBullet and the stages, which the parser does not need
 
     return scene_samples(cfg, seed, index, per_class, max_cands, execute)
 
@@ -42,7 +42,7 @@ def run(args, cfg) -> int:
 
     from tqdm import tqdm
 
-    from ..scoring.dataset import ShardWriter, agreement, write_summary
+    from ..graspdata import ShardWriter, agreement, write_summary
     from .common import write_json
 
     for name in ("scenes", "per_class", "max_candidates", "samples", "workers", "shard_size"):

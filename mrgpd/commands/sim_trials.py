@@ -5,7 +5,8 @@ import json
 from pathlib import Path
 
 from ..errors import InputError
-from .common import add_pipeline_arguments, apply_pipeline_arguments, parse_targets, sidecar_path, write_json
+from .common import (add_pipeline_arguments, apply_pipeline_arguments, parse_targets, pipeline_plan, sidecar_path,
+                     write_json)
 
 
 def add_arguments(p) -> None:
@@ -32,7 +33,8 @@ def run(args, cfg) -> int:
     cfg.sim.scene_type, cfg.sim.objects, cfg.sim.split = args.scene_type, args.objects, args.split
     spec = TrialSpec(args.scene_type, args.objects, args.split, target=parse_targets(args.target))
     bar = tqdm(total=args.rounds, desc="rounds", unit="round")
-    attempts = run_trials(cfg, spec, args.rounds, args.seed, args.workers, progress=lambda _: bar.update(1))
+    attempts = run_trials(cfg, spec, args.rounds, args.seed, pipeline_plan, args.workers,
+                          progress=lambda _: bar.update(1))
     bar.close()
     summary = summarize(attempts, args.rounds, cfg)
     summary.update(scene_type=args.scene_type, split=args.split, seed=args.seed,

@@ -6,26 +6,45 @@ The round stops when the table is clear, the planner finds nothing, or after
 `max_consecutive_failures` failures in a row. Success rate = successes / attempts,
 declutter rate = objects removed / objects placed.
 
-The loop takes any planner callable `planner(frame) -> PipelineResult` (its
-`grasps` in the world frame, best first, and its `timing_s` per stage), so
-GPD-without-screening, the oracle segmenter and future planners all run through
-the same loop.
+As VGN's `run(grasp_plan_fn)`, the loop takes a plan function `plan(frame) -> Plan`
+and knows nothing of how it plans; `run_trials` takes a factory
+`make_plan(cfg, target) -> plan` that each worker process calls once (the CLI passes
+one that builds the GraspPipeline), so MR-GPD, GPD without screening, the oracle
+segmenter and future planners all run through the same loop.
 """
 from __future__ import annotations
 
 import copy
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
 from ..config import Config
 from ..geometry import matrix_to_quat_xyzw
-from ..types import RGBDFrame
+from ..sim.world import World
+from ..types import GraspSet, RGBDFrame
 
-Planner = Callable[[RGBDFrame], "PipelineResult"]  # noqa: F821 (mrgpd.pipeline, imported lazily)
+
+@dataclass
+class Plan:
+    """What a planner answers for one view.
+
+    grasps: world frame, best first (the loop executes the first).  depth_tolerant: (N,) bool per
+    grasp, or None (recorded as False).  labels: the planner's class name per instance id it
+    uses.  timing_s: seconds per planning stage (recorded as they are).
+    """
+
+    grasps: GraspSet
+    depth_tolerant: np.ndarray | None = None
+    labels: dict[int, str] = field(default_factory=dict)
+    timing_s: dict = field(default_factory=dict)
+
+
+PlanFn = Callable[[RGBDFrame], Plan]
+PlannerFactory = Callable[[Config, object], PlanFn]  # (config, target) -> plan function
 
 
 @dataclass
@@ -42,14 +61,10 @@ def round_seed(base_seed: int, round_index: int) -> int:
     return int(np.random.SeedSequence([base_seed, round_index]).generate_state(1)[0])
 
 
-def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_index: int = 0) -> list[dict]:
-    """One clutter-removal round; returns one dict per attempt (the attempts JSONL lines).
-
-    A round where the planner finds nothing on the first view still counts its objects
-    (as not cleared) through a final record with `"attempt": null`.
-    """
-    from ..sim.world import World
-
+def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index: int = 0) -> list[dict]:
+    """One clutter-removal round with plan function `plan`; returns one dict per attempt (the
+    attempts JSONL lines, docs/FORMATS.md). A view where the planner finds nothing ends the
+    round with a `no_grasp` record."""
     world = World(cfg, seed=seed)
     attempts: list[dict] = []
     try:
@@ -61,7 +76,7 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
         while world.objects() and failures < spec.max_consecutive_failures and k < 3 * num_placed:
             frame = world.render()
             t = time.perf_counter()
-            result = planner(frame)
+            result = plan(frame)
             planning_time = time.perf_counter() - t
             grasps = result.grasps
             rec = {"round": round_index, "seed": seed, "attempt": k, "objects_placed": num_placed,
@@ -79,7 +94,7 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
             # the simulator's name of the object actually lifted, when one was, and
             # `planned_label` the class the planner took its target for.
             held, target_id = int(outcome.instance_id), int(grasps.instance_ids[0])
-            planned = {o.instance_id: o.label for o in result.objects}
+            planned = result.labels
             rec.update(success=bool(outcome.success), reason=outcome.reason,
                        instance_id=target_id, label=labels.get(held, ""),
                        planned_label=planned.get(target_id, ""),
@@ -89,7 +104,7 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
                        quaternion_xyzw=matrix_to_quat_xyzw(T_world_grasp[:3, :3]).tolist(),
                        touched=[labels.get(i, "table" if i == 0 else "") for i in outcome.touched],
                        approach_short_m=outcome.to_dict()["approach_short_m"],
-                       depth_tolerant=bool(result.grasps_depth_tolerant[0]),
+                       depth_tolerant=bool(result.depth_tolerant is not None and result.depth_tolerant[0]),
                        camera_position=np.asarray(frame.T_world_camera)[:3, 3].tolist())
             attempts.append(rec)
             failures = 0 if outcome.success else failures + 1
@@ -133,35 +148,31 @@ def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
     }
 
 
-# ---- parallel rounds: each worker builds its pipeline once ------------------------------
+# ---- parallel rounds: each worker builds its planner once ------------------------------
 _WORKER: dict = {}
 
 
-def _pipeline_planner(cfg: Config, target) -> Planner:
-    from ..pipeline import GraspPipeline
-
-    pipeline = GraspPipeline(cfg)
-    return lambda frame: pipeline.run(frame, target)
-
-
-def _init_worker(cfg: Config, spec: TrialSpec, threads: int) -> None:
+def _init_worker(cfg: Config, spec: TrialSpec, threads: int, make_plan: PlannerFactory) -> None:
     cfg = copy.deepcopy(cfg)
-    cfg.runtime.threads = max(1, threads)  # this worker's share; the pipeline applies it
+    cfg.runtime.threads = max(1, threads)  # this worker's share; the planner applies it
     _WORKER["cfg"], _WORKER["spec"] = cfg, spec
-    _WORKER["planner"] = _pipeline_planner(cfg, spec.target)
+    _WORKER["plan"] = make_plan(cfg, spec.target)
 
 
 def _worker_round(args: tuple[int, int]) -> list[dict]:
     round_index, seed = args
-    return run_round(_WORKER["cfg"], _WORKER["spec"], seed, _WORKER["planner"], round_index)
+    return run_round(_WORKER["cfg"], _WORKER["spec"], seed, _WORKER["plan"], round_index)
 
 
-def run_trials(cfg: Config, spec: TrialSpec, rounds: int, seed: int, workers: int = 1, progress=None) -> list[dict]:
-    """All rounds, in parallel over `workers` processes; attempts in round order."""
+def run_trials(cfg: Config, spec: TrialSpec, rounds: int, seed: int, make_plan: PlannerFactory, workers: int = 1,
+               progress=None) -> list[dict]:
+    """All rounds, in parallel over `workers` processes, each with the plan function
+    `make_plan(cfg, spec.target)` built once per worker (a module-level function, so that spawned
+    workers can import it); attempts in round order, the same for any `workers`."""
     jobs = [(i, round_seed(seed, i)) for i in range(rounds)]
     results: dict[int, list[dict]] = {}
     if workers <= 1:
-        _init_worker(cfg, spec, cfg.runtime.threads)
+        _init_worker(cfg, spec, cfg.runtime.threads, make_plan)
         for job in jobs:
             results[job[0]] = _worker_round(job)
             if progress:
@@ -171,7 +182,7 @@ def run_trials(cfg: Config, spec: TrialSpec, rounds: int, seed: int, workers: in
 
         threads = max(1, cfg.runtime.threads // workers)
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                 initargs=(cfg, spec, threads)) as ex:
+                                 initargs=(cfg, spec, threads, make_plan)) as ex:
             for job, res in zip(jobs, ex.map(_worker_round, jobs)):
                 results[job[0]] = res
                 if progress:
