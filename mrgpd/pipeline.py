@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,7 +22,33 @@ from .perception import object_clouds, points_to_cloud, scene_cloud
 from .segmentation.geometric import add_unexplained_clusters
 from .types import GraspSet, InstanceMasks, ObjectCloud, RGBDFrame
 
-STAGES = ("segmentation", "cloud", "candidates", "descriptors", "scoring", "screening")
+
+
+class StageTimer:
+    """Seconds per named stage: wall clock (`wall`, perf_counter) and this process's CPU time over
+    all its threads (`cpu`, process_time: what a stage costs when other jobs share the cores).
+    `with timer("name"):` times a block; a stage timed twice adds up; `finish()` sets "total"."""
+
+    def __init__(self) -> None:
+        self.wall: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
+        self._t0, self._c0 = time.perf_counter(), time.process_time()
+
+    @contextmanager
+    def __call__(self, name: str):
+        t, c = time.perf_counter(), time.process_time()
+        try:
+            yield
+        finally:
+            self.add(name, time.perf_counter() - t, time.process_time() - c)
+
+    def add(self, name: str, wall: float, cpu: float = 0.0) -> None:
+        self.wall[name] = self.wall.get(name, 0.0) + wall
+        self.cpu[name] = self.cpu.get(name, 0.0) + cpu
+
+    def finish(self) -> None:
+        self.wall["total"] = time.perf_counter() - self._t0
+        self.cpu["total"] = time.process_time() - self._c0
 
 
 @dataclass
@@ -34,7 +61,9 @@ class PipelineResult:
     objects: the object clouds the grasps are for.  masks: the segmentation (None for
     point-cloud input): the segmenter's masks, then the last `num_unexplained` ones, clusters
     that no mask explained (segmentation.geometric.add_unexplained_clusters; made in the
-    "cloud" stage).  timing_s: seconds per stage + total.
+    "cloud" stage).  timing_s: wall seconds per stage + total; cpu_s: the same in process CPU
+    seconds.  table_plane: (4,) the table the candidates were searched against (world frame), or
+    None.  num_samples: the samples drawn over all objects.
     """
 
     grasps: GraspSet
@@ -45,6 +74,9 @@ class PipelineResult:
     timing_s: dict = field(default_factory=dict)
     grasps_depth_tolerant: np.ndarray | None = None
     num_unexplained: int = 0
+    cpu_s: dict = field(default_factory=dict)
+    table_plane: np.ndarray | None = None
+    num_samples: int = 0
 
     def segmenter_masks(self) -> InstanceMasks | None:
         """The segmenter's own masks, without the unexplained clusters added after it."""
@@ -113,85 +145,84 @@ class GraspPipeline:
                 raise InputError(f"target: unknown class '{t}' (known: {', '.join(known)})")
 
     def _grasp_objects(self, scene: ObjectCloud, objects: list[ObjectCloud], masks: InstanceMasks | None,
-                       timing: dict, seed: int, camera_world: np.ndarray,
-                       approach_viewpoint: np.ndarray | None) -> tuple[GraspSet, np.ndarray, GraspSet]:
+                       timer: StageTimer, seed: int, camera_world: np.ndarray,
+                       approach_viewpoint: np.ndarray | None) -> tuple[GraspSet, np.ndarray, GraspSet, dict]:
         """Candidates on each object, screening (or nearest-object assignment), images and scores
-        of the survivors, then the best per target, depth-tolerant ones first. `camera_world` (3,)
-        is where the view was taken from (occlusion channels); `approach_viewpoint` limits approach
-        directions to a cone around the line of sight and is where range errors run along (None:
-        any approach, no depth-tolerance check). Returns (best, its depth-tolerant flags, candidates)."""
+        of the survivors, then the best per target, depth-tolerant ones first; each stage timed by
+        `timer`. `camera_world` (3,) is where the view was taken from (occlusion channels);
+        `approach_viewpoint` limits approach directions to a cone around the line of sight and is
+        where range errors run along (None: any approach, no depth-tolerance check). Returns (best,
+        its depth-tolerant flags, candidates, {"table_plane", "num_samples"})."""
         from .screening import assign_nearest_object, label_points, screen_candidates, select_best_per_target
 
         cfg = self.cfg
-        t = time.perf_counter()
-        geometry = self._scene_geometry(scene.points, cfg.candidates, seed, approach_viewpoint)
-        cands = self._candidates(objects, scene.points, self.gripper, cfg.candidates, seed, approach_viewpoint,
-                                 threads=cfg.runtime.threads, frame=scene.frame, scene=geometry)
-        timing["candidates"] = time.perf_counter() - t
+        counts: dict = {}
+        with timer("candidates"):
+            geometry = self._scene_geometry(scene.points, cfg.candidates, seed, approach_viewpoint)
+            cands = self._candidates(objects, scene.points, self.gripper, cfg.candidates, seed, approach_viewpoint,
+                                     threads=cfg.runtime.threads, frame=scene.frame, scene=geometry, counts=counts)
 
         # Screening first: it needs no scores, and the candidates it drops need no images.
-        t = time.perf_counter()
-        if cfg.screening.enabled and masks is not None:
-            ids = label_points(scene.pixel_index, masks)
-            res = screen_candidates(cands, scene.points, ids, self.gripper, cfg.screening,
-                                    cfg.candidates.approach_distance, threads=cfg.runtime.threads)
-            cands = cands[res.keep]
-        else:
-            # The ablation (and point clouds without masks): nearest-object assignment.
-            cands = assign_nearest_object(cands, objects)
-        timing["screening"] = time.perf_counter() - t
+        with timer("screening"):
+            if cfg.screening.enabled and masks is not None:
+                ids = label_points(scene.pixel_index, masks)
+                res = screen_candidates(cands, scene.points, ids, self.gripper, cfg.screening,
+                                        cfg.candidates.approach_distance, threads=cfg.runtime.threads)
+                cands = cands[res.keep]
+            else:
+                # The ablation (and point clouds without masks): nearest-object assignment.
+                cands = assign_nearest_object(cands, objects)
 
-        t = time.perf_counter()
-        images = None
-        if getattr(self.scorer, "needs_images", True):
-            images = self._images(scene, cands, self.gripper, cfg.descriptors, camera_world,
-                                  threads=cfg.runtime.threads)
-        timing["descriptors"] = time.perf_counter() - t
+        with timer("descriptors"):
+            images = None
+            if getattr(self.scorer, "needs_images", True):
+                images = self._images(scene, cands, self.gripper, cfg.descriptors, camera_world,
+                                      threads=cfg.runtime.threads)
 
-        t = time.perf_counter()
-        scores = self.scorer.score(images, cands, scene) if len(cands) else np.zeros(0)
-        cands = cands.with_scores(scores)
-        timing["scoring"] = time.perf_counter() - t
+        with timer("scoring"):
+            scores = self.scorer.score(images, cands, scene) if len(cands) else np.zeros(0)
+            cands = cands.with_scores(scores)
 
-        t = time.perf_counter()
-        tolerant = self._tolerant(cands, objects, geometry.collider, approach_viewpoint, self.gripper, cfg.candidates,
-                                  threads=cfg.runtime.threads)
-        best, best_tolerant = select_best_per_target(cands, prefer=tolerant)  # the best survivor per target
-        timing["screening"] += time.perf_counter() - t
-        return best, best_tolerant, cands.sorted_by_score()
+        with timer("screening"):
+            tolerant = self._tolerant(cands, objects, geometry.collider, approach_viewpoint, self.gripper,
+                                      cfg.candidates, threads=cfg.runtime.threads)
+            best, best_tolerant = select_best_per_target(cands, prefer=tolerant)  # the best survivor per target
+        found = {"table_plane": geometry.table_plane, "num_samples": counts.get("samples", 0)}
+        return best, best_tolerant, cands.sorted_by_score(), found
 
     def run(self, frame: RGBDFrame, target=None, seed: int | None = None) -> PipelineResult:
         """Grasps for an RGB-D frame (world frame). `target`: a class name or an ordered list of them."""
         self._check_target(target)
-        timing: dict = {}
-        t0 = time.perf_counter()
+        timer = StageTimer()
         if self.cfg.runtime.threads > 1:
             # The scene cloud needs no masks: it is made (numpy and Open3D, mostly one core) while
             # the Mask R-CNN runs; "cloud" is then what is left of it after the masks, plus the crops.
             with ThreadPoolExecutor(max_workers=1) as pool:
-                scene_future = pool.submit(scene_cloud, frame, self.cfg.perception)
-                masks = self.segmenter.segment(frame)
-                timing["segmentation"] = time.perf_counter() - t0
-                t = time.perf_counter()
-                scene = scene_future.result()
+                with timer("segmentation"):
+                    scene_future = pool.submit(scene_cloud, frame, self.cfg.perception)
+                    masks = self.segmenter.segment(frame)
+                with timer("cloud"):
+                    scene = scene_future.result()
         else:
-            masks = self.segmenter.segment(frame)
-            timing["segmentation"] = time.perf_counter() - t0
-            t = time.perf_counter()
-            scene = scene_cloud(frame, self.cfg.perception)
+            with timer("segmentation"):
+                masks = self.segmenter.segment(frame)
+            with timer("cloud"):
+                scene = scene_cloud(frame, self.cfg.perception)
         seed = self.cfg.candidates.seed if seed is None else seed
         num_found = len(masks)
-        if self.cfg.segmentation.unexplained_clusters and self.cfg.segmentation.kind != "geometric":
-            masks = add_unexplained_clusters(masks, scene, self.cfg.segmentation, frame.shape, seed)
-        objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
-        timing["cloud"] = time.perf_counter() - t
+        with timer("cloud"):
+            if self.cfg.segmentation.unexplained_clusters and self.cfg.segmentation.kind != "geometric":
+                masks = add_unexplained_clusters(masks, scene, self.cfg.segmentation, frame.shape, seed)
+            objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
         camera_world = np.asarray(frame.T_world_camera)[:3, 3]
-        best, tolerant, cands = self._grasp_objects(scene, objects, masks, timing, seed, camera_world, camera_world)
+        best, tolerant, cands, found = self._grasp_objects(scene, objects, masks, timer, seed, camera_world,
+                                                           camera_world)
         if target is not None and not isinstance(target, str):
             order = _order_by_targets(best, tolerant, objects, list(target))
             best, tolerant = best[order], tolerant[order]
-        timing["total"] = time.perf_counter() - t0
-        return PipelineResult(best, cands, objects, masks, scene, timing, tolerant, len(masks) - num_found)
+        timer.finish()
+        return PipelineResult(best, cands, objects, masks, scene, timer.wall, tolerant, len(masks) - num_found,
+                              timer.cpu, **found)
 
     def run_cloud(self, points: np.ndarray, T_world_camera: np.ndarray | None = None, target=None,
                   seed: int | None = None) -> PipelineResult:
@@ -201,39 +232,38 @@ class GraspPipeline:
 
         if target is not None:
             raise InputError("target: a point cloud has no classes; --target needs an RGB-D scene")
-        timing: dict = {"segmentation": 0.0}
-        t0 = time.perf_counter()
+        timer = StageTimer()
         T_world_camera = np.eye(4) if T_world_camera is None else np.asarray(T_world_camera, dtype=np.float64)
         # Voxels, normals (towards the camera at the origin) and clusters in the camera frame,
         # where the table is found without knowing which way is up; then into the world.
-        points = np.asarray(points, dtype=np.float64)
-        finite = points[np.all(np.isfinite(points), axis=1)]
-        viewpoint = np.zeros(3)
-        if len(finite) and np.all(finite.min(axis=0) < 0) and np.all(finite.max(axis=0) > 0):
-            # The camera sits inside the cloud's box: a complete (merged) scan of an object, not one
-            # view. Orient normals away from the centroid and let the hand approach from any side.
-            viewpoint = None
-        scene_camera = points_to_cloud(points, np.zeros(3), self.cfg.perception, "camera",
-                                       outward_from_centroid=viewpoint is None)
-        t = time.perf_counter()
-        labels = cluster_cloud(scene_camera.points, self.cfg.segmentation)
-        timing["segmentation"] = time.perf_counter() - t
-        R, p = T_world_camera[:3, :3], T_world_camera[:3, 3]
-        scene = ObjectCloud(0, "scene", scene_camera.points @ R.T + p, scene_camera.normals @ R.T,
-                            scene_camera.pixel_index, 1.0, "world")
-        objects = []
-        for k in np.unique(labels[labels >= 0]):
-            sel = labels == k
-            if sel.sum() >= self.cfg.perception.min_object_points:
-                objects.append(ObjectCloud(int(k) + 1, "object", scene.points[sel], scene.normals[sel],
-                                           scene.pixel_index[sel], 1.0, "world"))
-        timing["cloud"] = time.perf_counter() - t0 - timing["segmentation"]
+        with timer("cloud"):
+            points = np.asarray(points, dtype=np.float64)
+            finite = points[np.all(np.isfinite(points), axis=1)]
+            viewpoint = np.zeros(3)
+            if len(finite) and np.all(finite.min(axis=0) < 0) and np.all(finite.max(axis=0) > 0):
+                # The camera sits inside the cloud's box: a complete (merged) scan of an object, not
+                # one view. Orient normals away from the centroid and let the hand approach from any side.
+                viewpoint = None
+            scene_camera = points_to_cloud(points, np.zeros(3), self.cfg.perception, "camera",
+                                           outward_from_centroid=viewpoint is None)
+        with timer("segmentation"):
+            labels = cluster_cloud(scene_camera.points, self.cfg.segmentation)
+        with timer("cloud"):
+            R, p = T_world_camera[:3, :3], T_world_camera[:3, 3]
+            scene = ObjectCloud(0, "scene", scene_camera.points @ R.T + p, scene_camera.normals @ R.T,
+                                scene_camera.pixel_index, 1.0, "world")
+            objects = []
+            for k in np.unique(labels[labels >= 0]):
+                sel = labels == k
+                if sel.sum() >= self.cfg.perception.min_object_points:
+                    objects.append(ObjectCloud(int(k) + 1, "object", scene.points[sel], scene.normals[sel],
+                                               scene.pixel_index[sel], 1.0, "world"))
         seed = self.cfg.candidates.seed if seed is None else seed
         camera_world = T_world_camera[:3, 3]
-        best, tolerant, cands = self._grasp_objects(scene, objects, None, timing, seed, camera_world,
-                                                    None if viewpoint is None else camera_world)
-        timing["total"] = time.perf_counter() - t0
-        return PipelineResult(best, cands, objects, None, scene, timing, tolerant)
+        best, tolerant, cands, found = self._grasp_objects(scene, objects, None, timer, seed, camera_world,
+                                                           None if viewpoint is None else camera_world)
+        timer.finish()
+        return PipelineResult(best, cands, objects, None, scene, timer.wall, tolerant, cpu_s=timer.cpu, **found)
 
 
 def _order_by_targets(best: GraspSet, tolerant: np.ndarray, objects: list[ObjectCloud], order: list[str]) -> np.ndarray:

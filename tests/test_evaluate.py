@@ -7,8 +7,7 @@ import numpy as np
 from mrgpd import io
 from mrgpd.cli import main
 from mrgpd.config import load_config
-from mrgpd.eval.ground_truth import scene_ground_truth
-from mrgpd.eval.offline import GraspJudge
+from mrgpd.eval.ground_truth import GraspJudge, scene_ground_truth
 from mrgpd.geometry import make_transform
 from mrgpd.gripper import GripperGeometry
 from mrgpd.types import GraspSet
@@ -21,10 +20,10 @@ def test_judge_on_true_geometry():
     frame = io.read_scene(FIXTURE)
     cfg = load_config()
     gripper = GripperGeometry.load("panda")
-    judge = GraspJudge(scene_ground_truth(frame.objects, np.random.default_rng(0)), gripper, cfg)
+    judge = GraspJudge.of_scene(scene_ground_truth(frame.objects, np.random.default_rng(0)), gripper, cfg)
     bottle = next(o for o in frame.objects if o.label == "bottle")
     top = bottle.T_world_object[:3, 3].copy()
-    pts = judge.object_points[np.linalg.norm(judge.object_points[:, :2] - top[:2], axis=1) < 0.05]
+    pts = judge.points[np.linalg.norm(judge.points[:, :2] - top[:2], axis=1) < 0.05]
     z_top = pts[:, 2].max()
     grasps = GraspSet(np.stack([
         make_transform(R_DOWN, [top[0], top[1], z_top - 0.02]),     # down over the bottle's neck

@@ -189,3 +189,21 @@ def test_bench_grasp_stage_on_a_shipped_view(tmp_path):
     doc = json.loads(out.read_text())
     assert doc["candidates"] > 0 and doc["counts"]["table_plane"] is not None
     assert set(doc["timing_s"]) >= {"preprocess", "candidates", "descriptors", "scoring", "total"}
+
+
+def test_bench_finds_the_candidates_detect_finds_on_a_real_scan(tmp_path, shared_dir):
+    """One stage runner: the grasp-stage bench runs detect's point-cloud path, so on a merged real
+    scan (camera inside the cloud's box) it finds the same candidates, not none."""
+    cloud = shared_dir / "real" / "krylon.pcd"
+    if not cloud.exists():
+        pytest.skip("shared real cloud not present")
+    common = ["--set", "scoring.kind=antipodal", "--set", "runtime.threads=1"]
+    assert main(["detect", str(cloud), "--json", str(tmp_path / "d.json"), "--all", "--set",
+                 "candidates.num_samples=60", *common]) == 0
+    assert main(["bench", "grasp-stage", "--cloud", str(cloud), "--samples", "60", "--repeats", "1",
+                 "--json", str(tmp_path / "b.json"), *common]) == 0
+    detected = json.loads((tmp_path / "d.json").read_text())["grasps"]
+    bench = json.loads((tmp_path / "b.json").read_text())
+    assert bench["candidates"] == len(detected) > 0 and bench["samples"] == 60
+    with np.load(tmp_path / "b.grasps.npz") as z:
+        assert np.allclose(np.sort(z["poses"][:, :3, 3], axis=0), np.sort([g["position"] for g in detected], axis=0))

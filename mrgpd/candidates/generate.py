@@ -152,7 +152,8 @@ def seeded_scene_geometry(scene_points: np.ndarray, cfg: CandidatesConfig, seed:
 
 def scene_candidates(objects: list[ObjectCloud], scene_points: np.ndarray, gripper: GripperGeometry,
                      cfg: CandidatesConfig, seed: int, viewpoint: np.ndarray | None = None,
-                     threads: int = 1, frame: str = "world", scene: SceneGeometry | None = None) -> GraspSet:
+                     threads: int = 1, frame: str = "world", scene: SceneGeometry | None = None,
+                     counts: dict | None = None) -> GraspSet:
     """Candidates on every object of one scene, against the whole scene (K,3), in `frame`.
 
     The sample budget cfg.num_samples is the scene's (as GPD's), shared among the objects, at
@@ -160,8 +161,11 @@ def scene_candidates(objects: list[ObjectCloud], scene_points: np.ndarray, gripp
     samples from its own stream of `seed` (SeedSequence children), so the result does not
     depend on `threads`, the number of objects searched at once (numpy and the KD-tree
     release the GIL). scene: `seeded_scene_geometry` of these points and seed, when the caller
-    needs it too (None: built here).
+    needs it too (None: built here). counts: a dict that gets "samples", the samples drawn over
+    all objects (None: not reported).
     """
+    if counts is not None:
+        counts["samples"] = 0
     if not objects:
         return GraspSet.empty(frame)
     # Stream 0 finds the table (seeded_scene_geometry), stream k + 1 samples object k.
@@ -174,11 +178,13 @@ def scene_candidates(objects: list[ObjectCloud], scene_points: np.ndarray, gripp
     # Largest objects first, so that the threads finish together; the result is in object order.
     order = np.argsort([-len(o.points) for o in objects], kind="stable")
 
-    def one(j: int) -> GraspSet:
+    def one(j: int) -> tuple[GraspSet, int]:
         k = int(order[j])
         inp = prepare_candidates(objects[k], scene, per_cfg, streams[k + 1], viewpoint)
-        return search_candidates(inp, gripper, per_cfg)
+        return search_candidates(inp, gripper, per_cfg), len(inp.sample_index)
 
     parts = map_in_threads(one, len(objects), threads)
-    by_object = [parts[j] for j in np.argsort(order)]
+    if counts is not None:
+        counts["samples"] = sum(n for _, n in parts)
+    by_object = [parts[j][0] for j in np.argsort(order)]
     return GraspSet.concatenate(by_object, frame=frame)

@@ -16,64 +16,29 @@ import time
 
 import numpy as np
 
+from .. import io
 from ..config import Config
 from ..errors import InputError
+from ..segmentation.metrics import evaluate_segmentation
 from ..types import GraspSet, InstanceMasks
+from .ground_truth import GraspJudge, scene_ground_truth
 
 FRICTION_COEFFICIENTS = (0.2, 0.4, 0.6, 0.8, 1.0, 1.2)
 AP_TOP_K = 50
-TABLE_PLANE_WORLD = np.array([0.0, 0.0, 1.0, 0.0])  # z = 0, normal up
 
 
-class GraspJudge:
-    """Judges grasps against one scene's ground truth (SurfaceSamples, world frame)."""
-
-    def __init__(self, truth, gripper, cfg: Config) -> None:
-        from scipy.spatial import cKDTree
-
-        from ..candidates.collision import SceneCollider
-
-        self.truth = truth
-        self.gripper = gripper
-        self.cfg = cfg
-        objects = truth.instance_ids > 0
-        self.object_points = truth.points[objects]
-        self.object_normals = truth.normals[objects]
-        self.tree = cKDTree(self.object_points)
-        self.collider = SceneCollider(self.object_points, TABLE_PLANE_WORLD)
-
-    def collision_free(self, grasps: GraspSet) -> np.ndarray:
-        if len(grasps) == 0:
-            return np.zeros(0, bool)
-        return self.collider.collision_free(grasps.poses, self.gripper)
-
-    def antipodal(self, grasps: GraspSet, friction_deg: float) -> np.ndarray:
-        from ..candidates.antipodal import antipodal_test
-
-        c = self.cfg.candidates
-        res = antipodal_test(grasps.poses, self.object_points, self.object_normals, self.gripper, friction_deg,
-                             c.antipodal_min_contacts, c.contact_thresh, tree=self.tree)
-        return res.antipodal
-
-    def success(self, grasps: GraspSet, friction_deg: float | None = None) -> np.ndarray:
-        """(N,) antipodal on the true surface and collision-free with the true scene."""
-        if len(grasps) == 0:
-            return np.zeros(0, bool)
-        f = self.cfg.candidates.friction_deg if friction_deg is None else friction_deg
-        return self.antipodal(grasps, f) & self.collision_free(grasps)
-
-    def average_precision(self, ranked: GraspSet) -> float:
-        """GraspNet-style AP of candidates sorted best first."""
-        top = ranked[:AP_TOP_K]
-        free = self.collision_free(top)
-        k = np.arange(1, AP_TOP_K + 1)
-        aps = []
-        for mu in FRICTION_COEFFICIENTS:
-            ok = np.zeros(AP_TOP_K)
-            if len(top):
-                ok[:len(top)] = self.antipodal(top, float(np.degrees(np.arctan(mu)))) & free
-            aps.append(float(np.mean(np.cumsum(ok) / k)))
-        return float(np.mean(aps))
+def average_precision(judge: GraspJudge, ranked: GraspSet) -> float:
+    """GraspNet-style AP of candidates sorted best first, judged by `judge` on the true geometry."""
+    top = ranked[:AP_TOP_K]
+    free = judge.collision_free(top)
+    k = np.arange(1, AP_TOP_K + 1)
+    aps = []
+    for mu in FRICTION_COEFFICIENTS:
+        ok = np.zeros(AP_TOP_K)
+        if len(top):
+            ok[:len(top)] = judge.antipodal(top, float(np.degrees(np.arctan(mu)))) & free
+        aps.append(float(np.mean(np.cumsum(ok) / k)))
+    return float(np.mean(aps))
 
 
 def timing_summary(timings: dict[str, list[float]]) -> dict:
@@ -86,10 +51,6 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
     """The evaluate JSON (docs/FORMATS.md) over recorded scene folders.
 
     grasps=False evaluates the segmentation alone (no grasp stage, no ground-truth meshes)."""
-    from .. import io
-    from ..segmentation.metrics import evaluate_segmentation
-    from .ground_truth import scene_ground_truth
-
     preds: list[InstanceMasks] = []
     gts: list[InstanceMasks] = []
     top1, aps, chosen_free, cand_free = [], [], [], []
@@ -125,10 +86,10 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
             class_names.update(labels.values())
         if frame.objects:
             truth = scene_ground_truth(frame.objects, np.random.default_rng(0))
-            judge = GraspJudge(truth, pipeline.gripper, cfg)
+            judge = GraspJudge.of_scene(truth, pipeline.gripper, cfg)
             best_ok = judge.success(result.grasps[:1])
             top1.append(bool(best_ok[0]) if len(best_ok) else False)
-            aps.append(judge.average_precision(result.candidates))
+            aps.append(average_precision(judge, result.candidates))
             if len(result.grasps):
                 chosen_free.extend(judge.collision_free(result.grasps).tolist())
             if len(result.candidates):
@@ -136,7 +97,7 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
             rec.update(top1_success=top1[-1], ap=aps[-1])
         per_scene.append(rec)
         if vis_dir is not None:
-            from .. import vis
+            from .. import vis  # here: only --vis draws
             img = vis.draw_scene(frame, result.masks, result.grasps, pipeline.gripper, result.labels())
             vis.save_rgb(f"{vis_dir}/{frame.name or len(per_scene)}.png", img)
         if progress:

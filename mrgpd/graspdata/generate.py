@@ -25,18 +25,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..candidates import scene_candidates
-from ..candidates.antipodal import antipodal_test
-from ..candidates.collision import SceneCollider
 from ..config import Config
 from ..descriptors import grasp_images_for
-from ..eval.ground_truth import sample_surfaces
+from ..eval.ground_truth import TABLE_PLANE_WORLD, GraspJudge, sample_surfaces
 from ..perception import object_clouds, scene_cloud
 from ..sim import World
 from ..sim.record import scene_seed
 from ..types import InstanceMasks
-
-TABLE_PLANE = np.array([0.0, 0.0, 1.0, 0.0])   # the simulator's table top is z = 0 (world frame)
-
 
 @dataclass
 class SceneSamples:
@@ -70,23 +65,22 @@ def depth_scale_of_view(world, frame) -> float:
 def label_on_ground_truth(world, poses: np.ndarray, gripper, cfg: Config, rng: np.random.Generator,
                           spacing: float = 0.002, scale: float = 1.0, centre: np.ndarray | None = None):
     """(antipodal result, collision_free (N,)) of grasps `poses` (N,4,4, world) on the world's true
-    geometry: the meshes sampled into dense points with outward normals, and the table half-space.
+    geometry (eval.ground_truth.GraspJudge): the meshes sampled into dense points with outward
+    normals, and the table plane.
 
     scale, centre: the true geometry is first scaled by `scale` about `centre` (the camera), which
     registers it to a view whose depth was scaled by that factor (see depth_scale_of_view).
     """
     meshes = {o.instance_id: world.object_mesh(o.instance_id) for o in world.objects()}
-    gt = sample_surfaces(meshes, rng, spacing)
-    points, plane = gt.points, TABLE_PLANE.copy()
+    truth = sample_surfaces(meshes, rng, spacing)
+    objects = truth.instance_ids > 0
+    points, plane = truth.points[objects], TABLE_PLANE_WORLD.copy()
     if scale != 1.0:
         c = np.zeros(3) if centre is None else np.asarray(centre, dtype=np.float64)
         points = c + scale * (points - c)
         plane[3] = -c[2] * (1.0 - scale)          # z = 0 maps to z = c_z (1 - scale)
-    k = cfg.candidates
-    ap = antipodal_test(poses, points, gt.normals, gripper, k.friction_deg, k.antipodal_min_contacts,
-                        k.contact_thresh)
-    free = SceneCollider(points, plane, k.point_radius, 0.001).collision_free(poses, gripper)
-    return ap, free
+    judge = GraspJudge(points, truth.normals[objects], gripper, cfg, plane)
+    return judge.antipodal_test(poses), judge.collision_free(poses)
 
 
 def make_scene(cfg: Config, seed: int, index: int):
