@@ -128,8 +128,8 @@ def judge_outputs(tmp: Path) -> dict:
 
     from mrgpd import io
     from mrgpd.config import load_config
-    from mrgpd.eval.ground_truth import scene_ground_truth
-    from mrgpd.eval.offline import GraspJudge
+    from mrgpd.eval.ground_truth import GraspJudge, scene_ground_truth
+    from mrgpd.eval.offline import average_precision
     from mrgpd.pipeline import GraspPipeline
 
     cfg = load_config(None, JUDGE_PLANNER)
@@ -137,22 +137,17 @@ def judge_outputs(tmp: Path) -> dict:
     frame = io.read_scene(FIXTURE)
     cands = pipeline.run(frame).candidates
     truth = scene_ground_truth(frame.objects, np.random.default_rng(0))
-    judge = GraspJudge(truth, pipeline.gripper, cfg)
+    judge = GraspJudge.of_scene(truth, pipeline.gripper, cfg)
     out = {"candidates": len(cands),
            "offline": {"success": _bits(judge.success(cands)), "collision_free": _bits(judge.collision_free(cands)),
-                       "ap": round(judge.average_precision(cands), 9)}}
-    try:
-        from mrgpd.commands.bench import judge_on_truth
-    except ImportError:  # moved
-        judge_on_truth = None
-    gt = io.write_cloud(tmp / "truth.pcd", truth.points, normals=truth.normals)
-    if judge_on_truth is not None:
-        out["bench"] = {k: (round(v, 9) if isinstance(v, float) else v)
-                        for k, v in judge_on_truth(cands, str(gt), pipeline.gripper, cfg, 1).items()}
-    try:
-        from mrgpd.scoring.dataset import scene_samples
-    except ImportError:
-        from mrgpd.graspdata import scene_samples
+                       "ap": round(average_precision(judge, cands), 9)}}
+    from mrgpd.eval.grasp_stage import judge_on_truth
+
+    # The true surfaces as a --gt cloud file (float32, as the bench reads it).
+    gt_points, _, gt_normals = io.read_cloud(io.write_cloud(tmp / "truth.pcd", truth.points, normals=truth.normals))
+    out["bench"] = {k: (round(v, 9) if isinstance(v, float) else v)
+                    for k, v in judge_on_truth(cands, gt_points, gt_normals, pipeline.gripper, cfg, 1).items()}
+    from mrgpd.graspdata import scene_samples
     g = GRASP_DATA
     s = scene_samples(load_config(None, g["overrides"]), g["seed"], g["index"], g["per_class"],
                       g["max_candidates"], g["execute_per_class"])
