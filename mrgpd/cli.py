@@ -12,7 +12,8 @@ import importlib
 import os
 import sys
 
-from .errors import InputError, NotBuiltError
+from .config import load_config
+from .errors import InputError
 
 # name -> (module under mrgpd.commands, one-line help)
 SUBCOMMANDS = {
@@ -30,12 +31,7 @@ SUBCOMMANDS = {
 
 
 def _load(module_name: str):
-    try:
-        return importlib.import_module(f"mrgpd.commands.{module_name}")
-    except ModuleNotFoundError as e:
-        if e.name == f"mrgpd.commands.{module_name}":
-            return None
-        raise
+    return importlib.import_module(f"mrgpd.commands.{module_name}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,11 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--config", default=None, help="YAML config file (see configs/default.yaml)")
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                        help="override one config value, e.g. --set candidates.num_samples=200 (repeatable)")
-        module = _load(module_name)
-        if module is not None:
-            module.add_arguments(p)
-        else:
-            p.add_argument("rest", nargs=argparse.REMAINDER)
+        _load(module_name).add_arguments(p)
         p.set_defaults(_module=module_name)
     return parser
 
@@ -69,19 +61,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     module = _load(args._module)
-    if module is None:
-        print(f"mrgpd {args.command}: not built yet", file=sys.stderr)
-        return 2
-    from .config import load_config
-
     try:
         cfg = load_config(args.config, args.overrides)
         return int(module.run(args, cfg) or 0)
     except InputError as e:
         print(f"mrgpd {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    except NotBuiltError as e:
-        print(f"mrgpd {args.command}: not built yet: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

@@ -10,7 +10,3 @@ class InputError(ValueError):
 
     The message is one line and names the culprit (file path and/or field).
     """
-
-
-class NotBuiltError(RuntimeError):
-    """A subcommand or stage that a later issue builds."""

@@ -93,7 +93,6 @@ class GraspService:
     def __init__(self, cfg: Config, pipeline=None) -> None:
         self.cfg = cfg
         self.pipeline = pipeline or GraspPipeline(cfg)
-        self.point_pipeline = None
         self.lock = threading.Lock()
 
     def handle(self, body) -> dict:
