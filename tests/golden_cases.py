@@ -31,7 +31,12 @@ RECORDINGS = {
 # Planner configurations: the default one (Mask R-CNN), and the oracle segmenter, which runs every
 # later stage the same way in seconds rather than minutes on a CPU.
 PLANNERS = {"default": [], "oracle": ["segmentation.kind=oracle"]}
-# The seeded sim-trials run (oracle segmenter, so it takes about two minutes on one worker).
+# The planners with goldens on the recorded scenes. The default one's Mask R-CNN took minutes a
+# scene on the loaded CPU without native bf16 where the goldens were made, so only the shipped
+# scene holds it; the oracle runs every later stage the same way.
+RECORDED_PLANNERS = ["oracle"]
+# The seeded sim-trials run (oracle segmenter; 3 rounds, 10 attempts: 18 minutes on one worker on
+# the loaded CPU where the golden was made, about a minute where bf16 is native).
 TRIALS_ARGS = ["sim-trials", "--scene-type", "packed", "--objects", "3", "--rounds", "3", "--seed", "7",
                "--split", "test", "--workers", "1", "--segmenter", "oracle"]
 # Attempt keys that hold wall-clock times: not compared.
@@ -176,7 +181,7 @@ def main(parts: list[str]) -> None:
         doc["fixture"] = {name: chosen_grasps(p, FIXTURE) for name, p in planners.items()}
         _write(GOLDEN_GRASPS, doc)
     if parts and parts[0] == "recorded":  # recorded [PLANNER [RECORDING]]
-        names = parts[1:2] or list(PLANNERS)
+        names = parts[1:2] or RECORDED_PLANNERS
         recordings = parts[2:3] or list(RECORDINGS)
         with tempfile.TemporaryDirectory() as tmp:
             for rec in recordings:

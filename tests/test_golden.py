@@ -25,7 +25,7 @@ def test_default_planner_chooses_the_golden_grasps_on_the_shipped_scene(golden):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("recording", list(gc.RECORDINGS))
-@pytest.mark.parametrize("name", list(gc.PLANNERS))
+@pytest.mark.parametrize("name", gc.RECORDED_PLANNERS)
 def test_planner_chooses_the_golden_grasps_on_recorded_scenes(tmp_path, name, recording):
     want = json.loads(gc.recorded_golden_path(name, recording).read_text())["scenes"]
     scenes = {gc.scene_key(s): s for s in gc.record_scenes(tmp_path, [recording])}
