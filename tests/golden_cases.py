@@ -36,7 +36,7 @@ PLANNERS = {"default": [], "oracle": ["segmentation.kind=oracle"]}
 # scene holds it; the oracle runs every later stage the same way.
 RECORDED_PLANNERS = ["oracle"]
 # The seeded sim-trials run (oracle segmenter; 3 rounds, 10 attempts: 18 minutes on one worker on
-# the loaded CPU where the golden was made, about a minute where bf16 is native).
+# the loaded CPU without native bf16 where the golden was made).
 TRIALS_ARGS = ["sim-trials", "--scene-type", "packed", "--objects", "3", "--rounds", "3", "--seed", "7",
                "--split", "test", "--workers", "1", "--segmenter", "oracle"]
 # Attempt keys that hold wall-clock times: not compared.
