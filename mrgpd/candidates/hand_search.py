@@ -24,6 +24,7 @@ approach), Z = -(cos t * normal + sin t * binormal), Y = cos t * binormal - sin 
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -215,13 +216,12 @@ def hand_search(frames: LocalFrames, points: np.ndarray, gripper: GripperGeometr
     for start in range(0, len(hf), chunk):  # chunks bound memory; each chunk is fully vectorised
         sel = np.arange(start, min(start + chunk, len(hf)))
         res = _search_chunk(hf.subset(sel), points, tree, radius, gripper, cfg, table_plane, workers)
-        if res is not None:
-            res["sample"] = hf.sample[sel[res["sample"]]]
-            parts.append(res)
+        if len(res):
+            parts.append(dataclasses.replace(res, sample=hf.sample[sel[res.sample]]))
     if not parts:
         return HandSearchResult.empty()
-    cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    return HandSearchResult(cat["poses"], cat["widths"], cat["sample"], cat["orientation"], cat["closing_points"])
+    return HandSearchResult(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                              ("poses", "widths", "sample", "orientation", "closing_points")))
 
 
 def _segments(seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -230,12 +230,26 @@ def _segments(seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return starts, seg[starts]
 
 
-def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_plane, workers):
-    S, O, P = len(frames), frames.angles.shape[1], cfg.num_finger_placements
+@dataclass
+class _HandPoints:
+    """The points one chunk's hypotheses can touch, in hypothesis coordinates, grouped by
+    hypothesis: y (L,) and z (L,) float32, in_slab (L,) |x| within the fingers' half height,
+    seg (L,) the row of each point's hypothesis in `hyp` (H,) (hypothesis id h = angle * S + frame)."""
+
+    y: np.ndarray
+    z: np.ndarray
+    in_slab: np.ndarray
+    seg: np.ndarray
+    hyp: np.ndarray
+
+
+def _crop(frames: HandFrames, points, tree, radius, gripper, cfg, workers) -> _HandPoints | None:
+    """Step 1, crop: the obstacle points within reach of any hand at each frame, turned into
+    each of its hypotheses' coordinates and cut to the hand's box (None: no point)."""
+    S, O = len(frames), frames.angles.shape[1]
     r = cfg.point_radius
     W, ft, fd, pd = gripper.max_width, gripper.finger_thickness, gripper.finger_depth, gripper.palm_depth
-    t0, step = cfg.init_bite, cfg.approach_step
-
+    t0 = cfg.init_bite
     # One neighbour query per sample; a flat sample's two frames share it.
     uniq, first_row, inv = np.unique(frames.sample, return_index=True, return_inverse=True)
     owner_u, idx_u = ball_pairs(tree, frames.origins[first_row], radius, workers)
@@ -270,11 +284,21 @@ def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_
     starts = np.flatnonzero(np.r_[True, hh[1:] != hh[:-1]])
     hyp = hh[starts]                          # (H,) hypothesis ids that have points
     seg = np.repeat(np.arange(len(hyp)), np.diff(np.r_[starts, len(hh)]))
+    return _HandPoints(yy, zz, xs, seg, hyp)
 
-    H = len(hyp)
-    # (P,L) layout: each placement's row is contiguous, so the per-hypothesis reductions
-    # (reduceat along axis 1) run over contiguous memory.
-    cy = np.linspace(-W / 2, W / 2, P + 2)[1:-1].astype(np.float32)  # placements (P,)
+
+def _collision_and_contact(hp: _HandPoints, cy, gripper, cfg):
+    """Steps 2 and 3a, collision and where the push meets a point, per (hypothesis, placement):
+    blocked (H,P), a finger or the palm holds a point with the fingertips at init_bite; contact
+    (H,P) float64, the fingertip depth at which the push first touches a point (inf: none); and
+    |y - placement| (P,L) of the fingers' slab points, which the closing region reuses. One pass
+    over the (placement, point) pairs serves both, as GPD's finger_hand does."""
+    H = len(hp.hyp)
+    P = len(cy)
+    r = cfg.point_radius
+    W, ft, fd, pd = gripper.max_width, gripper.finger_thickness, gripper.finger_depth, gripper.palm_depth
+    t0 = cfg.init_bite
+    yy, zz, xs, seg = hp.y, hp.z, hp.in_slab, hp.seg
     a_in, a_out = np.float32(W / 2 - r), np.float32(W / 2 + ft + r)
     # Hand volume at the start (fingertips at t0) and what the push can run into, per point.
     z_fing0 = (zz >= t0 - fd - r) & (zz <= t0 + r)
@@ -302,58 +326,71 @@ def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_
             ady_slab = ady
         blocked0[:, rows] |= np.logical_or.reduceat(blk, st, axis=1)
         lim[:, rows] = np.minimum(lim[:, rows], np.minimum.reduceat(stop, st, axis=1))
-    blocked0 = blocked0.T
-    lim = lim.T.astype(np.float64)  # (H,P)
+    return blocked0.T, lim.T.astype(np.float64), ady_slab
 
-    s_idx, o_idx = hyp % S, hyp // S
-    R_all = hypothesis_rotations(frames)  # (S,O,3,3)
-    R = R_all[s_idx, o_idx]
-    origins = frames.origins[s_idx]
-    lim = np.minimum(lim, fd)
+
+def _push(blocked, contact, origins, R, cy, table_plane, gripper, cfg):
+    """Step 3b, push: the fingertip depth (H,P) float32 each free placement reaches, in whole
+    approach steps from init_bite, stopped by the first point, the finger length or the table;
+    with `ok` (H,P), free at the start and able to reach init_bite, and `at_table` (H,P), the
+    table (not a point) ended the push."""
+    t0, step, fd = cfg.init_bite, cfg.approach_step, gripper.finger_depth
+    lim = np.minimum(contact, fd)
     lim_table = _table_limit(table_plane, origins, R, np.broadcast_to(cy, lim.shape), cfg, gripper)
     at_table = lim_table < lim  # the table, not a point, ends the push
     lim = np.minimum(lim, lim_table)
-    ok = ~blocked0 & (lim >= t0)
+    ok = ~blocked & (lim >= t0)
     t_fin = np.where(ok, t0 + np.floor((lim - t0) / step + 1e-9) * step, t0).astype(np.float32)
+    return t_fin, ok, at_table
 
+
+def _closing_region(hp: _HandPoints, ady_slab, t_fin, gripper, cfg):
+    """Step 4, closing region: per (hypothesis, placement) (H,P), the points between the fingers
+    once pushed: their count, their y extent (y_lo, y_hi) and the one nearest the palm (z_lo)."""
+    H, P = t_fin.shape
+    r = cfg.point_radius
+    W, fd = gripper.max_width, gripper.finger_depth
+    a_in = np.float32(W / 2 - r)
     n_close = np.zeros((H, P), np.int64)
     y_lo = np.full((H, P), _INF)
     y_hi = np.full((H, P), -_INF)
     z_lo = np.full((H, P), _INF)  # the closing point nearest the palm: how deep the object sits in the hand
+    slab = np.flatnonzero(hp.in_slab)
     if len(slab):
-        st, rows = _segments(seg[slab])
-        ys, zs = yy[slab][None, :], zz[slab][None, :]
-        tf = t_fin.T[:, seg[slab]]  # (P,L) fingertip depth of each point's hypothesis
+        st, rows = _segments(hp.seg[slab])
+        ys, zs = hp.y[slab][None, :], hp.z[slab][None, :]
+        tf = t_fin.T[:, hp.seg[slab]]  # (P,L) fingertip depth of each point's hypothesis
         close = ady_slab < a_in
         close &= zs >= tf - np.float32(fd)
         close &= zs <= tf
-        del tf, ady_slab
+        del tf
         n_close[rows] = np.add.reduceat(close.astype(np.float32), st, axis=1).T.astype(np.int64)
         y_lo[rows] = np.minimum.reduceat(np.where(close, ys, _INF), st, axis=1).T
         y_hi[rows] = np.maximum.reduceat(np.where(close, ys, -_INF), st, axis=1).T
         z_lo[rows] = np.minimum.reduceat(np.where(close, zs, _INF), st, axis=1).T
-        del close
-    ok &= n_close >= cfg.min_points_closing
-    depth_in_hand = t_fin - z_lo
-    ok &= (depth_in_hand >= cfg.min_grasp_depth) | (at_table & (depth_in_hand >= cfg.min_grasp_depth_at_table))
-    if not np.any(ok):
-        return None
+    return n_close, y_lo, y_hi, z_lo
 
-    # One placement per hypothesis: the feasible one best centred on its closing points.
+
+def _pick(ok, y_lo, y_hi, cy):
+    """Step 5, pick: one placement per hypothesis, the feasible one best centred on its closing
+    points. Returns the hypothesis rows that have one and, for them, the placement index and the
+    closing points' mid y."""
     mid = (y_lo + y_hi) / 2
     off = np.where(ok, np.abs(mid - cy[None, :]), np.inf)
     best = np.argmin(off, axis=1)
-    has = np.isfinite(off[np.arange(len(hyp)), best])
+    has = np.isfinite(off[np.arange(len(ok)), best])
     rows = np.flatnonzero(has)
     best = best[rows]
-    c_best = cy[best].astype(np.float64)
-    t_best = t_fin[rows, best].astype(np.float64)
-    mid_best = mid[rows, best].astype(np.float64)
-    width = np.clip((y_hi - y_lo)[rows, best].astype(np.float64), gripper.min_width, W)
-    n_best = n_close[rows, best]
+    return rows, best, mid[rows, best].astype(np.float64)
 
-    # Re-centre on the closing points where fingers, palm and table allow it.
-    sub = np.full(len(hyp), -1)
+
+def _recentre(hp: _HandPoints, rows, mid_best, t_best, c_best, origins, R, table_plane, gripper, cfg):
+    """Step 6, re-centre: (M,) the hand's y in its hypothesis frame, moved onto the closing
+    points' middle where fingers, palm and table stay free there, else its placement's."""
+    r = cfg.point_radius
+    W, ft, fd, pd = gripper.max_width, gripper.finger_thickness, gripper.finger_depth, gripper.palm_depth
+    yy, zz, xs, seg = hp.y, hp.z, hp.in_slab, hp.seg
+    sub = np.full(len(hp.hyp), -1)
     sub[rows] = np.arange(len(rows))
     pick = sub[seg] >= 0
     ps = sub[seg[pick]]
@@ -362,14 +399,47 @@ def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_
     hit = (((ady_c >= W / 2 - r) & (ady_c <= W / 2 + ft + r) & xs[pick] & (zc >= tc - fd - r) & (zc <= tc + r))
            | ((ady_c <= W / 2 + ft + r) & (zc >= tc - fd - pd - r) & (zc <= tc - fd + r)))
     moved_hit = np.bincount(ps, weights=hit, minlength=len(rows)) > 0
-    table_ok = _table_limit(table_plane, origins[rows], R[rows], mid_best[:, None], cfg, gripper)[:, 0] >= t_best
+    table_ok = _table_limit(table_plane, origins, R, mid_best[:, None], cfg, gripper)[:, 0] >= t_best
     recentre = ~moved_hit & table_ok
-    y_c = np.where(recentre, mid_best, c_best)
+    return np.where(recentre, mid_best, c_best)
+
+
+def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_plane, workers
+                  ) -> HandSearchResult:
+    """GPD's hand search on one chunk of frames, step by step (crop, collision, push, closing
+    region, pick, re-centre); `sample` indexes the chunk's frames."""
+    S, P = len(frames), cfg.num_finger_placements
+    W, fd = gripper.max_width, gripper.finger_depth
+    hp = _crop(frames, points, tree, radius, gripper, cfg, workers)
+    if hp is None:
+        return HandSearchResult.empty()
+    # (P,L) layout: each placement's row is contiguous, so the per-hypothesis reductions
+    # (reduceat along axis 1) run over contiguous memory.
+    cy = np.linspace(-W / 2, W / 2, P + 2)[1:-1].astype(np.float32)  # placements (P,)
+    blocked, contact, ady_slab = _collision_and_contact(hp, cy, gripper, cfg)
+
+    s_idx, o_idx = hp.hyp % S, hp.hyp // S
+    R = hypothesis_rotations(frames)[s_idx, o_idx]  # (H,3,3)
+    origins = frames.origins[s_idx]
+    t_fin, ok, at_table = _push(blocked, contact, origins, R, cy, table_plane, gripper, cfg)
+
+    n_close, y_lo, y_hi, z_lo = _closing_region(hp, ady_slab, t_fin, gripper, cfg)
+    del ady_slab
+    ok &= n_close >= cfg.min_points_closing
+    depth_in_hand = t_fin - z_lo
+    ok &= (depth_in_hand >= cfg.min_grasp_depth) | (at_table & (depth_in_hand >= cfg.min_grasp_depth_at_table))
+    if not np.any(ok):
+        return HandSearchResult.empty()
+
+    rows, best, mid_best = _pick(ok, y_lo, y_hi, cy)
+    c_best = cy[best].astype(np.float64)
+    t_best = t_fin[rows, best].astype(np.float64)
+    width = np.clip((y_hi - y_lo)[rows, best].astype(np.float64), gripper.min_width, W)
+    y_c = _recentre(hp, rows, mid_best, t_best, c_best, origins[rows], R[rows], table_plane, gripper, cfg)
 
     Rr = R[rows]
     T = np.zeros((len(rows), 4, 4))
     T[:, :3, :3] = Rr
     T[:, :3, 3] = origins[rows] + Rr[:, :, 1] * y_c[:, None] + Rr[:, :, 2] * (t_best - fd / 2)[:, None]
     T[:, 3, 3] = 1.0
-    return {"poses": T, "widths": width, "sample": s_idx[rows], "orientation": o_idx[rows],
-            "closing_points": n_best.astype(np.int64)}
+    return HandSearchResult(T, width, s_idx[rows], o_idx[rows], n_close[rows, best].astype(np.int64))
