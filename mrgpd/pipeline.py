@@ -19,7 +19,8 @@ from .errors import InputError
 from .geometry import invert
 from .gripper import GripperGeometry
 from .perception import object_clouds, points_to_cloud, scene_cloud
-from .segmentation.geometric import add_unexplained_clusters
+from .screening import assign_nearest_object, label_points, screen_candidates, select_best_per_target
+from .segmentation.geometric import add_unexplained_clusters, cluster_cloud
 from .types import GraspSet, InstanceMasks, ObjectCloud, RGBDFrame
 
 
@@ -153,8 +154,6 @@ class GraspPipeline:
         `approach_viewpoint` limits approach directions to a cone around the line of sight and is
         where range errors run along (None: any approach, no depth-tolerance check). Returns (best,
         its depth-tolerant flags, candidates, {"table_plane", "num_samples"})."""
-        from .screening import assign_nearest_object, label_points, screen_candidates, select_best_per_target
-
         cfg = self.cfg
         counts: dict = {}
         with timer("candidates"):
@@ -228,8 +227,6 @@ class GraspPipeline:
                   seed: int | None = None) -> PipelineResult:
         """Grasps for a point cloud in the camera frame (camera at the origin), without Mask R-CNN:
         objects come from the geometric segmenter (table plane + Euclidean clusters)."""
-        from .segmentation.geometric import cluster_cloud
-
         if target is not None:
             raise InputError("target: a point cloud has no classes; --target needs an RGB-D scene")
         timer = StageTimer()

@@ -28,7 +28,7 @@ def mesh_in_world(info: ObjectInfo):
     """The object's mesh (trimesh), scaled to metres and placed at T_world_object."""
     import trimesh  # here: only judging on true meshes needs it
 
-    from ..sim.objects import resolve_mesh
+    from ..sim.objects import resolve_mesh  # here: importing mrgpd.sim loads PyBullet
 
     path = resolve_mesh(info.mesh)
     if not path.exists():

@@ -15,6 +15,7 @@ segmenter and future planners all run through the same loop.
 from __future__ import annotations
 
 import copy
+import multiprocessing as mp
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -178,8 +179,6 @@ def run_trials(cfg: Config, spec: TrialSpec, rounds: int, seed: int, make_plan: 
             if progress:
                 progress(results[job[0]])
     else:
-        import multiprocessing as mp
-
         threads = max(1, cfg.runtime.threads // workers)
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
                                  initargs=(cfg, spec, threads, make_plan)) as ex:
