@@ -1,4 +1,4 @@
-"""Recorded RGB-D scenes (CONTRACTS section 2) and .pcd/.ply point clouds.
+"""Recorded RGB-D scenes (docs/FORMATS.md, "Recorded scene") and .pcd/.ply point clouds.
 
 Every reader validates what it reads and raises `InputError` with the file
 and field at fault: a missing file, an 8-bit or all-zero depth PNG,
@@ -271,7 +271,7 @@ def decode_png(data: bytes, source: str, max_pixels: int | None = None) -> np.nd
 
 
 def read_scene(path: str | Path, max_pixels: int | None = None) -> RGBDFrame:
-    """Read a recorded scene folder (CONTRACTS section 2) into an `RGBDFrame`.
+    """Read a recorded scene folder (docs/FORMATS.md) into an `RGBDFrame`.
 
     Each image may hold at most `max_pixels` pixels (default runtime.max_image_pixels), checked
     from its PNG header before it is decoded."""
@@ -314,7 +314,7 @@ def _encode_png(img: np.ndarray, path: Path) -> bytes:
 
 
 def write_scene(path: str | Path, frame: RGBDFrame, depth_scale: float = 1000.0) -> Path:
-    """Write `frame` as a scene folder (CONTRACTS section 2); each file written atomically."""
+    """Write `frame` as a scene folder (docs/FORMATS.md); each file written atomically."""
     root = Path(path)
     root.mkdir(parents=True, exist_ok=True)
     if frame.color.shape[:2] != frame.depth_m.shape:

@@ -101,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     from sensor_msgs.msg import CameraInfo, Image
     from tf2_ros import Buffer, TransformListener
 
-    from .commands.common import output_document, parse_targets
+    from .commands.common import parse_targets
+    from .results import output_document
     from .config import load_config
     from .formats import resolve_output
     from .pipeline import GraspPipeline

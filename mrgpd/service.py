@@ -1,4 +1,4 @@
-"""The planner service (CONTRACTS section 6): HTTP on loopback, OpenAPI at /openapi.json.
+"""The planner service (docs/FORMATS.md, "Planner service"): HTTP on loopback, OpenAPI at /openapi.json.
 
 `POST /v1/grasps` takes a recorded scene's content (base64 colour PNG, base64 depth PNG,
 the camera.json object) or a point cloud (`points`, camera frame, metres), an optional
@@ -22,11 +22,13 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 
+from . import io
 from .config import Config
 from .errors import InputError
 from .formats import FORMATS
-from .gripper import POSE_KINDS
 from .geometry import rigid_transform
+from .gripper import POSE_KINDS
+from .pipeline import GraspPipeline
 
 MAX_BODY_BYTES = 32 * 1024 * 1024
 MAX_POINTS = 2_000_000
@@ -45,7 +47,7 @@ OPENAPI = {
             "summary": "grasps for one scene (best per target object unless all=true)",
             "requestBody": {"required": True, "content": {"application/json": {"schema": {
                 "$ref": "#/components/schemas/GraspRequest"}}}},
-            "responses": {"200": {"description": "the detect JSON (CONTRACTS section 5)",
+            "responses": {"200": {"description": "the detect JSON (docs/FORMATS.md)",
                                   "content": {"application/json": {"schema": {
                                       "$ref": "#/components/schemas/DetectResult"}}}},
                           "400": {"description": "malformed request"},
@@ -107,15 +109,11 @@ class GraspService:
     """Holds the pipeline (models loaded once) and answers parsed requests."""
 
     def __init__(self, cfg: Config, pipeline=None) -> None:
-        from .pipeline import GraspPipeline
-
         self.cfg = cfg
         self.pipeline = pipeline or GraspPipeline(cfg)
-        self.point_pipeline = None
         self.lock = threading.Lock()
 
     def handle(self, body) -> dict:
-        from . import io
         if not isinstance(body, dict):
             raise RequestError(422, "body: expected a JSON object")
         from . import formats
@@ -188,7 +186,7 @@ class GraspService:
 
 
     def _document(self, result, T_world_camera, frame_out: str, all_grasps: bool, fmt: str, pose: str) -> dict:
-        from .commands.common import output_document
+        from .results import output_document
 
         doc = output_document(result, T_world_camera, frame_out, all_grasps, fmt, pose, self.pipeline.gripper,
                               self.cfg)

@@ -8,8 +8,8 @@ import pytest
 from mrgpd import io
 from mrgpd.cli import main
 from mrgpd.config import load_config
-from mrgpd.eval.ground_truth import SurfaceSamples, scene_ground_truth
-from mrgpd.eval.offline import GraspJudge
+from mrgpd.eval.ground_truth import GraspJudge, SurfaceSamples, scene_ground_truth
+from mrgpd.eval.offline import average_precision
 from mrgpd.geometry import make_transform
 from mrgpd.gripper import GripperGeometry
 from mrgpd.types import GraspSet
@@ -22,10 +22,10 @@ def test_judge_on_true_geometry():
     frame = io.read_scene(FIXTURE)
     cfg = load_config()
     gripper = GripperGeometry.load("panda")
-    judge = GraspJudge(scene_ground_truth(frame.objects, np.random.default_rng(0)), gripper, cfg)
+    judge = GraspJudge.of_scene(scene_ground_truth(frame.objects, np.random.default_rng(0)), gripper, cfg)
     bottle = next(o for o in frame.objects if o.label == "bottle")
     top = bottle.T_world_object[:3, 3].copy()
-    pts = judge.object_points[np.linalg.norm(judge.object_points[:, :2] - top[:2], axis=1) < 0.05]
+    pts = judge.points[np.linalg.norm(judge.points[:, :2] - top[:2], axis=1) < 0.05]
     z_top = pts[:, 2].max()
     grasps = GraspSet(np.stack([
         make_transform(R_DOWN, [top[0], top[1], z_top - 0.02]),     # down over the bottle's neck
@@ -68,7 +68,7 @@ def test_grasp_ap_and_top1_on_a_handmade_ranking():
     for k = 1..50 (missing grasps are failures), averaged over k, then over mu."""
     cfg = load_config()
     gripper = GripperGeometry.load("panda")
-    judge = GraspJudge(block_and_wedge(), gripper, cfg)
+    judge = GraspJudge.of_scene(block_and_wedge(), gripper, cfg)
     # Top-down, closing along y, fingertips at z = 1.5 cm, palm above the 6 cm tops.
     wedge = make_transform(R_DOWN, [0.15, 0.0, 0.04])    # contacts lean 25 deg off the pad: mu >= tan 25 (0.47)
     through_table = make_transform(R_DOWN, [0.0, 0.0, 0.01])  # antipodal on the block, fingertips 1.5 cm under the table
@@ -89,10 +89,10 @@ def test_grasp_ap_and_top1_on_a_handmade_ranking():
     precision_low = np.mean(np.cumsum(hits_mu_low) / k)     # (sum_{k>=3} 1/k) / 50
     expected = (4 * precision_high + 2 * precision_low) / 6
     assert precision_high == pytest.approx((1 + 1 / 2 + 2 / 3 + sum(2 / j for j in range(4, 51))) / 50)
-    assert judge.average_precision(ranked) == pytest.approx(expected, rel=1e-12)
+    assert average_precision(judge, ranked) == pytest.approx(expected, rel=1e-12)
     # The block alone: a hit at k = 1 for every mu, the harmonic number H_50 / 50.
-    assert judge.average_precision(ranked[2:3]) == pytest.approx(sum(1 / j for j in range(1, 51)) / 50)
-    assert judge.average_precision(GraspSet.empty()) == 0.0
+    assert average_precision(judge, ranked[2:3]) == pytest.approx(sum(1 / j for j in range(1, 51)) / 50)
+    assert average_precision(judge, GraspSet.empty()) == 0.0
     # Top-1 (evaluate's top1_success): the best-ranked grasp alone decides.
     assert not judge.success(ranked[:1])[0] and judge.success(ranked[2:][:1])[0]
 
@@ -113,7 +113,7 @@ def test_evaluate_command_json(tmp_path):
     cfg = load_config(None, ["segmentation.kind=oracle", "scoring.kind=antipodal", "candidates.num_samples=120"])
     frame = io.read_scene(FIXTURE)
     result = GraspPipeline(cfg).run(frame)
-    judge = GraspJudge(scene_ground_truth(frame.objects, np.random.default_rng(0)), GripperGeometry.load("panda"), cfg)
+    judge = GraspJudge.of_scene(scene_ground_truth(frame.objects, np.random.default_rng(0)), GripperGeometry.load("panda"), cfg)
     top = result.candidates[:50]
     free = judge.collision_free(top)
     precisions = []

@@ -1,7 +1,7 @@
 # Franka Hand (Panda), today's default: stroke 0.080 m (each finger 0.040 m, franka_description
 # finger joint limit 0.04), continuous grip force 70 N (Franka datasheet). The one geometry
 # file that both the simulator (mrgpd.sim.hand) and the grasp sampler (mrgpd.candidates) read.
-# Grasp frame (CONTRACTS section 3): z = approach, y = closing direction,
+# Grasp frame (docs/FORMATS.md): z = approach, y = closing direction,
 # x = y cross z, origin = centre of the closing region.
 name: panda
 max_width: 0.080          # m, largest opening between the finger pads

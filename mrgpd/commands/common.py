@@ -1,11 +1,9 @@
-"""Pieces the subcommands share: JSON output, the detect result document, target parsing."""
+"""Pieces the subcommands share: JSON output, side-file names, target parsing, stage flags."""
 from __future__ import annotations
 
 import json
 import os
 from pathlib import Path
-
-import numpy as np
 
 from ..config import Config
 from ..errors import InputError
@@ -114,7 +112,7 @@ class OutputLock:
 
 
 def sidecar_path(json_out: str | Path, suffix: str) -> Path:
-    """CONTRACTS' `OUT<suffix>` beside a JSON result: r.json -> r<suffix> (e.g. r.attempts.jsonl)."""
+    """A side file beside a JSON result (docs/FORMATS.md): r.json -> r<suffix> (e.g. r.attempts.jsonl)."""
     p = Path(json_out)
     return p.with_name((p.stem if p.suffix == ".json" else p.name) + suffix)
 
@@ -123,72 +121,27 @@ def write_json(path: str | Path, doc: dict) -> Path:
     """Write JSON atomically (a reader never sees half a file)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    from ..io import atomic_write_bytes
+    from ..io import atomic_write_bytes  # here: mrgpd.io loads OpenCV, which `mrgpd --help` does not need
 
     atomic_write_bytes(p, json.dumps(doc, indent=1).encode())
     return p
 
 
-def detect_document(result, T_world_camera: np.ndarray, frame_out: str, all_grasps: bool, pose: str = "grasp",
-                    gripper=None) -> dict:
-    """The `detect` JSON of CONTRACTS section 5 from a PipelineResult; `pose` names the hand frame
-    the grasps' position and quaternion are of (mrgpd.gripper.POSE_KINDS; `gripper` places it)."""
-    grasps = _output_grasps(result, T_world_camera, frame_out, all_grasps)
-    if pose != "grasp":
-        grasps = GraspSet(grasps.poses_as(pose, gripper), grasps.widths, grasps.scores, grasps.instance_ids,
-                          grasps.frame)
-    doc = _document_head(result, T_world_camera, frame_out)
-    doc["pose"] = pose
-    doc["grasps"] = grasps.to_json_list(result.labels())
-    return doc
-
-
-def _output_grasps(result, T_world_camera: np.ndarray, frame_out: str, all_grasps: bool) -> GraspSet:
-    from ..geometry import invert
-
-    grasps = result.candidates if all_grasps else result.grasps
-    if frame_out == "camera":
-        grasps = grasps.transformed(invert(T_world_camera), "camera")
-    return grasps
-
-
-def _document_head(result, T_world_camera: np.ndarray, frame_out: str) -> dict:
-    timing = {k: float(result.timing_s.get(k, 0.0)) for k in
-              ("segmentation", "cloud", "candidates", "descriptors", "scoring", "screening", "total")}
-    return {
-        "frame": frame_out,
-        "T_world_camera": np.asarray(T_world_camera).tolist(),
-        "timing_s": timing,
-        "objects": [{"instance_id": int(o.instance_id), "label": o.label, "score": float(o.score),
-                     "num_points": len(o)} for o in result.objects],
-    }
-
-
-def output_document(result, T_world_camera: np.ndarray, frame_out: str, all_grasps: bool, fmt: str, pose: str,
-                    gripper, cfg: Config) -> dict | np.ndarray:
-    """A PipelineResult in output format `fmt` (mrgpd.formats.FORMATS): the detect JSON (mrgpd),
-    a JSON with moveit_msgs/Grasp-shaped or GraspConfig-shaped `grasps` (moveit, gpd), or the
-    (N,17) graspnet array. `pose` and `frame_out` as mrgpd.formats.resolve_output gives them."""
-    from .. import formats
-    from ..geometry import invert
-
-    if fmt == "mrgpd":
-        return detect_document(result, T_world_camera, frame_out, all_grasps, pose, gripper)
-    grasps = _output_grasps(result, T_world_camera, frame_out, all_grasps)
-    if fmt == "graspnet":
-        return formats.to_graspnet(grasps, gripper)
-    doc = _document_head(result, T_world_camera, frame_out)
-    doc.update(format=fmt, pose=pose)
-    T_out_world = invert(T_world_camera) if frame_out == "camera" else np.eye(4)
-    if fmt == "moveit":
-        doc["grasps"] = formats.to_moveit(grasps, gripper, pose, T_out_world[:3, 2], cfg.candidates.approach_distance,
-                                          cfg.sim.lift_height, cfg.sim.lift_vertical_above_deg)
-    else:
-        world = result.candidates if all_grasps else result.grasps
-        samples = formats.nearest_object_points(world, result.objects) @ T_out_world[:3, :3].T + T_out_world[:3, 3]
-        doc["grasps"] = formats.to_gpd(grasps, gripper, samples)
-    return doc
-
-
 def config_dict(cfg: Config) -> dict:
     return cfg.to_dict()
+
+
+def plan_of(result):
+    """A PipelineResult as the trial loop's `Plan` (mrgpd.eval.trials)."""
+    from ..eval.trials import Plan  # here: the trial loop loads PyBullet, which most subcommands do not need
+
+    return Plan(result.grasps, result.grasps_depth_tolerant, result.labels(), result.timing_s)
+
+
+def pipeline_plan(cfg: Config, target=None):
+    """The trial loop's planner factory (eval.trials.PlannerFactory): a GraspPipeline built from
+    `cfg`, planning for `target`. Module-level, so that spawned trial workers can import it."""
+    from ..pipeline import GraspPipeline
+
+    pipeline = GraspPipeline(cfg)
+    return lambda frame: plan_of(pipeline.run(frame, target))

@@ -10,7 +10,8 @@ import numpy as np
 from ..errors import InputError
 from ..formats import FORMATS
 from ..gripper import POSE_KINDS
-from .common import (add_pipeline_arguments, apply_pipeline_arguments, check_output_path, output_document,
+from ..results import output_document
+from .common import (add_pipeline_arguments, apply_pipeline_arguments, check_output_path,
                      parse_targets, write_json)
 
 

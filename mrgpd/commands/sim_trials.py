@@ -1,4 +1,4 @@
-"""`mrgpd sim-trials`: the clutter-removal benchmark in PyBullet (CONTRACTS sections 4, 5).
+"""`mrgpd sim-trials`: the clutter-removal benchmark in PyBullet (docs/FORMATS.md).
 
 Each finished round's attempts are appended to `OUT.attempts.jsonl` (flushed and fsync'ed) as
 it finishes; the summary `OUT` is written atomically from that file at the end. A killed run
@@ -12,7 +12,7 @@ from pathlib import Path
 from ..errors import InputError
 from ..progress import progress_bar
 from .common import (OutputLock, add_pipeline_arguments, apply_pipeline_arguments, check_output_path,
-                     parse_targets, sidecar_path, write_json)
+                     parse_targets, pipeline_plan, sidecar_path, write_json)
 from .record import MAX_OBJECTS
 
 
@@ -103,7 +103,7 @@ def run(args, cfg) -> int:
             atomic_write_bytes(params_path, json.dumps(params, indent=1).encode())
             done = set(log.rounds)
             bar = progress_bar(args.rounds, "rounds", "round", initial=len(done))
-            run_trials(cfg, spec, args.rounds, args.seed, args.workers, progress=lambda _: bar.update(1),
+            run_trials(cfg, spec, args.rounds, args.seed, pipeline_plan, args.workers, progress=lambda _: bar.update(1),
                        skip_rounds=done, on_round=log.append_round, backend=args.backend,
                        address=args.address)
             bar.close()

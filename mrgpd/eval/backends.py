@@ -29,13 +29,11 @@ from ..errors import InputError
 class RoundWorker:
     """One Ray actor's state: the planner, built once, and the round loop."""
 
-    def __init__(self, cfg: Config, spec, threads: int) -> None:
-        from .trials import _pipeline_planner
-
+    def __init__(self, cfg: Config, spec, threads: int, make_plan) -> None:
         self.cfg = copy.deepcopy(cfg)
         self.cfg.runtime.threads = max(1, int(threads))  # this actor's share; the pipeline applies it
         self.spec = spec
-        self.planner = _pipeline_planner(self.cfg, spec.target)
+        self.planner = make_plan(self.cfg, spec.target)
 
     def run(self, round_index: int, seed: int) -> tuple[int, list[dict]]:
         from .trials import run_round
@@ -134,16 +132,17 @@ def _drain(ray, actors: list, jobs: list, submit) -> Iterator:
 
 
 def ray_round_results(cfg: Config, spec, jobs: list[tuple[int, int]], workers: int,
-                      address: str | None = None) -> Iterator[tuple[int, list[dict]]]:
+                      address: str | None, make_plan) -> Iterator[tuple[int, list[dict]]]:
     """(round_index, attempts) of every (round_index, seed) job, in the order the rounds finish,
-    from `workers` actors of cfg.runtime.threads // workers threads each (see ray_session)."""
+    from `workers` actors of cfg.runtime.threads // workers threads each (see ray_session), each
+    planning with `make_plan(cfg, spec.target)` (a module-level function: trials.PlannerFactory)."""
     if workers < 1:
         raise InputError(f"--workers {workers}: must be at least 1")
     threads = max(1, cfg.runtime.threads // workers)
     with ray_session(address, workers * threads) as ray:
         cfg_ref, spec_ref = ray.put(cfg), ray.put(spec)   # once, for every actor
         actor = ray.remote(num_cpus=threads)(RoundWorker)
-        actors = [actor.remote(cfg_ref, spec_ref, threads) for _ in range(min(workers, len(jobs)))]
+        actors = [actor.remote(cfg_ref, spec_ref, threads, make_plan) for _ in range(min(workers, len(jobs)))]
         yield from _drain(ray, actors, jobs, lambda a, job: a.run.remote(*job))
 
 
