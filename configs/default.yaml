@@ -63,6 +63,7 @@ perception:
   normal_max_nn: 30
   min_object_points: 30
   table_height: null
+  workspace: null
 candidates:
   num_samples: 500
   num_orientations: 8
@@ -122,6 +123,7 @@ segmentation:
   mask_head_channels: 256
   mask_head_layers: 4
   plane_distance: 0.005
+  plane_min_fraction: 0.1
   cluster_eps: 0.01
   cluster_voxel: 0.003
   cluster_density: 5

@@ -105,6 +105,26 @@ class PerceptionConfig:
     # that the table it shows lies there, which undoes a whole-image depth scale error (the
     # benchmark's Gamma noise). None: off, depth is taken as measured.
     table_height: float | None = None
+    # The target box [xmin, ymin, zmin, xmax, ymax, zmax] (m, world frame): points outside it stay
+    # obstacles but are never grasped (a robot's fingers or a bin's rim in view). None: no box.
+    workspace: list | None = None
+
+
+def parse_workspace(value, where: str) -> list[float] | None:
+    """A workspace box [xmin, ymin, zmin, xmax, ymax, zmax] (6 finite numbers, min < max), or None."""
+    if value is None:
+        return None
+    if isinstance(value, str):
+        value = [v for v in value.replace(" ", "").split(",") if v]
+    try:
+        box = [float(v) for v in value]
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: expected xmin,ymin,zmin,xmax,ymax,zmax (numbers), got {value!r}") from None
+    if len(box) != 6 or not all(abs(v) < float("inf") for v in box):
+        raise InputError(f"{where}: expected 6 finite numbers xmin,ymin,zmin,xmax,ymax,zmax, got {value!r}")
+    if not all(box[i] < box[i + 3] for i in range(3)):
+        raise InputError(f"{where}: each min must be below its max, got {box}")
+    return box
 
 
 @dataclass
@@ -198,6 +218,7 @@ class SegmentationConfig:
     mask_head_layers: int = 4
     # geometric segmenter (table plane + Euclidean clustering)
     plane_distance: float = 0.005     # m, RANSAC inlier distance of the table plane
+    plane_min_fraction: float = 0.1   # the support plane must hold this fraction of the points
     cluster_eps: float = 0.01         # m, DBSCAN neighbourhood radius
     cluster_voxel: float = 0.003      # m, points are clustered as voxel centroids of this size
     cluster_density: int = 5          # DBSCAN min_points (voxels within cluster_eps)

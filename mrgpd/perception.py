@@ -212,20 +212,23 @@ def depth_scale_from_table(points_world: np.ndarray, camera_world: np.ndarray, t
 
     A depth scale error moves every point along its ray from the camera: p_measured = c +
     g (p_true - c), so a table point gives g = (z_measured - c_z) / (table_height - c_z).
-    The table is the horizontal plane (RANSAC) among the points near that height; g is the
-    median over its inliers. Factors outside TABLE_SCALE_LIMITS are refused (returns 1.0).
+    The table is the support plane (`support_plane.find_support_plane`, up = world +z, only the
+    points near that height); g is the median over its inliers. Factors outside
+    TABLE_SCALE_LIMITS are refused (returns 1.0).
     """
+    from .support_plane import find_support_plane
+
     c_z = float(camera_world[2])
     if abs(table_height - c_z) < 1e-3:
         return 1.0
     near = points_world[np.abs(points_world[:, 2] - table_height) < TABLE_SCALE_BAND]
     if len(near) < 100:
         return 1.0
-    fit = fit_plane_ransac(near, distance, np.random.default_rng(TABLE_SCALE_SEED), iterations=100,
-                           eval_points=2000, up=np.array([0.0, 0.0, 1.0]), max_tilt_deg=10.0)
-    if fit is None:
+    support = find_support_plane(near, np.random.default_rng(TABLE_SCALE_SEED), distance, 0.2,
+                                 camera_world, np.array([0.0, 0.0, 1.0]))
+    if not support.found:
         return 1.0
-    inliers = near[fit[1]]
+    inliers = near[support.inliers]
     g = float(np.median((inliers[:, 2] - c_z) / (table_height - c_z)))
     lo, hi = TABLE_SCALE_LIMITS
     return g if lo <= g <= hi else 1.0

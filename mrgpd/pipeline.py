@@ -17,8 +17,9 @@ from .config import Config, load_config
 from .errors import InputError
 from .geometry import invert
 from .gripper import GripperGeometry
-from .perception import object_clouds, points_to_cloud, scene_cloud
+from .perception import crop_workspace, object_clouds, points_to_cloud, scene_cloud
 from .segmentation.geometric import add_unexplained_clusters
+from .support_plane import SupportPlane
 from .types import GraspSet, InstanceMasks, ObjectCloud, RGBDFrame
 
 STAGES = ("segmentation", "cloud", "candidates", "descriptors", "scoring", "screening")
@@ -34,7 +35,8 @@ class PipelineResult:
     objects: the object clouds the grasps are for.  masks: the segmentation (None for
     point-cloud input): the segmenter's masks, then the last `num_unexplained` ones, clusters
     that no mask explained (segmentation.geometric.add_unexplained_clusters; made in the
-    "cloud" stage).  timing_s: seconds per stage + total.
+    "cloud" stage).  timing_s: seconds per stage + total.  support: the scene's support plane
+    (mrgpd.support_plane, world frame), the one every stage used; None with table removal off.
     """
 
     grasps: GraspSet
@@ -45,6 +47,7 @@ class PipelineResult:
     timing_s: dict = field(default_factory=dict)
     grasps_depth_tolerant: np.ndarray | None = None
     num_unexplained: int = 0
+    support: SupportPlane | None = None
 
     def segmenter_masks(self) -> InstanceMasks | None:
         """The segmenter's own masks, without the unexplained clusters added after it."""
@@ -70,11 +73,13 @@ class GraspPipeline:
 
     def __init__(self, cfg: Config, segmenter=None, scorer=None, gripper: GripperGeometry | None = None) -> None:
         from .candidates import scene_candidates, seeded_scene_geometry, tolerant_among_best
+        from .config import parse_workspace
         from .descriptors.grasp_images import grasp_images_for
 
         import torch
 
         self.cfg = cfg
+        parse_workspace(cfg.perception.workspace, "perception.workspace")  # a bad box fails before any work
         torch.set_num_threads(max(1, cfg.runtime.threads))  # runtime.threads, for every user of the pipeline
         self.gripper = gripper or GripperGeometry.load(cfg.sim.gripper)
         if scorer is None:
@@ -114,19 +119,25 @@ class GraspPipeline:
 
     def _grasp_objects(self, scene: ObjectCloud, objects: list[ObjectCloud], masks: InstanceMasks | None,
                        timing: dict, seed: int, camera_world: np.ndarray,
-                       approach_viewpoint: np.ndarray | None) -> tuple[GraspSet, np.ndarray, GraspSet]:
+                       approach_viewpoint: np.ndarray | None, support: SupportPlane | None = None,
+                       up: np.ndarray | None = None) -> tuple[GraspSet, np.ndarray, GraspSet, SupportPlane | None]:
         """Candidates on each object, screening (or nearest-object assignment), images and scores
         of the survivors, then the best per target, depth-tolerant ones first. `camera_world` (3,)
         is where the view was taken from (occlusion channels); `approach_viewpoint` limits approach
         directions to a cone around the line of sight and is where range errors run along (None:
-        any approach, no depth-tolerance check). Returns (best, its depth-tolerant flags, candidates)."""
+        any approach, no depth-tolerance check). `support`: the scene's support plane (None: found
+        here, with `up`). Grasps centred outside cfg.perception.workspace are dropped.
+        Returns (best, its depth-tolerant flags, candidates, the support plane used)."""
         from .screening import assign_nearest_object, label_points, screen_candidates, select_best_per_target
 
         cfg = self.cfg
         t = time.perf_counter()
-        geometry = self._scene_geometry(scene.points, cfg.candidates, seed, approach_viewpoint)
+        geometry = self._scene_geometry(scene.points, cfg.candidates, seed, approach_viewpoint, support=support, up=up)
         cands = self._candidates(objects, scene.points, self.gripper, cfg.candidates, seed, approach_viewpoint,
                                  threads=cfg.runtime.threads, frame=scene.frame, scene=geometry)
+        if cfg.perception.workspace is not None and scene.frame == "world":
+            box = np.asarray(cfg.perception.workspace, dtype=np.float64)
+            cands = cands[crop_workspace(cands.poses[:, :3, 3], box[:3], box[3:])]
         timing["candidates"] = time.perf_counter() - t
 
         # Screening first: it needs no scores, and the candidates it drops need no images.
@@ -158,10 +169,12 @@ class GraspPipeline:
                                   threads=cfg.runtime.threads)
         best, best_tolerant = select_best_per_target(cands, prefer=tolerant)  # the best survivor per target
         timing["screening"] += time.perf_counter() - t
-        return best, best_tolerant, cands.sorted_by_score()
+        return best, best_tolerant, cands.sorted_by_score(), geometry.support
 
-    def run(self, frame: RGBDFrame, target=None, seed: int | None = None) -> PipelineResult:
-        """Grasps for an RGB-D frame (world frame). `target`: a class name or an ordered list of them."""
+    def run(self, frame: RGBDFrame, target=None, seed: int | None = None,
+            exclude: np.ndarray | None = None) -> PipelineResult:
+        """Grasps for an RGB-D frame (world frame). `target`: a class name or an ordered list of them.
+        `exclude`: (H,W) bool, pixels that are never targets (they stay obstacles)."""
         self._check_target(target)
         timing: dict = {}
         t0 = time.perf_counter()
@@ -181,17 +194,21 @@ class GraspPipeline:
             scene = scene_cloud(frame, self.cfg.perception)
         seed = self.cfg.candidates.seed if seed is None else seed
         num_found = len(masks)
-        if self.cfg.segmentation.unexplained_clusters and self.cfg.segmentation.kind != "geometric":
-            masks = add_unexplained_clusters(masks, scene, self.cfg.segmentation, frame.shape, seed)
-        objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
-        timing["cloud"] = time.perf_counter() - t
         camera_world = np.asarray(frame.T_world_camera)[:3, 3]
-        best, tolerant, cands = self._grasp_objects(scene, objects, masks, timing, seed, camera_world, camera_world)
+        support = scene_support(scene.points, self.cfg, seed, camera_world)
+        if self.cfg.segmentation.unexplained_clusters and self.cfg.segmentation.kind != "geometric":
+            masks = add_unexplained_clusters(masks, scene, self.cfg.segmentation, frame.shape, seed, support)
+        objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
+        objects = restrict_targets(objects, self.cfg.perception.workspace, exclude, frame.shape,
+                                   self.cfg.perception.min_object_points)
+        timing["cloud"] = time.perf_counter() - t
+        best, tolerant, cands, support = self._grasp_objects(scene, objects, masks, timing, seed, camera_world,
+                                                             camera_world, support, UP_WORLD)
         if target is not None and not isinstance(target, str):
             order = _order_by_targets(best, tolerant, objects, list(target))
             best, tolerant = best[order], tolerant[order]
         timing["total"] = time.perf_counter() - t0
-        return PipelineResult(best, cands, objects, masks, scene, timing, tolerant, len(masks) - num_found)
+        return PipelineResult(best, cands, objects, masks, scene, timing, tolerant, len(masks) - num_found, support)
 
     def run_cloud(self, points: np.ndarray, T_world_camera: np.ndarray | None = None, target=None,
                   seed: int | None = None) -> PipelineResult:
@@ -230,10 +247,61 @@ class GraspPipeline:
         timing["cloud"] = time.perf_counter() - t0 - timing["segmentation"]
         seed = self.cfg.candidates.seed if seed is None else seed
         camera_world = T_world_camera[:3, 3]
-        best, tolerant, cands = self._grasp_objects(scene, objects, None, timing, seed, camera_world,
-                                                    None if viewpoint is None else camera_world)
+        objects = restrict_targets(objects, self.cfg.perception.workspace, None, None,
+                                   self.cfg.perception.min_object_points)
+        best, tolerant, cands, support = self._grasp_objects(scene, objects, None, timing, seed, camera_world,
+                                                             None if viewpoint is None else camera_world)
         timing["total"] = time.perf_counter() - t0
-        return PipelineResult(best, cands, objects, None, scene, timing, tolerant)
+        return PipelineResult(best, cands, objects, None, scene, timing, tolerant, support=support)
+
+
+UP_WORLD = np.array([0.0, 0.0, 1.0])
+
+
+def scene_support(points_world: np.ndarray, cfg: Config, seed: int, camera_world: np.ndarray) -> SupportPlane | None:
+    """The support plane of a world-frame scene cloud (K,3), found once per frame and shared by
+    every stage: up is world +z, cfg.perception.table_height is used when set, RANSAC draws from
+    the candidates' support stream of `seed`. None with cfg.candidates.table_remove off."""
+    from .candidates.generate import support_rng
+    from .support_plane import find_support_plane
+
+    c = cfg.candidates
+    if not c.table_remove:
+        return None
+    return find_support_plane(points_world, support_rng(seed), c.table_distance, c.table_min_fraction,
+                              camera_world, UP_WORLD, cfg.perception.table_height)
+
+
+def restrict_targets(objects: list[ObjectCloud], workspace, exclude: np.ndarray | None,
+                     shape: tuple[int, int] | None, min_points: int = 1) -> list[ObjectCloud]:
+    """The object clouds without their points outside the `workspace` box [xmin, ymin, zmin, xmax,
+    ymax, zmax] (world frame, m; None: no box) or on `exclude` pixels ((H,W) bool of an image of
+    `shape`; None: none). What is left with fewer than `min_points` points is no target; the scene cloud, the
+    obstacles, is untouched."""
+    if workspace is None and exclude is None:
+        return objects
+    if exclude is not None:
+        exclude = np.asarray(exclude, bool)
+        if shape is not None and exclude.shape != tuple(shape):
+            raise InputError(f"exclude mask: size {exclude.shape[1]}x{exclude.shape[0]} differs from the "
+                             f"{shape[1]}x{shape[0]} depth image")
+        exclude = exclude.reshape(-1)
+    out = []
+    for o in objects:
+        keep = np.ones(len(o.points), bool)
+        if workspace is not None:
+            box = np.asarray(workspace, dtype=np.float64)
+            keep &= crop_workspace(o.points, box[:3], box[3:])
+        if exclude is not None:
+            pix = o.pixel_index
+            keep &= ~((pix >= 0) & exclude[np.maximum(pix, 0)])
+        if keep.all():
+            out.append(o)
+        elif keep.sum() >= max(1, min_points):
+            out.append(ObjectCloud(o.instance_id, o.label, o.points[keep],
+                                   None if o.normals is None else o.normals[keep], o.pixel_index[keep], o.score,
+                                   o.frame))
+    return out
 
 
 def _order_by_targets(best: GraspSet, tolerant: np.ndarray, objects: list[ObjectCloud], order: list[str]) -> np.ndarray:

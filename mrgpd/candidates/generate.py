@@ -25,6 +25,7 @@ from ..types import GraspSet, ObjectCloud
 from .collision import SceneCollider, boxes_below_plane
 from .hand_search import hand_search
 from .local_frame import local_frames
+from ..support_plane import SupportPlane
 from .sampling import above_plane, check_points, find_table_plane, sample_indices
 
 
@@ -32,14 +33,26 @@ from .sampling import above_plane, check_points, find_table_plane, sample_indice
 class SceneGeometry:
     """The observed scene as every object's candidate search meets it (one frame, metres).
 
-    points: (K,3) the whole observed scene.  table_plane: (4,) or None (sampling.find_table_plane).
-    collider: the FCL check against points and table. Its points, those above the table, are
-    also what the hand search pushes against (`obstacles`, with its KD-tree `obstacle_tree`).
+    points: (K,3) the whole observed scene.  support: the support-plane finding
+    (mrgpd.support_plane; None with cfg.table_remove off). collider: the FCL check against
+    points and table. Its points, those above the table, are also what the hand search
+    pushes against (`obstacles`, with its KD-tree `obstacle_tree`).
     """
 
     points: np.ndarray
-    table_plane: np.ndarray | None
+    support: SupportPlane | None
     collider: SceneCollider
+
+    @property
+    def table_plane(self) -> np.ndarray | None:
+        """(4,) the plane every hand stays above: the support plane, or where it was refused the
+        plane through the lowest observed points (`SupportPlane.floor`); None without either."""
+        return None if self.support is None else self.support.floor
+
+    @property
+    def table_band(self) -> float | None:
+        """m, points within this of `table_plane` are the table, not obstacles (None: no plane)."""
+        return None if self.support is None else self.support.band
 
     @property
     def obstacles(self) -> np.ndarray:
@@ -52,15 +65,22 @@ class SceneGeometry:
 
 
 def scene_geometry(scene_points: np.ndarray, cfg: CandidatesConfig, rng: np.random.Generator,
-                   viewpoint: np.ndarray | None = None, workers: int = 1) -> SceneGeometry:
-    """Find the table (cfg.table_remove; RANSAC seeded from `rng`) and build the obstacle tree and
-    the collider of `scene_points` (K,3). viewpoint: (3,) camera position in that frame, or None.
+                   viewpoint: np.ndarray | None = None, workers: int = 1, support: SupportPlane | None = None,
+                   up: np.ndarray | None = None) -> SceneGeometry:
+    """Find the table (cfg.table_remove; RANSAC seeded from `rng`, unless the caller's `support`
+    finding is given) and build the obstacle tree and the collider of `scene_points` (K,3).
+    viewpoint: (3,) camera position in that frame, or None; up: (3,) the up axis, or None.
     Raises InputError for NaN points."""
     scene = check_points(scene_points, "scene_points")
     vp = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
-    plane = find_table_plane(scene, cfg, rng, vp) if cfg.table_remove else None
+    if support is None and cfg.table_remove:
+        support = find_table_plane(scene, cfg, rng, vp, up)
+    if not cfg.table_remove:
+        support = None
+    plane = None if support is None else support.floor
+    band = cfg.table_distance if support is None else support.band
     # The collider keeps the points above the table, with their KD-tree: the obstacles too.
-    return SceneGeometry(scene, plane, SceneCollider(scene, plane, cfg.point_radius, cfg.table_distance, workers))
+    return SceneGeometry(scene, support, SceneCollider(scene, plane, cfg.point_radius, band, workers))
 
 
 @dataclass
@@ -98,7 +118,7 @@ def prepare_candidates(cloud: ObjectCloud, scene: SceneGeometry | None, cfg: Can
         raise InputError(f"cloud.normals: expected {points.shape} finite values, got shape {normals.shape}")
     if scene is None:
         scene = scene_geometry(points, cfg, rng, viewpoint)
-    keep = above_plane(points, scene.table_plane, cfg.table_distance)
+    keep = above_plane(points, scene.table_plane, scene.table_band or cfg.table_distance)
     points, normals = points[keep], normals[keep]
     idx = sample_indices(len(points), cfg.num_samples, rng)
     vp = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
@@ -142,12 +162,18 @@ def generate_candidates(cloud: ObjectCloud, scene_points: np.ndarray | None, gri
     return search_candidates(prepare_candidates(cloud, scene, cfg, rng, viewpoint), gripper, cfg, workers)
 
 
+def support_rng(seed: int) -> np.random.Generator:
+    """The stream of `seed` the scene's support plane is found from (stream 0 of `scene_candidates`)."""
+    return np.random.default_rng(np.random.SeedSequence(int(seed)).spawn(1)[0])
+
+
 def seeded_scene_geometry(scene_points: np.ndarray, cfg: CandidatesConfig, seed: int,
-                          viewpoint: np.ndarray | None = None) -> SceneGeometry:
-    """`scene_geometry` of (K,3) points with the table found from the first stream of `seed`:
-    the one `scene_candidates` uses for that seed."""
-    return scene_geometry(scene_points, cfg, np.random.default_rng(np.random.SeedSequence(int(seed)).spawn(1)[0]),
-                          viewpoint)
+                          viewpoint: np.ndarray | None = None, support: SupportPlane | None = None,
+                          up: np.ndarray | None = None) -> SceneGeometry:
+    """`scene_geometry` of (K,3) points with the table found from the first stream of `seed`
+    (`support_rng`): the one `scene_candidates` uses for that seed. `support`: the scene's
+    support plane when the caller found it already (the pipeline, which every stage shares)."""
+    return scene_geometry(scene_points, cfg, support_rng(seed), viewpoint, support=support, up=up)
 
 
 def scene_candidates(objects: list[ObjectCloud], scene_points: np.ndarray, gripper: GripperGeometry,

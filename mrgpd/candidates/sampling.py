@@ -1,4 +1,4 @@
-"""Where GPD looks for grasps: the table plane, the points above it, and seeded samples.
+"""Where GPD looks for grasps: the table (support) plane, the points above it, and seeded samples.
 
 Planes are (4,) arrays [a, b, c, d] with unit normal (a, b, c): the signed distance of a
 point p is n . p + d, positive on the side the objects stand on (the camera's side).
@@ -9,10 +9,7 @@ import numpy as np
 
 from ..config import CandidatesConfig
 from ..errors import InputError
-from ..perception import fit_plane_ransac
-
-TABLE_RANSAC_ITERATIONS = 200    # random triplets; the table holds most points, so few suffice
-TABLE_RANSAC_EVAL_POINTS = 5000  # hypotheses are scored on this many random points (the refit uses all)
+from ..support_plane import SupportPlane, find_support_plane
 
 
 def check_points(points: np.ndarray, name: str) -> np.ndarray:
@@ -27,41 +24,14 @@ def check_points(points: np.ndarray, name: str) -> np.ndarray:
 
 
 def find_table_plane(points: np.ndarray, cfg: CandidatesConfig, rng: np.random.Generator,
-                     viewpoint: np.ndarray | None = None) -> np.ndarray | None:
-    """The dominant plane of a scene cloud if it looks like a table, else None.
+                     viewpoint: np.ndarray | None = None, up: np.ndarray | None = None) -> SupportPlane:
+    """The support plane of a scene cloud (mrgpd.support_plane.find_support_plane with
+    cfg.table_distance as the smallest band and cfg.table_min_fraction), or its refusal.
 
     points: (N,3) metres, any frame.  viewpoint: (3,) camera position in that frame, or None.
-    RANSAC (`perception.fit_plane_ransac`, seeded from `rng`) with a least-squares refit on the
-    inliers. It is a table only if it holds cfg.table_min_fraction of the points and the
-    off-plane points lie on one side of it (objects stand on tables; a plane cut through a
-    curved object has points on both sides). The normal is turned towards `viewpoint`, or
-    towards the off-plane points when no viewpoint is given.
+    up: (3,) the set-up's up axis in that frame, or None. RANSAC draws from `rng`.
     """
-    n = len(points)
-    if n < 50:
-        return None
-    fit = fit_plane_ransac(points, cfg.table_distance, rng, iterations=TABLE_RANSAC_ITERATIONS,
-                           eval_points=TABLE_RANSAC_EVAL_POINTS)
-    if fit is None:
-        return None
-    plane, inliers = fit
-    if np.count_nonzero(inliers) < cfg.table_min_fraction * n:
-        return None
-    normal, d = plane[:3], plane[3]
-    dist = points @ normal + d
-    # A table's inliers hug the plane (sensor noise); a band cut out of a curved object
-    # fills the whole +-distance slab.
-    if np.median(np.abs(dist[inliers])) > 0.3 * cfg.table_distance:
-        return None
-    off = np.abs(dist) > 2 * cfg.table_distance
-    if viewpoint is not None:
-        if normal @ np.asarray(viewpoint, dtype=np.float64) + d < 0:
-            normal, d, dist = -normal, -d, -dist
-    elif np.count_nonzero(off) and np.median(dist[off]) < 0:
-        normal, d, dist = -normal, -d, -dist
-    if np.count_nonzero(off) and np.mean(dist[off] > 0) < 0.9:
-        return None  # off-plane points on both sides: not a table under objects
-    return np.concatenate([normal, [d]])
+    return find_support_plane(points, rng, cfg.table_distance, cfg.table_min_fraction, viewpoint, up)
 
 
 def above_plane(points: np.ndarray, plane: np.ndarray | None, margin: float) -> np.ndarray:

@@ -6,12 +6,12 @@ each cluster becomes one more instance, labelled "object". An object the Mask R-
 is then still grasped, instead of ending a clutter-removal round with "nothing found".
 
 For depth frames and for bare point clouds (CONTRACTS section 2: `.pcd`/`.ply` input is
-never segmented by Mask R-CNN). The table is the dominant plane, found by RANSAC; what
+never segmented by Mask R-CNN). The table is the support plane (mrgpd.support_plane); what
 lies above it is clustered with Open3D's DBSCAN (Euclidean clustering with a density
 floor). Clustering runs on voxel centroids, not raw points, so its cost does not grow
 with the image resolution; every point inherits its voxel's cluster.
 
-The RANSAC is ours (`perception.fit_plane_ransac`, numpy, vectorised over hypotheses)
+The plane's RANSAC is ours (`perception.fit_plane_ransac`, numpy, vectorised over hypotheses)
 rather than Open3D's `segment_plane`, because Open3D's draws from a global, unseeded
 generator and our results must be reproducible from a seed.
 """
@@ -21,39 +21,24 @@ import numpy as np
 
 from ..config import Config, SegmentationConfig
 from ..geometry import transform_points
-from ..perception import crop_workspace, depth_to_points, fit_plane_ransac
+from ..perception import crop_workspace, depth_to_points
+from ..support_plane import SupportPlane, find_support_plane
 from ..types import InstanceMasks, ObjectCloud, RGBDFrame
 
-RANSAC_HYPOTHESES = 256
-RANSAC_EVAL_POINTS = 4000       # inliers are counted on a random subset of this size
-MAX_TABLE_TILT_DEG = 25.0       # with a known up direction, the table is within this of horizontal
-
-
-def fit_table_plane(points: np.ndarray, distance: float, rng: np.random.Generator,
-                    up: np.ndarray | None = None) -> tuple[np.ndarray, float] | None:
-    """RANSAC plane n.p + d = 0 with the most inliers among (N,3) `points` (`fit_plane_ransac`).
-
-    With `up` (3,) the plane's normal must lie within MAX_TABLE_TILT_DEG of it, and the
-    normal is returned pointing along `up`; otherwise it points towards the origin (the
-    camera, for camera-frame clouds). Returns (n (3,), d) or None when no plane is found.
-    """
-    fit = fit_plane_ransac(points, distance, rng, RANSAC_HYPOTHESES, up, MAX_TABLE_TILT_DEG, RANSAC_EVAL_POINTS)
-    if fit is None:
-        return None
-    n, d0 = fit[0][:3], float(fit[0][3])
-    # Without an up direction (camera frame), the origin lies on the normal's positive side.
-    if up is None and d0 < 0:
-        n, d0 = -n, -d0
-    return n, d0
+UP_WORLD = np.array([0.0, 0.0, 1.0])
 
 
 def cluster_cloud(points: np.ndarray, cfg: SegmentationConfig, up: np.ndarray | None = None,
-                  seed: int = 0) -> np.ndarray:
+                  seed: int = 0, viewpoint: np.ndarray | None = None,
+                  support: SupportPlane | None = None) -> np.ndarray:
     """Cluster label (N,) int64 of each of the (N,3) `points` (metres): 0..K-1 by cluster size
-    (largest first), -1 for the table plane, points below it, noise and small clusters.
+    (largest first), -1 for the support plane, points below it, noise and small clusters.
 
-    `up` (3,) is the world's up direction in the points' frame, if known (see
-    `fit_table_plane`); without it the cloud is taken to be in the camera frame.
+    `support`: the scene's support plane (mrgpd.support_plane) in the points' frame; None: found
+    here (`find_support_plane`, band from cfg.plane_distance, RANSAC seeded from `seed`) with
+    `up` (3,), the world's up direction in the points' frame, and `viewpoint` (3,), the camera,
+    where known; with neither, the cloud is taken to be in the camera frame (camera at the
+    origin). Where the plane is refused, the points near the refusal's floor are dropped.
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     labels = np.full(len(points), -1, np.int64)
@@ -62,10 +47,12 @@ def cluster_cloud(points: np.ndarray, cfg: SegmentationConfig, up: np.ndarray | 
     if len(idx) < cfg.cluster_min_points:
         return labels
     pts = points[idx]
-    plane = fit_table_plane(pts, cfg.plane_distance, np.random.default_rng(seed), up)
-    if plane is not None:
-        n, d = plane
-        above = pts @ n + d > cfg.plane_distance
+    if support is None:
+        vp = np.zeros(3) if up is None and viewpoint is None else viewpoint
+        support = find_support_plane(pts, np.random.default_rng(seed), cfg.plane_distance, cfg.plane_min_fraction,
+                                     vp, up)
+    if support.floor is not None:
+        above = pts @ support.floor[:3] + support.floor[3] > max(cfg.plane_distance, support.band)
         idx, pts = idx[above], pts[above]
     if len(idx) < cfg.cluster_min_points:
         return labels
@@ -113,8 +100,8 @@ class GeometricSegmenter:
         points_camera, pixel_index = depth_to_points(frame)
         points_world = transform_points(frame.T_world_camera, points_camera)
         inside = crop_workspace(points_world, self.cfg.perception.workspace_min, self.cfg.perception.workspace_max)
-        labels = cluster_cloud(points_world[inside], self.cfg.segmentation, up=np.array([0.0, 0.0, 1.0]),
-                               seed=self.seed)
+        labels = cluster_cloud(points_world[inside], self.cfg.segmentation, up=UP_WORLD, seed=self.seed,
+                               viewpoint=np.asarray(frame.T_world_camera)[:3, 3])
         ids = np.zeros(H * W, np.uint16)
         on = labels >= 0
         ids[pixel_index[inside][on]] = labels[on] + 1
@@ -125,11 +112,13 @@ UNEXPLAINED_LABEL = "object"
 
 
 def add_unexplained_clusters(masks: InstanceMasks, scene: ObjectCloud, cfg: SegmentationConfig,
-                             shape: tuple[int, int], seed: int = 0) -> InstanceMasks:
+                             shape: tuple[int, int], seed: int = 0,
+                             support: SupportPlane | None = None) -> InstanceMasks:
     """`masks` plus one mask (label "object", score 0) per cluster of the scene points that no
     mask holds and that lie more than cfg.unexplained_margin from every masked point (mask
-    borders and a half-masked object's other side are not new objects). The table is found
-    and removed by RANSAC as in `cluster_cloud`; clusters need cfg.cluster_min_points points.
+    borders and a half-masked object's other side are not new objects). The table is the
+    scene's `support` plane (world frame; None: found as in `cluster_cloud`); clusters need
+    cfg.cluster_min_points points.
 
     scene: the world-frame scene cloud (z up) with each point's pixel index in an image of
     `shape` (H,W). A new mask holds its points' pixels and their 8 neighbours that no other
@@ -149,12 +138,16 @@ def add_unexplained_clusters(masks: InstanceMasks, scene: ObjectCloud, cfg: Segm
         return masks
     if masked.any():
         # The masked objects' points, away from the table: those lying on it are its points.
-        plane = fit_table_plane(scene.points, cfg.plane_distance, np.random.default_rng(seed), np.array([0.0, 0.0, 1.0]))
-        obj = masked if plane is None else masked & (scene.points @ plane[0] + plane[1] > cfg.plane_distance)
+        if support is None:
+            support = find_support_plane(scene.points, np.random.default_rng(seed), cfg.plane_distance,
+                                         cfg.plane_min_fraction, None, UP_WORLD)
+        plane = support.floor
+        obj = masked if plane is None else masked & (scene.points @ plane[:3] + plane[3] >
+                                                     max(cfg.plane_distance, support.band))
         if obj.any():
             d, _ = cKDTree(scene.points[obj]).query(scene.points[free], distance_upper_bound=cfg.unexplained_margin)
             free = free[~np.isfinite(d)]
-    labels = cluster_cloud(scene.points[free], cfg, up=np.array([0.0, 0.0, 1.0]), seed=seed)
+    labels = cluster_cloud(scene.points[free], cfg, up=UP_WORLD, seed=seed, support=support)
     if labels.max(initial=-1) < 0:
         return masks
     next_id = int(masks.instance_ids.max(initial=0)) + 1
