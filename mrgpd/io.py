@@ -59,8 +59,9 @@ def _matrix(value, where: str) -> np.ndarray:
     return T
 
 
-def parse_camera(d: dict, source: str) -> tuple[CameraIntrinsics, float, np.ndarray]:
-    """camera.json content to (intrinsics, depth_scale, T_world_camera); errors name `source` and the field."""
+def parse_camera(d: dict, source: str) -> tuple[CameraIntrinsics, float, np.ndarray | None]:
+    """camera.json content to (intrinsics, depth_scale, T_world_camera); errors name `source` and the field.
+    T_world_camera is None where camera.json has none (the world is then made from the support plane)."""
     if not isinstance(d, dict):
         raise InputError(f"{source}: expected a JSON object")
     intr = CameraIntrinsics.from_dict(d, source)
@@ -73,13 +74,16 @@ def parse_camera(d: dict, source: str) -> tuple[CameraIntrinsics, float, np.ndar
     if not np.isfinite(depth_scale) or depth_scale <= 0:
         raise InputError(f"{source}: field 'depth_scale' must be positive, got {d['depth_scale']!r}")
     if "T_world_camera" not in d:
-        raise InputError(f"{source}: missing field 'T_world_camera'")
+        return intr, depth_scale, None
     T = _matrix(d["T_world_camera"], f"{source}: field 'T_world_camera'")
     return intr, depth_scale, T
 
 
 def decode_depth(depth_raw: np.ndarray, depth_scale: float, source: str) -> np.ndarray:
-    """A 16-bit depth image to metres (float32), validating its unit and content."""
+    """A 16-bit depth image (depth_scale units per metre), or a float one in metres, to metres
+    (float32), validating its unit and content. Float NaN, inf and negative values are no reading (0)."""
+    if depth_raw.dtype in (np.float32, np.float64):
+        return decode_float_depth(depth_raw, source)
     if depth_raw.dtype != np.uint16:
         raise InputError(f"{source}: depth must be a 16-bit PNG (depth_scale units per metre), got {depth_raw.dtype}")
     if depth_raw.ndim != 2:
@@ -95,6 +99,136 @@ def decode_depth(depth_raw: np.ndarray, depth_scale: float, source: str) -> np.n
         raise InputError(f"{source}: median depth {median:.4g} m with depth_scale {depth_scale:g} is implausible; "
                          "is depth_scale (units per metre) right?")
     return depth_m
+
+
+def decode_float_depth(depth: np.ndarray, source: str) -> np.ndarray:
+    """A float depth image (H,W) or (H,W,1) in metres to float32 metres, 0 = no reading."""
+    if depth.ndim == 3 and depth.shape[2] == 1:
+        depth = depth[:, :, 0]
+    if depth.ndim != 2:
+        raise InputError(f"{source}: depth must be single-channel, got shape {depth.shape}")
+    depth_m = np.asarray(depth, dtype=np.float32)
+    depth_m = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, np.float32(0.0)).astype(np.float32)
+    if not np.any(depth_m):
+        raise InputError(f"{source}: depth image has no valid readings")
+    median = float(np.median(depth_m[depth_m > 0]))
+    if not (0.05 <= median <= 10.0):
+        raise InputError(f"{source}: median depth {median:.4g} is implausible for metres; float depth must be in metres")
+    return depth_m
+
+
+DEPTH_NAMES = ("depth.png", "depth.npy", "depth.exr")
+
+
+def read_depth_file(path: str | Path) -> np.ndarray:
+    """The raw depth array of a depth file: .png (16-bit, depth_scale units), .npy (float metres,
+    or uint16 in depth_scale units; never pickles) or .exr (float metres, through OpenCV's
+    OpenEXR codec). Decode it with `decode_depth`."""
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{p}: file not found")
+    suffix = p.suffix.lower()
+    if suffix == ".npy":
+        try:
+            a = np.load(p, allow_pickle=False)
+        except (ValueError, OSError) as e:
+            raise InputError(f"{p}: not a readable .npy array ({e})") from None
+        if not isinstance(a, np.ndarray) or a.dtype not in (np.float32, np.float64, np.uint16):
+            raise InputError(f"{p}: expected a float32/float64 (metres) or uint16 depth array, got "
+                             f"{getattr(a, 'dtype', type(a))}")
+        return a
+    if suffix == ".exr":
+        os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
+        try:
+            img = cv2.imread(str(p), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+        except cv2.error:
+            img = None
+        if img is None:
+            raise InputError(f"{p}: this OpenCV cannot read the .exr (OpenEXR codec off or the file unreadable); "
+                             "give depth as a 16-bit .png or a float .npy in metres")
+        if img.ndim == 3:
+            img = img[:, :, -1] if img.shape[2] != 3 else img[:, :, 0]  # a depth channel, written grey
+        return img
+    if suffix == ".png":
+        return _read_image(p, cv2.IMREAD_UNCHANGED)
+    raise InputError(f"{p}: depth must be .png (16-bit), .npy or .exr (float metres)")
+
+
+def parse_intrinsics(d, source: str, depth_scale: float | None = None) -> dict:
+    """An intrinsics file's content as camera.json content (width, height, fx, fy, cx, cy,
+    depth_scale, T_world_camera where given). Accepted: our camera.json; Open3D's
+    PinholeCameraIntrinsic JSON ({"width", "height", "intrinsic_matrix": 9 numbers,
+    column-major}); the RealSense style {"fx", "fy", "ppx", "ppy", "width", "height"} (its
+    optional "depth_scale" is metres per unit, as librealsense reports it). `depth_scale`
+    (units per metre) overrides the file's; without either, 1000 (millimetres)."""
+    if not isinstance(d, dict):
+        raise InputError(f"{source}: expected a JSON object")
+    if "intrinsic_matrix" in d:
+        m = d["intrinsic_matrix"]
+        try:
+            K = np.asarray(m, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise InputError(f"{source}: field 'intrinsic_matrix' is not 9 numbers") from None
+        if K.shape != (9,):
+            raise InputError(f"{source}: field 'intrinsic_matrix' must hold 9 numbers (3x3, column-major)")
+        K = K.reshape(3, 3).T  # Open3D writes it column-major
+        out = {"width": d.get("width"), "height": d.get("height"), "fx": K[0, 0], "fy": K[1, 1],
+               "cx": K[0, 2], "cy": K[1, 2]}
+    elif "ppx" in d or "ppy" in d:
+        out = {"width": d.get("width"), "height": d.get("height"), "fx": d.get("fx"), "fy": d.get("fy"),
+               "cx": d.get("ppx"), "cy": d.get("ppy")}
+        if "depth_scale" in d:
+            try:
+                mpu = float(d["depth_scale"])
+            except (TypeError, ValueError):
+                raise InputError(f"{source}: field 'depth_scale' is not a number") from None
+            if not np.isfinite(mpu) or mpu <= 0:
+                raise InputError(f"{source}: field 'depth_scale' must be positive, got {d['depth_scale']!r}")
+            out["depth_scale"] = 1.0 / mpu
+    elif "fx" in d and "cx" in d:
+        out = dict(d)
+    else:
+        raise InputError(f"{source}: not a camera.json, an Open3D PinholeCameraIntrinsic JSON (intrinsic_matrix) "
+                         "or a RealSense-style intrinsics JSON (fx, fy, ppx, ppy)")
+    for key in ("width", "height"):
+        if out.get(key) is None:
+            raise InputError(f"{source}: missing field '{key}'")
+    if depth_scale is not None:
+        out["depth_scale"] = float(depth_scale)
+    out.setdefault("depth_scale", 1000.0)
+    return out
+
+
+def read_rgbd_files(color: str | Path, depth: str | Path, intrinsics: str | Path,
+                    depth_scale: float | None = None) -> RGBDFrame:
+    """An `RGBDFrame` from a colour image, a depth file (`read_depth_file`) and an intrinsics
+    file (`parse_intrinsics`), without a scene folder. `depth_scale`: units per metre of a
+    16-bit depth, overriding the intrinsics file's."""
+    color, depth, intrinsics = Path(color), Path(depth), Path(intrinsics)
+    camera = parse_intrinsics(_read_json(intrinsics), str(intrinsics), depth_scale)
+    bgr = _read_image(color, cv2.IMREAD_UNCHANGED)
+    depth_raw = read_depth_file(depth)
+    names = {"color": str(color), "depth": str(depth), "camera": str(intrinsics), "instances": "", "scene": str(color)}
+    return build_frame(bgr, depth_raw, camera, names, name=color.stem)
+
+
+def read_exclude_mask(path: str | Path, shape: tuple[int, int]) -> np.ndarray:
+    """(H,W) bool of an exclusion-mask PNG (any bit depth; non-zero pixels excluded), checked against `shape`."""
+    p = Path(path)
+    img = _read_image(p, cv2.IMREAD_UNCHANGED)
+    if img.ndim == 3:
+        img = img.max(axis=2)
+    if img.shape != tuple(shape):
+        raise InputError(f"{p}: exclusion mask is {img.shape[1]}x{img.shape[0]} but the depth is {shape[1]}x{shape[0]}")
+    return img > 0
+
+
+def scene_depth_path(root: Path) -> Path:
+    """The depth file of a scene folder: the first of DEPTH_NAMES there (depth.png if none is)."""
+    for name in DEPTH_NAMES:
+        if (root / name).exists():
+            return root / name
+    return root / DEPTH_NAMES[0]
 
 
 def parse_objects(data, source: str) -> list[ObjectInfo]:
@@ -144,6 +278,7 @@ def build_frame(bgr: np.ndarray, depth_raw: np.ndarray, camera: dict, names: dic
     intr, depth_scale, T_world_camera = parse_camera(camera, names["camera"])
     color = _decode_color(bgr, names["color"])
     depth_m = decode_depth(depth_raw, depth_scale, names["depth"])
+    world_from_support = T_world_camera is None
     if color.shape[:2] != depth_m.shape:
         raise InputError(f"{names['scene']}: colour is {color.shape[1]}x{color.shape[0]} but depth is "
                          f"{depth_m.shape[1]}x{depth_m.shape[0]}")
@@ -162,7 +297,12 @@ def build_frame(bgr: np.ndarray, depth_raw: np.ndarray, camera: dict, names: dic
             unknown = sorted(set(np.unique(instances).tolist()) - known - {0})
             if unknown:
                 raise InputError(f"{names['instances']}: instance ids {unknown} have no entry in objects.json")
-    return RGBDFrame(color, depth_m, intr, T_world_camera, instances, objects or [], name=name)
+    if world_from_support:
+        from .support_plane import world_frame_from_support
+
+        T_world_camera = world_frame_from_support(depth_m, intr, names["camera"])
+    return RGBDFrame(color, depth_m, intr, T_world_camera, instances, objects or [], name=name,
+                     world_from_support=world_from_support)
 
 
 def decode_png(data: bytes, source: str) -> np.ndarray:
@@ -180,11 +320,11 @@ def read_scene(path: str | Path) -> RGBDFrame:
         raise InputError(f"{root}: scene folder not found")
     if not root.is_dir():
         raise InputError(f"{root}: expected a scene folder (color.png, depth.png, camera.json)")
-    cam_path, color_path, depth_path = root / "camera.json", root / "color.png", root / "depth.png"
+    cam_path, color_path, depth_path = root / "camera.json", root / "color.png", scene_depth_path(root)
     inst_path, obj_path = root / "instances.png", root / "objects.json"
     camera = _read_json(cam_path)
     bgr = _read_image(color_path, cv2.IMREAD_UNCHANGED)
-    depth_raw = _read_image(depth_path, cv2.IMREAD_UNCHANGED)
+    depth_raw = read_depth_file(depth_path)
     instances = _read_image(inst_path, cv2.IMREAD_UNCHANGED) if inst_path.exists() else None
     objects = parse_objects(_read_json(obj_path), str(obj_path)) if obj_path.exists() else []
     names = {"color": str(color_path), "depth": str(depth_path), "camera": str(cam_path),

@@ -120,13 +120,14 @@ class GraspPipeline:
     def _grasp_objects(self, scene: ObjectCloud, objects: list[ObjectCloud], masks: InstanceMasks | None,
                        timing: dict, seed: int, camera_world: np.ndarray,
                        approach_viewpoint: np.ndarray | None, support: SupportPlane | None = None,
-                       up: np.ndarray | None = None) -> tuple[GraspSet, np.ndarray, GraspSet, SupportPlane | None]:
+                       up: np.ndarray | None = None, workspace=None
+                       ) -> tuple[GraspSet, np.ndarray, GraspSet, SupportPlane | None]:
         """Candidates on each object, screening (or nearest-object assignment), images and scores
         of the survivors, then the best per target, depth-tolerant ones first. `camera_world` (3,)
         is where the view was taken from (occlusion channels); `approach_viewpoint` limits approach
         directions to a cone around the line of sight and is where range errors run along (None:
         any approach, no depth-tolerance check). `support`: the scene's support plane (None: found
-        here, with `up`). Grasps centred outside cfg.perception.workspace are dropped.
+        here, with `up`). Grasps centred outside the `workspace` box (world frame) are dropped.
         Returns (best, its depth-tolerant flags, candidates, the support plane used)."""
         from .screening import assign_nearest_object, label_points, screen_candidates, select_best_per_target
 
@@ -135,8 +136,8 @@ class GraspPipeline:
         geometry = self._scene_geometry(scene.points, cfg.candidates, seed, approach_viewpoint, support=support, up=up)
         cands = self._candidates(objects, scene.points, self.gripper, cfg.candidates, seed, approach_viewpoint,
                                  threads=cfg.runtime.threads, frame=scene.frame, scene=geometry)
-        if cfg.perception.workspace is not None and scene.frame == "world":
-            box = np.asarray(cfg.perception.workspace, dtype=np.float64)
+        if workspace is not None and scene.frame == "world":
+            box = np.asarray(workspace, dtype=np.float64)
             cands = cands[crop_workspace(cands.poses[:, :3, 3], box[:3], box[3:])]
         timing["candidates"] = time.perf_counter() - t
 
@@ -172,10 +173,12 @@ class GraspPipeline:
         return best, best_tolerant, cands.sorted_by_score(), geometry.support
 
     def run(self, frame: RGBDFrame, target=None, seed: int | None = None,
-            exclude: np.ndarray | None = None) -> PipelineResult:
+            exclude: np.ndarray | None = None, workspace=None) -> PipelineResult:
         """Grasps for an RGB-D frame (world frame). `target`: a class name or an ordered list of them.
-        `exclude`: (H,W) bool, pixels that are never targets (they stay obstacles)."""
+        `exclude`: (H,W) bool, pixels that are never targets (they stay obstacles). `workspace`: the
+        target box [xmin, ymin, zmin, xmax, ymax, zmax] (world, m) for this frame (None: cfg's)."""
         self._check_target(target)
+        workspace = self.cfg.perception.workspace if workspace is None else workspace
         timing: dict = {}
         t0 = time.perf_counter()
         if self.cfg.runtime.threads > 1:
@@ -199,11 +202,10 @@ class GraspPipeline:
         if self.cfg.segmentation.unexplained_clusters and self.cfg.segmentation.kind != "geometric":
             masks = add_unexplained_clusters(masks, scene, self.cfg.segmentation, frame.shape, seed, support)
         objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
-        objects = restrict_targets(objects, self.cfg.perception.workspace, exclude, frame.shape,
-                                   self.cfg.perception.min_object_points)
+        objects = restrict_targets(objects, workspace, exclude, frame.shape, self.cfg.perception.min_object_points)
         timing["cloud"] = time.perf_counter() - t
         best, tolerant, cands, support = self._grasp_objects(scene, objects, masks, timing, seed, camera_world,
-                                                             camera_world, support, UP_WORLD)
+                                                             camera_world, support, UP_WORLD, workspace)
         if target is not None and not isinstance(target, str):
             order = _order_by_targets(best, tolerant, objects, list(target))
             best, tolerant = best[order], tolerant[order]
@@ -211,7 +213,7 @@ class GraspPipeline:
         return PipelineResult(best, cands, objects, masks, scene, timing, tolerant, len(masks) - num_found, support)
 
     def run_cloud(self, points: np.ndarray, T_world_camera: np.ndarray | None = None, target=None,
-                  seed: int | None = None) -> PipelineResult:
+                  seed: int | None = None, workspace=None) -> PipelineResult:
         """Grasps for a point cloud in the camera frame (camera at the origin), without Mask R-CNN:
         objects come from the geometric segmenter (table plane + Euclidean clusters)."""
         from .segmentation.geometric import cluster_cloud
@@ -247,10 +249,11 @@ class GraspPipeline:
         timing["cloud"] = time.perf_counter() - t0 - timing["segmentation"]
         seed = self.cfg.candidates.seed if seed is None else seed
         camera_world = T_world_camera[:3, 3]
-        objects = restrict_targets(objects, self.cfg.perception.workspace, None, None,
-                                   self.cfg.perception.min_object_points)
+        workspace = self.cfg.perception.workspace if workspace is None else workspace
+        objects = restrict_targets(objects, workspace, None, None, self.cfg.perception.min_object_points)
         best, tolerant, cands, support = self._grasp_objects(scene, objects, None, timing, seed, camera_world,
-                                                             None if viewpoint is None else camera_world)
+                                                             None if viewpoint is None else camera_world,
+                                                             workspace=workspace)
         timing["total"] = time.perf_counter() - t0
         return PipelineResult(best, cands, objects, None, scene, timing, tolerant, support=support)
 

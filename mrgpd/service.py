@@ -112,6 +112,11 @@ class GraspService:
         if not isinstance(all_grasps, bool):
             raise RequestError(422, "field 'all': expected true or false")
         try:
+            from .config import parse_workspace
+            workspace = parse_workspace(body.get("workspace"), "field 'workspace'")  # world box, m
+        except InputError as e:
+            raise RequestError(422, str(e)) from None
+        try:
             if "points" in body:
                 pts = body["points"]
                 if not isinstance(pts, list) or len(pts) > MAX_POINTS:
@@ -126,7 +131,7 @@ class GraspService:
                 if T.shape != (4, 4):
                     raise RequestError(422, "field 'T_world_camera': expected a 4x4 matrix")
                 with self.lock:
-                    result = self.pipeline.run_cloud(points, T, target=target)
+                    result = self.pipeline.run_cloud(points, T, target=target, workspace=workspace)
                 return detect_document(result, T, frame_out, all_grasps)
             for key in ("color_png", "depth_png", "camera"):
                 if key not in body:
@@ -139,7 +144,7 @@ class GraspService:
                      "instances": "field 'instances_png'", "scene": "request"}
             frame = io.build_frame(bgr, depth_raw, body["camera"], names)
             with self.lock:
-                result = self.pipeline.run(frame, target)
+                result = self.pipeline.run(frame, target, workspace=workspace)
             return detect_document(result, frame.T_world_camera, frame_out, all_grasps)
         except InputError as e:
             raise RequestError(422, str(e)) from None

@@ -258,3 +258,41 @@ def find_support_plane(points: np.ndarray, rng: np.random.Generator, distance: f
     # Downstream takes one band: the one at the far end of the inliers' ranges.
     band_out = float(np.clip(BAND_SIGMAS * s * np.percentile(ranges[inl], 90) ** 2, distance, MAX_BAND))
     return SupportPlane(plane, plane, True, "", band_out, noise, float(np.count_nonzero(inl) / n_all), inl)
+
+
+WORLD_FRAME_SEED = 0           # the world frame of a frame without T_world_camera is the same on every read
+WORLD_FRAME_VOXEL = 0.003      # m, the depth is thinned to one point per voxel for the fit
+OBJECT_MAX_HEIGHT = 0.3        # m, points this far above the plane at most are taken for objects
+
+
+def world_frame_from_support(depth_m: np.ndarray, intrinsics, source: str = "camera.json") -> np.ndarray:
+    """T_world_camera (4,4) for a depth image (H,W) metres with no extrinsics, from its support plane.
+
+    World z is the plane's normal (towards the camera), the plane is z = 0, the origin lies on
+    the plane under the centroid of the points above it (the objects; the plane's inliers'
+    centroid when nothing stands on it), and world x is the camera's x axis projected onto the
+    plane. Raises InputError naming `source` when no support plane can be trusted.
+    """
+    from .errors import InputError
+    from .geometry import deproject, invert
+    from .perception import voxel_downsample
+
+    points, _ = deproject(depth_m, intrinsics)
+    points, _, _ = voxel_downsample(points, WORLD_FRAME_VOXEL)
+    support = find_support_plane(points, np.random.default_rng(WORLD_FRAME_SEED), 0.005, 0.2, np.zeros(3))
+    if not support.found:
+        raise InputError(f"{source}: no T_world_camera, and no support plane to make a world frame from "
+                         f"({support.reason}); give T_world_camera")
+    n, d = support.plane[:3], float(support.plane[3])
+    dist = points @ n + d
+    above = (dist > 2 * support.band) & (dist < OBJECT_MAX_HEIGHT)
+    centre = points[above].mean(axis=0) if np.count_nonzero(above) >= 10 else points[support.inliers].mean(axis=0)
+    origin = centre - (centre @ n + d) * n
+    x = np.array([1.0, 0.0, 0.0]) - n[0] * n
+    if np.linalg.norm(x) < 1e-6:
+        x = np.array([0.0, 1.0, 0.0]) - n[1] * n
+    x /= np.linalg.norm(x)
+    T_camera_world = np.eye(4)
+    T_camera_world[:3, :3] = np.stack([x, np.cross(n, x), n], axis=1)
+    T_camera_world[:3, 3] = origin
+    return invert(T_camera_world)

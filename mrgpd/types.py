@@ -40,6 +40,8 @@ class RGBDFrame:
     in the world (optical frame: +z forward, +y image-down).
     instances: optional (H,W) uint16 ground-truth instance ids, 0 = background.
     objects: optional ground truth, one `ObjectInfo` per instance id.
+    world_from_support: True where the input had no T_world_camera and the world frame was made
+    from the support plane (z up, origin on the plane under the objects; support_plane).
     """
 
     color: np.ndarray
@@ -49,6 +51,7 @@ class RGBDFrame:
     instances: np.ndarray | None = None
     objects: list[ObjectInfo] = field(default_factory=list)
     name: str = ""
+    world_from_support: bool = False
 
     @property
     def shape(self) -> tuple[int, int]:

@@ -14,6 +14,9 @@ def add_pipeline_arguments(p) -> None:
     p.add_argument("--segmenter", choices=("maskrcnn", "oracle", "geometric"), default=None,
                    help="segmentation.kind for this run (default from the config: maskrcnn)")
     p.add_argument("--no-screening", action="store_true", help="assign grasps to the nearest object instead")
+    p.add_argument("--workspace", default=None, metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
+                   help="world-frame box (m) grasp targets must lie in; points outside stay obstacles "
+                        "(perception.workspace)")
 
 
 def apply_pipeline_arguments(args, cfg: Config) -> None:
@@ -21,6 +24,9 @@ def apply_pipeline_arguments(args, cfg: Config) -> None:
         cfg.segmentation.kind = args.segmenter
     if args.no_screening:
         cfg.screening.enabled = False
+    if getattr(args, "workspace", None):
+        from ..config import parse_workspace
+        cfg.perception.workspace = parse_workspace(args.workspace, "--workspace")
 
 
 def parse_targets(text: str | None):
@@ -64,6 +70,7 @@ def detect_document(result, T_world_camera: np.ndarray, frame_out: str, all_gras
         "objects": [{"instance_id": int(o.instance_id), "label": o.label, "score": float(o.score),
                      "num_points": len(o)} for o in result.objects],
         "grasps": grasps.to_json_list(labels),
+        "support_plane": None if result.support is None else result.support.to_json(),
     }
 
 

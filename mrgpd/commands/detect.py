@@ -10,7 +10,18 @@ from .common import add_pipeline_arguments, apply_pipeline_arguments, detect_doc
 
 
 def add_arguments(p) -> None:
-    p.add_argument("input", help="a recorded scene folder or a .pcd/.ply cloud (camera frame, metres)")
+    p.add_argument("input", nargs="?", default=None,
+                   help="a recorded scene folder or a .pcd/.ply cloud (camera frame, metres); "
+                        "or give --color, --depth and --intrinsics instead")
+    p.add_argument("--color", default=None, help="colour image (with --depth and --intrinsics, no scene folder)")
+    p.add_argument("--depth", default=None, help="depth: 16-bit .png (depth_scale units), .npy or .exr (float metres)")
+    p.add_argument("--intrinsics", default=None,
+                   help="camera.json, Open3D's PinholeCameraIntrinsic JSON or a RealSense-style {fx, fy, ppx, ppy, "
+                        "width, height} JSON")
+    p.add_argument("--depth-scale", type=float, default=None, help="units per metre of a 16-bit depth (default: "
+                   "the intrinsics file's, else 1000)")
+    p.add_argument("--exclude-mask", default=None, help="PNG, same size as the depth: non-zero pixels are never "
+                   "grasp targets (they stay obstacles)")
     p.add_argument("--json", required=True, help="where to write the result JSON")
     p.add_argument("--target", default=None, help="grasp only this class; a comma list gives the grasping order")
     p.add_argument("--vis", default=None, help="write a picture of masks, labels and chosen grasps")
@@ -25,9 +36,14 @@ def run(args, cfg) -> int:
     from ..pipeline import GraspPipeline
 
     apply_pipeline_arguments(args, cfg)
-    path = Path(args.input)
+    files = [args.color, args.depth, args.intrinsics]
+    if args.input is None and not all(files):
+        raise InputError("detect: give a scene folder or cloud, or all of --color, --depth and --intrinsics")
+    if args.input is not None and any(files):
+        raise InputError("detect: give either a scene folder/cloud or --color/--depth/--intrinsics, not both")
+    path = Path(args.input) if args.input is not None else Path(args.color)
     target = parse_targets(args.target)
-    if io.is_cloud_path(path):
+    if args.input is not None and io.is_cloud_path(path):
         if args.masks:
             raise InputError(f"--masks: {path} is a point cloud; instance masks need an RGB-D scene")
         if args.vis:
@@ -39,11 +55,23 @@ def run(args, cfg) -> int:
         T_world_camera = np.eye(4)
         frame = None
     else:
-        frame = io.read_scene(path)
+        if args.input is not None:
+            frame = io.read_scene(path)
+        else:
+            frame = io.read_rgbd_files(args.color, args.depth, args.intrinsics, args.depth_scale)
+        exclude = None
+        if args.exclude_mask:
+            exclude = io.read_exclude_mask(args.exclude_mask, frame.shape)
         pipeline = GraspPipeline(cfg)
-        result = pipeline.run(frame, target)
+        result = pipeline.run(frame, target, exclude=exclude)
         T_world_camera = frame.T_world_camera
     doc = detect_document(result, T_world_camera, args.frame, args.all)
+    if frame is not None:
+        doc["world_frame"] = "support_plane" if frame.world_from_support else "camera.json"
+    warning = None if result.support is None else result.support.warning()
+    if warning:
+        import sys
+        print(f"{path}: {warning}", file=sys.stderr)
     doc["input"] = str(path)
     doc["config"] = cfg.to_dict()
     write_json(args.json, doc)

@@ -36,4 +36,11 @@ def run(args, cfg) -> int:
     print(f"scenes {doc['scenes']}  mask AP {s.get('mask_ap')}  AP50 {s.get('mask_ap50')}  "
           f"precision {s.get('precision')}  recall {s.get('recall')}")
     print(f"grasps: top-1 success {g['top1_success']}  AP {g['ap']}  collision-free {g['collision_free']}")
+    o = doc.get("observed")
+    if o:  # scenes without meshes, judged on their observation alone
+        print(f"ground truth: {doc['ground_truth']}  agnostic precision {s.get('agnostic_precision')}  "
+              f"recall {s.get('agnostic_recall')}")
+        print(f"observed ({o['chosen_grasps']} chosen grasps): one object {o.get('one_object')}  collision-free "
+              f"{o.get('collision_free')}  antipodal {o.get('antipodal')}  above support {o.get('above_support')}  "
+              f"all four {o.get('all')}")
     return 0

@@ -9,6 +9,14 @@ true poses (never on the partial view):
 - ap: GraspNet-style AP: for friction coefficients mu in 0.2, 0.4, ..., 1.2, the
   precision of the top-k scored candidates for k = 1..50 (missing grasps count as
   failures), averaged over k, mu and scenes.
+
+Scenes without objects.json (real frames: no meshes) are judged on what the observation can
+judge (`ObservedJudge`), per chosen grasp: its closing region holds one object (one id of
+instances.png where the scene has one, else one cluster of the geometric segmentation); the
+open hand is collision-free against every observed point and the support plane fitted to all
+of the frame's depth; it is antipodal on the observed surface normals; no part of the hand is
+below that plane. Mask metrics there are class-agnostic (a real frame's instances.png has no
+classes). Each scene says which ground truth it had; nothing is counted that it cannot judge.
 """
 from __future__ import annotations
 
@@ -76,6 +84,86 @@ class GraspJudge:
         return float(np.mean(aps))
 
 
+OBSERVED_VOXEL = 0.003          # m, the observation is thinned to one point per voxel for judging
+ONE_OBJECT_SHARE = 0.8          # of the closing region's object points, this share must carry one id
+MIN_CLOSING_POINTS = 10         # observed object points the closing region must hold to be judged "on"
+
+
+class ObservedJudge:
+    """Judges grasps against one frame's observation alone (no meshes), all in the world frame.
+
+    The observed cloud is all of the frame's depth (no workspace crop), voxel-thinned, with
+    normals towards the camera; its support plane is fitted to all of it
+    (support_plane.find_support_plane, up = world +z). Point ids come from `frame.instances`
+    where present ("instances"), else from clustering the points above the plane ("cluster").
+    """
+
+    def __init__(self, frame, gripper, cfg: Config) -> None:
+        from ..candidates.collision import SceneCollider
+        from ..geometry import transform_points
+        from ..perception import depth_to_points, estimate_normals, voxel_downsample
+        from ..segmentation.geometric import cluster_cloud
+        from ..support_plane import find_support_plane
+
+        self.gripper, self.cfg = gripper, cfg
+        points_camera, pixel_index = depth_to_points(frame)
+        points = transform_points(frame.T_world_camera, points_camera)
+        points, _, kept = voxel_downsample(points, OBSERVED_VOXEL)
+        self.points, pixel_index = points, pixel_index[kept]
+        camera = np.asarray(frame.T_world_camera)[:3, 3]
+        c = cfg.candidates
+        self.support = find_support_plane(points, np.random.default_rng(0), c.table_distance, c.table_min_fraction,
+                                          camera, np.array([0.0, 0.0, 1.0]))
+        self.plane = self.support.floor
+        self.normals = estimate_normals(points, camera, cfg.perception.normal_radius, cfg.perception.normal_max_nn,
+                                        workers=1)
+        if frame.instances is not None:
+            self.ids_from = "instances"
+            self.ids = frame.instances.reshape(-1)[pixel_index].astype(np.int64)
+        else:
+            self.ids_from = "cluster"
+            self.ids = cluster_cloud(points, cfg.segmentation, up=np.array([0.0, 0.0, 1.0]), viewpoint=camera,
+                                     support=self.support) + 1  # 0 = no cluster
+        above = np.ones(len(points), bool) if self.plane is None else \
+            points @ self.plane[:3] + self.plane[3] > self.support.band
+        self.object_points = above
+        self.collider = SceneCollider(points, self.plane, c.point_radius, self.support.band)
+
+    def judge(self, grasps: GraspSet) -> dict[str, np.ndarray]:
+        """Per grasp (N,) bool: one_object, collision_free, antipodal, above_support."""
+        from scipy.spatial import cKDTree
+
+        from ..candidates.antipodal import antipodal_test
+        from ..candidates.collision import boxes_below_plane
+
+        n = len(grasps)
+        if n == 0:
+            return {k: np.zeros(0, bool) for k in ("one_object", "collision_free", "antipodal", "above_support")}
+        poses = grasps.poses
+        c = self.cfg.candidates
+        obj = np.flatnonzero(self.object_points)
+        one = np.zeros(n, bool)
+        if len(obj):
+            tree = cKDTree(self.points[obj])
+            half = self.gripper.closing_region_half_extents()
+            for i in range(n):  # N is the handful of chosen grasps
+                near = np.asarray(tree.query_ball_point(poses[i, :3, 3], float(np.linalg.norm(half))), np.int64)
+                if len(near) == 0:
+                    continue
+                local = (self.points[obj[near]] - poses[i, :3, 3]) @ poses[i, :3, :3]
+                inside = obj[near[np.all(np.abs(local) <= half, axis=1)]]
+                if len(inside) < MIN_CLOSING_POINTS:
+                    continue
+                ids = self.ids[inside]
+                top = np.bincount(ids).argmax()
+                one[i] = top > 0 and np.mean(ids == top) >= ONE_OBJECT_SHARE
+        res = antipodal_test(poses, self.points, self.normals, self.gripper, c.friction_deg,
+                             c.antipodal_min_contacts, c.contact_thresh)
+        return {"one_object": one, "collision_free": self.collider.collision_free(poses, self.gripper),
+                "antipodal": res.antipodal,
+                "above_support": ~boxes_below_plane(poses, self.gripper, self.plane, 0.0)}
+
+
 def timing_summary(timings: dict[str, list[float]]) -> dict:
     """{stage: {"median", "p95"}} in seconds, from each stage's list of per-frame times."""
     return {k: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))} for k, v in timings.items()}
@@ -96,6 +184,8 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
     timings: dict[str, list[float]] = {}
     per_scene = []
     class_names: set[str] = set()
+    observed: dict[str, list[bool]] = {}
+    truth_kinds = {"meshes": 0, "instances": 0, "observation_only": 0}
     for path in scene_paths:
         frame = io.read_scene(path)
         if not grasps:
@@ -116,7 +206,12 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
         for k, v in result.timing_s.items():
             timings.setdefault(k, []).append(v)
         rec = {"scene": str(path), "objects": len(frame.objects), "found": len(result.objects),
-               "grasps": len(result.grasps)}
+               "grasps": len(result.grasps),
+               "ground_truth": (["meshes"] if frame.objects else []) + (["instances"] if frame.instances is not None
+                                                                        else []) or ["observation"],
+               "support_plane": None if result.support is None else result.support.to_json()}
+        truth_kinds["meshes" if frame.objects else "instances" if frame.instances is not None
+                    else "observation_only"] += 1
         if frame.instances is not None:
             labels = {o.instance_id: o.label for o in frame.objects}
             gts.append(InstanceMasks.from_id_image(frame.instances, labels))
@@ -134,6 +229,15 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
             if len(result.candidates):
                 cand_free.append(float(judge.collision_free(result.candidates).mean()))
             rec.update(top1_success=top1[-1], ap=aps[-1])
+        else:
+            obs = ObservedJudge(frame, pipeline.gripper, cfg)
+            verdict = obs.judge(result.grasps)
+            for k, v in verdict.items():
+                observed.setdefault(k, []).extend(v.tolist())
+            if len(result.grasps):
+                observed.setdefault("all", []).extend(np.all(np.stack(list(verdict.values())), axis=0).tolist())
+            rec["observed"] = {"ids_from": obs.ids_from, **{k: [bool(x) for x in v] for k, v in verdict.items()},
+                               "reference_plane": obs.support.to_json()}
         per_scene.append(rec)
         if vis_dir is not None:
             from .. import vis
@@ -151,6 +255,10 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
             "collision_free": float(np.mean(chosen_free)) if chosen_free else None,
             "collision_free_candidates": float(np.mean(cand_free)) if cand_free else None,
         },
+        "observed": {"chosen_grasps": len(observed.get("one_object", [])),
+                     **{k: float(np.mean(v)) if v else None for k, v in observed.items()},
+                     "counts": {k: int(np.sum(v)) for k, v in observed.items()}} if observed else None,
+        "ground_truth": truth_kinds,
         "timing_s": timing_summary(timings),
         "per_scene": per_scene,
     }
