@@ -39,7 +39,7 @@ class CameraConfig:
     randomize_view: bool = False      # jitter polar/azimuth/distance (segmentation training data)
     polar_jitter_deg: float = 15.0
     distance_jitter: float = 0.1
-    noise: str = "gamma"             # none | gaussian | gamma (GIGA's dex-net style noise)
+    noise: str = "gamma"             # none | gaussian | gamma (GIGA's dex-net style noise) | realsense | kinect
     gaussian_sigma: float = 0.001    # m
     gamma_shape: float = 1000.0      # multiplicative Gamma(k, 1/k) noise per image; larger = weaker
     gp_rate: float = 0.5             # probability of adding GIGA's correlated noise to an image

@@ -7,6 +7,8 @@ Depth is in metres, 0 where nothing was hit. Noise models (config `camera.noise`
     gamma     GIGA's (Dex-Net's) model: the whole image multiplied by one Gamma(k, 1/k) draw,
               then, with probability gp_rate, smooth correlated noise: N(0, gp_sigma) on a grid
               gp_scale times coarser than the image, upsampled bicubically.
+    realsense, kinect   real depth cameras (mrgpd.sim.sensor_noise): range-dependent noise,
+              axial quantisation, missing readings at edges, in baseline shadows and at grazing angles.
 """
 from __future__ import annotations
 
@@ -59,6 +61,9 @@ def apply_depth_noise(depth_m: np.ndarray, cfg: CameraConfig, rng: np.random.Gen
     valid = depth_m > 0
     if cfg.noise == "none":
         return depth_m, 1.0
+    from .sensor_noise import SENSOR_MODELS, apply_sensor_model
+    if cfg.noise in SENSOR_MODELS:  # real-camera models (mrgpd.sim.sensor_noise)
+        return apply_sensor_model(depth_m, cfg, rng), 1.0
     scale = 1.0
     if cfg.noise == "gaussian":
         out = depth_m + rng.normal(0.0, cfg.gaussian_sigma, depth_m.shape).astype(np.float32)
@@ -71,7 +76,7 @@ def apply_depth_noise(depth_m: np.ndarray, cfg: CameraConfig, rng: np.random.Gen
             coarse = rng.normal(0.0, cfg.gp_sigma, (h, w)).astype(np.float32)
             out = out + cv2.resize(coarse, (W, H), interpolation=cv2.INTER_CUBIC)
     else:
-        raise InputError(f"camera.noise: expected none|gaussian|gamma, got {cfg.noise!r}")
+        raise InputError(f"camera.noise: expected none|gaussian|gamma|{'|'.join(SENSOR_MODELS)}, got {cfg.noise!r}")
     return np.where(valid & (out > 0), out, 0.0).astype(np.float32), scale
 
 
