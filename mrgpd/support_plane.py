@@ -116,7 +116,7 @@ def _adapt_band(points, plane, ranges, distance):
     """Iterate (noise estimate -> per-point band -> least-squares refit) from a RANSAC plane.
 
     The noise model is sigma(range) = s * range^2, s from the median |residual| / range^2 of
-    the inliers (1.4826 * MAD). While the band stays at `distance` everywhere, the RANSAC
+    the inliers below the plane (1.4826 * MAD). While the band stays at `distance` everywhere, the RANSAC
     plane is kept as it is. Returns (plane, band per point (N,), s)."""
     normal, d0 = plane[:3].copy(), float(plane[3])
     band = np.full(len(points), distance)
@@ -127,7 +127,11 @@ def _adapt_band(points, plane, ranges, distance):
         inl = np.abs(res) < band
         if np.count_nonzero(inl) < 3:
             break
-        s = 1.4826 * float(np.median(np.abs(res[inl]) / r2[inl]))
+        # The spread from the residuals below the plane: nothing stands under a support, so they
+        # are sensor noise alone, while the upper side also holds the objects' lowest points.
+        lower = inl & (res < 0)
+        ref = lower if np.count_nonzero(lower) >= 30 else inl
+        s = 1.4826 * float(np.median(np.abs(res[ref]) / r2[ref]))
         new_band = np.clip(BAND_SIGMAS * s * r2, distance, MAX_BAND)
         if np.allclose(new_band, band, rtol=0.05, atol=1e-4):
             band = new_band
@@ -286,7 +290,8 @@ def world_frame_from_support(depth_m: np.ndarray, intrinsics, source: str = "cam
     n, d = support.plane[:3], float(support.plane[3])
     dist = points @ n + d
     above = (dist > 2 * support.band) & (dist < OBJECT_MAX_HEIGHT)
-    centre = points[above].mean(axis=0) if np.count_nonzero(above) >= 10 else points[support.inliers].mean(axis=0)
+    # The median, not the mean: clutter at the edge of the view does not drag the origin off the objects.
+    centre = np.median(points[above] if np.count_nonzero(above) >= 10 else points[support.inliers], axis=0)
     origin = centre - (centre @ n + d) * n
     x = np.array([1.0, 0.0, 0.0]) - n[0] * n
     if np.linalg.norm(x) < 1e-6:

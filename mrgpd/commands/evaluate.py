@@ -41,6 +41,6 @@ def run(args, cfg) -> int:
         print(f"ground truth: {doc['ground_truth']}  agnostic precision {s.get('agnostic_precision')}  "
               f"recall {s.get('agnostic_recall')}")
         print(f"observed ({o['chosen_grasps']} chosen grasps): one object {o.get('one_object')}  collision-free "
-              f"{o.get('collision_free')}  antipodal {o.get('antipodal')}  above support {o.get('above_support')}  "
-              f"all four {o.get('all')}")
+              f"{o.get('collision_free')}  above support {o.get('above_support')}  antipodal {o.get('antipodal')} and "
+              f"all four {o.get('all')} (of the {o['counts'].get('antipodal_judged', 0)} the view can judge)")
     return 0

@@ -130,7 +130,10 @@ class ObservedJudge:
         self.collider = SceneCollider(points, self.plane, c.point_radius, self.support.band)
 
     def judge(self, grasps: GraspSet) -> dict[str, np.ndarray]:
-        """Per grasp (N,) bool: one_object, collision_free, antipodal, above_support."""
+        """Per grasp (N,) bool: one_object, collision_free, antipodal, above_support; and
+        antipodal_judged: whether the view shows surfaces facing both fingers in the closing
+        region (at least cfg.candidates.antipodal_min_contacts points each): a single view
+        rarely sees an object's far side, and "antipodal" counts only where it does."""
         from scipy.spatial import cKDTree
 
         from ..candidates.antipodal import antipodal_test
@@ -138,11 +141,14 @@ class ObservedJudge:
 
         n = len(grasps)
         if n == 0:
-            return {k: np.zeros(0, bool) for k in ("one_object", "collision_free", "antipodal", "above_support")}
+            return {k: np.zeros(0, bool) for k in ("one_object", "collision_free", "antipodal", "above_support",
+                                                   "antipodal_judged")}
         poses = grasps.poses
         c = self.cfg.candidates
         obj = np.flatnonzero(self.object_points)
         one = np.zeros(n, bool)
+        judged = np.zeros(n, bool)
+        facing = np.cos(np.radians(60.0))
         if len(obj):
             tree = cKDTree(self.points[obj])
             half = self.gripper.closing_region_half_extents()
@@ -154,6 +160,8 @@ class ObservedJudge:
                 inside = obj[near[np.all(np.abs(local) <= half, axis=1)]]
                 if len(inside) < MIN_CLOSING_POINTS:
                     continue
+                ny = self.normals[inside] @ poses[i, :3, 1]    # the closing axis: +y towards the right finger
+                judged[i] = min(np.count_nonzero(ny > facing), np.count_nonzero(ny < -facing)) >= c.antipodal_min_contacts
                 ids = self.ids[inside]
                 top = np.bincount(ids).argmax()
                 one[i] = top > 0 and np.mean(ids == top) >= ONE_OBJECT_SHARE
@@ -161,7 +169,8 @@ class ObservedJudge:
                              c.antipodal_min_contacts, c.contact_thresh)
         return {"one_object": one, "collision_free": self.collider.collision_free(poses, self.gripper),
                 "antipodal": res.antipodal,
-                "above_support": ~boxes_below_plane(poses, self.gripper, self.plane, 0.0)}
+                "above_support": ~boxes_below_plane(poses, self.gripper, self.plane, 0.0),
+                "antipodal_judged": judged}
 
 
 def timing_summary(timings: dict[str, list[float]]) -> dict:
@@ -232,11 +241,15 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
         else:
             obs = ObservedJudge(frame, pipeline.gripper, cfg)
             verdict = obs.judge(result.grasps)
-            for k, v in verdict.items():
-                observed.setdefault(k, []).extend(v.tolist())
-            if len(result.grasps):
-                observed.setdefault("all", []).extend(np.all(np.stack(list(verdict.values())), axis=0).tolist())
+            judged = verdict.pop("antipodal_judged")
+            for k, v in verdict.items():  # antipodal only where the view can judge it
+                observed.setdefault(k, []).extend((v[judged] if k == "antipodal" else v).tolist())
+            observed.setdefault("antipodal_judged", []).extend(judged.tolist())
+            if judged.any():
+                observed.setdefault("all", []).extend(np.all(np.stack(list(verdict.values())), axis=0)[judged].tolist())
             rec["observed"] = {"ids_from": obs.ids_from, **{k: [bool(x) for x in v] for k, v in verdict.items()},
+                               "antipodal_judged": [bool(x) for x in judged],
+                               "positions": [[float(x) for x in p] for p in result.grasps.poses[:, :3, 3]],
                                "reference_plane": obs.support.to_json()}
         per_scene.append(rec)
         if vis_dir is not None:
@@ -255,6 +268,7 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
             "collision_free": float(np.mean(chosen_free)) if chosen_free else None,
             "collision_free_candidates": float(np.mean(cand_free)) if cand_free else None,
         },
+        # Shares over the chosen grasps; "antipodal" and "all" over those whose antipodality the view can judge.
         "observed": {"chosen_grasps": len(observed.get("one_object", [])),
                      **{k: float(np.mean(v)) if v else None for k, v in observed.items()},
                      "counts": {k: int(np.sum(v)) for k, v in observed.items()}} if observed else None,
