@@ -19,9 +19,10 @@ from .errors import InputError
 from .geometry import invert, rigid_transform
 from .io import check_cloud_scale, finite_points
 from .gripper import GripperGeometry
-from .perception import object_clouds, points_to_cloud, scene_cloud
+from .perception import crop_workspace, object_clouds, points_to_cloud, scene_cloud
 from .screening import assign_nearest_object, label_points, screen_candidates, select_best_per_target
 from .segmentation.geometric import add_unexplained_clusters, cluster_cloud
+from .support_plane import SupportPlane
 from .types import GraspSet, InstanceMasks, ObjectCloud, RGBDFrame
 
 
@@ -64,8 +65,10 @@ class PipelineResult:
     point-cloud input): the segmenter's masks, then the last `num_unexplained` ones, clusters
     that no mask explained (segmentation.geometric.add_unexplained_clusters; made in the
     "cloud" stage).  timing_s: wall seconds per stage + total; cpu_s: the same in process CPU
-    seconds.  table_plane: (4,) the table the candidates were searched against (world frame), or
-    None.  num_samples: the samples drawn over all objects.
+    seconds.  table_plane: (4,) the plane every hand was kept above (world frame: the support
+    plane, or where that was refused the floor through the lowest points), or None.  support: the
+    scene's support plane (mrgpd.support_plane, world frame), the one every stage used; None with
+    table removal off.  num_samples: the samples drawn over all objects.
     """
 
     grasps: GraspSet
@@ -79,6 +82,7 @@ class PipelineResult:
     cpu_s: dict = field(default_factory=dict)
     table_plane: np.ndarray | None = None
     num_samples: int = 0
+    support: SupportPlane | None = None
 
     def segmenter_masks(self) -> InstanceMasks | None:
         """The segmenter's own masks, without the unexplained clusters added after it."""
@@ -104,11 +108,13 @@ class GraspPipeline:
 
     def __init__(self, cfg: Config, segmenter=None, scorer=None, gripper: GripperGeometry | None = None) -> None:
         from .candidates import scene_candidates, seeded_scene_geometry, tolerant_among_best
+        from .config import parse_workspace
         from .descriptors.grasp_images import grasp_images_for
 
         import torch
 
         self.cfg = cfg
+        parse_workspace(cfg.perception.workspace, "perception.workspace")  # a bad box fails before any work
         torch.set_num_threads(max(1, cfg.runtime.threads))  # runtime.threads, for every user of the pipeline
         self.gripper = gripper or GripperGeometry.load(cfg.sim.gripper)
         if scorer is None:
@@ -148,19 +154,26 @@ class GraspPipeline:
 
     def _grasp_objects(self, scene: ObjectCloud, objects: list[ObjectCloud], masks: InstanceMasks | None,
                        timer: StageTimer, seed: int, camera_world: np.ndarray,
-                       approach_viewpoint: np.ndarray | None) -> tuple[GraspSet, np.ndarray, GraspSet, dict]:
+                       approach_viewpoint: np.ndarray | None, support: SupportPlane | None = None,
+                       up: np.ndarray | None = None, workspace=None) -> tuple[GraspSet, np.ndarray, GraspSet, dict]:
         """Candidates on each object, screening (or nearest-object assignment), images and scores
         of the survivors, then the best per target, depth-tolerant ones first; each stage timed by
         `timer`. `camera_world` (3,) is where the view was taken from (occlusion channels);
         `approach_viewpoint` limits approach directions to a cone around the line of sight and is
-        where range errors run along (None: any approach, no depth-tolerance check). Returns (best,
-        its depth-tolerant flags, candidates, {"table_plane", "num_samples"})."""
+        where range errors run along (None: any approach, no depth-tolerance check). `support`: the
+        scene's support plane (None: found here, with `up`). Grasps centred outside the `workspace`
+        box (world frame) are dropped. Returns (best, its depth-tolerant flags, candidates,
+        {"table_plane", "num_samples", "support"})."""
         cfg = self.cfg
         counts: dict = {}
         with timer("candidates"):
-            geometry = self._scene_geometry(scene.points, cfg.candidates, seed, approach_viewpoint)
+            geometry = self._scene_geometry(scene.points, cfg.candidates, seed, approach_viewpoint, support=support,
+                                            up=up)
             cands = self._candidates(objects, scene.points, self.gripper, cfg.candidates, seed, approach_viewpoint,
                                      threads=cfg.runtime.threads, frame=scene.frame, scene=geometry, counts=counts)
+            if workspace is not None and scene.frame == "world":
+                box = np.asarray(workspace, dtype=np.float64)
+                cands = cands[crop_workspace(cands.poses[:, :3, 3], box[:3], box[3:])]
 
         # Screening first: it needs no scores, and the candidates it drops need no images.
         with timer("screening"):
@@ -187,19 +200,23 @@ class GraspPipeline:
             tolerant = self._tolerant(cands, objects, geometry.collider, approach_viewpoint, self.gripper,
                                       cfg.candidates, threads=cfg.runtime.threads)
             best, best_tolerant = select_best_per_target(cands, prefer=tolerant)  # the best survivor per target
-        found = {"table_plane": geometry.table_plane, "num_samples": counts.get("samples", 0)}
+        found = {"table_plane": geometry.table_plane, "num_samples": counts.get("samples", 0),
+                 "support": geometry.support}
         return best, best_tolerant, cands.sorted_by_score(), found
 
-    def run(self, frame: RGBDFrame, target=None, seed: int | None = None,
-            masks: InstanceMasks | None = None) -> PipelineResult:
+    def run(self, frame: RGBDFrame, target=None, seed: int | None = None, masks: InstanceMasks | None = None,
+            exclude: np.ndarray | None = None, workspace=None) -> PipelineResult:
         """Grasps for an RGB-D frame (world frame). `target`: a class name or an ordered list of them.
         `masks`: instance masks another segmenter made for this frame (SAM, a labelling tool, ...),
-        used instead of ours; screening and targets as for ours (a target names their labels)."""
+        used instead of ours; screening and targets as for ours (a target names their labels).
+        `exclude`: (H,W) bool, pixels that are never targets (they stay obstacles). `workspace`: the
+        target box [xmin, ymin, zmin, xmax, ymax, zmax] (world, m) for this frame (None: cfg's)."""
         if masks is None:
             self._check_target(target)
         elif masks.masks.shape[1:] != frame.shape:
             raise InputError(f"masks: {masks.masks.shape[2]}x{masks.masks.shape[1]} but the frame is "
                              f"{frame.shape[1]}x{frame.shape[0]}")
+        workspace = self.cfg.perception.workspace if workspace is None else workspace
         segment = self.segmenter.segment if masks is None else (lambda _frame: masks)
         timer = StageTimer()
         if self.cfg.runtime.threads > 1:
@@ -218,13 +235,15 @@ class GraspPipeline:
                 scene = scene_cloud(frame, self.cfg.perception)
         seed = self.cfg.candidates.seed if seed is None else seed
         num_found = len(masks)
-        with timer("cloud"):
-            if self.cfg.segmentation.unexplained_clusters and self.cfg.segmentation.kind != "geometric":
-                masks = add_unexplained_clusters(masks, scene, self.cfg.segmentation, frame.shape, seed)
-            objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
         camera_world = np.asarray(frame.T_world_camera)[:3, 3]
+        with timer("cloud"):
+            support = scene_support(scene.points, self.cfg, seed, camera_world)
+            if self.cfg.segmentation.unexplained_clusters and self.cfg.segmentation.kind != "geometric":
+                masks = add_unexplained_clusters(masks, scene, self.cfg.segmentation, frame.shape, seed, support)
+            objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
+            objects = restrict_targets(objects, workspace, exclude, frame.shape, self.cfg.perception.min_object_points)
         best, tolerant, cands, found = self._grasp_objects(scene, objects, masks, timer, seed, camera_world,
-                                                           camera_world)
+                                                           camera_world, support, UP_WORLD, workspace)
         if target is not None and not isinstance(target, str):
             order = _order_by_targets(best, tolerant, objects, list(target))
             best, tolerant = best[order], tolerant[order]
@@ -233,7 +252,7 @@ class GraspPipeline:
                               timer.cpu, **found)
 
     def run_cloud(self, points: np.ndarray, T_world_camera: np.ndarray | None = None, target=None,
-                  seed: int | None = None) -> PipelineResult:
+                  seed: int | None = None, workspace=None) -> PipelineResult:
         """Grasps for a point cloud in the camera frame (camera at the origin), without Mask R-CNN:
         objects come from the geometric segmenter (table plane + Euclidean clusters)."""
         if target is not None:
@@ -267,10 +286,62 @@ class GraspPipeline:
                                                scene.pixel_index[sel], 1.0, "world"))
         seed = self.cfg.candidates.seed if seed is None else seed
         camera_world = T_world_camera[:3, 3]
+        workspace = self.cfg.perception.workspace if workspace is None else workspace
+        objects = restrict_targets(objects, workspace, None, None, self.cfg.perception.min_object_points)
         best, tolerant, cands, found = self._grasp_objects(scene, objects, None, timer, seed, camera_world,
-                                                           None if viewpoint is None else camera_world)
+                                                           None if viewpoint is None else camera_world,
+                                                           workspace=workspace)
         timer.finish()
         return PipelineResult(best, cands, objects, None, scene, timer.wall, tolerant, cpu_s=timer.cpu, **found)
+
+
+UP_WORLD = np.array([0.0, 0.0, 1.0])
+
+
+def scene_support(points_world: np.ndarray, cfg: Config, seed: int, camera_world: np.ndarray) -> SupportPlane | None:
+    """The support plane of a world-frame scene cloud (K,3), found once per frame and shared by
+    every stage: up is world +z, cfg.perception.table_height is used when set, RANSAC draws from
+    the candidates' support stream of `seed`. None with cfg.candidates.table_remove off."""
+    from .candidates.generate import support_rng
+    from .support_plane import find_support_plane
+
+    c = cfg.candidates
+    if not c.table_remove:
+        return None
+    return find_support_plane(points_world, support_rng(seed), c.table_distance, c.table_min_fraction,
+                              camera_world, UP_WORLD, cfg.perception.table_height)
+
+
+def restrict_targets(objects: list[ObjectCloud], workspace, exclude: np.ndarray | None,
+                     shape: tuple[int, int] | None, min_points: int = 1) -> list[ObjectCloud]:
+    """The object clouds without their points outside the `workspace` box [xmin, ymin, zmin, xmax,
+    ymax, zmax] (world frame, m; None: no box) or on `exclude` pixels ((H,W) bool of an image of
+    `shape`; None: none). What is left with fewer than `min_points` points is no target; the scene cloud, the
+    obstacles, is untouched."""
+    if workspace is None and exclude is None:
+        return objects
+    if exclude is not None:
+        exclude = np.asarray(exclude, bool)
+        if shape is not None and exclude.shape != tuple(shape):
+            raise InputError(f"exclude mask: size {exclude.shape[1]}x{exclude.shape[0]} differs from the "
+                             f"{shape[1]}x{shape[0]} depth image")
+        exclude = exclude.reshape(-1)
+    out = []
+    for o in objects:
+        keep = np.ones(len(o.points), bool)
+        if workspace is not None:
+            box = np.asarray(workspace, dtype=np.float64)
+            keep &= crop_workspace(o.points, box[:3], box[3:])
+        if exclude is not None:
+            pix = o.pixel_index
+            keep &= ~((pix >= 0) & exclude[np.maximum(pix, 0)])
+        if keep.all():
+            out.append(o)
+        elif keep.sum() >= max(1, min_points):
+            out.append(ObjectCloud(o.instance_id, o.label, o.points[keep],
+                                   None if o.normals is None else o.normals[keep], o.pixel_index[keep], o.score,
+                                   o.frame))
+    return out
 
 
 def _order_by_targets(best: GraspSet, tolerant: np.ndarray, objects: list[ObjectCloud], order: list[str]) -> np.ndarray:

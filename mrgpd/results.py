@@ -44,6 +44,7 @@ def _document_head(result, T_world_camera: np.ndarray, frame_out: str) -> dict:
         "timing_s": {k: float(result.timing_s.get(k, 0.0)) for k in DETECT_STAGES},
         "objects": [{"instance_id": int(o.instance_id), "label": o.label, "score": float(o.score),
                      "num_points": len(o)} for o in result.objects],
+        "support_plane": None if result.support is None else result.support.to_json(),
     }
 
 

@@ -141,6 +141,11 @@ class GraspService:
         if not isinstance(all_grasps, bool):
             raise RequestError(422, "field 'all': expected true or false")
         try:
+            from .config import parse_workspace
+            workspace = parse_workspace(body.get("workspace"), "field 'workspace'")  # world box, m
+        except InputError as e:
+            raise RequestError(422, str(e)) from None
+        try:
             if "points" in body:
                 # The checks the CLI and GraspPipeline.run_cloud make, named after the request's fields.
                 points = io.finite_points(body["points"], "field 'points'", MAX_POINTS)
@@ -149,7 +154,7 @@ class GraspService:
                 if "instances" in body:
                     raise RequestError(422, "field 'instances': instance masks need an RGB-D scene, not 'points'")
                 with self.lock:
-                    result = self.pipeline.run_cloud(points, T, target=target)
+                    result = self.pipeline.run_cloud(points, T, target=target, workspace=workspace)
                 return self._document(result, T, frame_out, all_grasps, fmt, pose)
             for key in ("color_png", "depth_png", "camera"):
                 if key not in body:
@@ -179,11 +184,10 @@ class GraspService:
                 if instances_data is not None:
                     masks = io.instance_masks_from_png(io.decode_png(instances_data, "field 'instances'", max_pixels),
                                                        labels, frame.shape, "field 'instances'")
-                result = self.pipeline.run(frame, target, masks=masks)
+                result = self.pipeline.run(frame, target, masks=masks, workspace=workspace)
             return self._document(result, frame.T_world_camera, frame_out, all_grasps, fmt, pose)
         except InputError as e:
             raise RequestError(422, str(e)) from None
-
 
     def _document(self, result, T_world_camera, frame_out: str, all_grasps: bool, fmt: str, pose: str) -> dict:
         from .results import output_document

@@ -15,6 +15,9 @@ def add_pipeline_arguments(p) -> None:
     p.add_argument("--segmenter", choices=("maskrcnn", "oracle", "geometric"), default=None,
                    help="segmentation.kind for this run (default from the config: maskrcnn)")
     p.add_argument("--no-screening", action="store_true", help="assign grasps to the nearest object instead")
+    p.add_argument("--workspace", default=None, metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
+                   help="world-frame box (m) grasp targets must lie in; points outside stay obstacles "
+                        "(perception.workspace)")
     add_gripper_argument(p)
 
 
@@ -39,6 +42,10 @@ def apply_pipeline_arguments(args, cfg: Config) -> None:
     if args.no_screening:
         cfg.screening.enabled = False
     apply_gripper_argument(args, cfg)
+    if getattr(args, "workspace", None):
+        from ..config import parse_workspace
+
+        cfg.perception.workspace = parse_workspace(args.workspace, "--workspace")
 
 
 def parse_targets(text: str | None):

@@ -3,6 +3,7 @@
 [--gripper NAME|FILE.yaml] [--masks-in instances.png [--labels labels.json]]`."""
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,18 @@ from .common import (add_pipeline_arguments, apply_pipeline_arguments, check_out
 
 
 def add_arguments(p) -> None:
-    p.add_argument("input", help="a recorded scene folder or a .pcd/.ply cloud (camera frame, metres)")
+    p.add_argument("input", nargs="?", default=None,
+                   help="a recorded scene folder or a .pcd/.ply cloud (camera frame, metres); "
+                        "or give --color, --depth and --intrinsics instead")
+    p.add_argument("--color", default=None, help="colour image (with --depth and --intrinsics, no scene folder)")
+    p.add_argument("--depth", default=None, help="depth: 16-bit .png (depth_scale units), .npy or .exr (float metres)")
+    p.add_argument("--intrinsics", default=None,
+                   help="camera.json, Open3D's PinholeCameraIntrinsic JSON or a RealSense-style {fx, fy, ppx, ppy, "
+                        "width, height} JSON")
+    p.add_argument("--depth-scale", type=float, default=None, help="units per metre of a 16-bit depth (default: "
+                   "the intrinsics file's, else 1000)")
+    p.add_argument("--exclude-mask", default=None, help="PNG, same size as the depth: non-zero pixels are never "
+                   "grasp targets (they stay obstacles)")
     p.add_argument("--json", "--out", dest="json", required=True,
                    help="where to write the result (JSON; a .npy for --format graspnet)")
     p.add_argument("--target", default=None, help="grasp only this class; a comma list gives the grasping order")
@@ -45,7 +57,12 @@ def run(args, cfg) -> int:
     from ..pipeline import GraspPipeline
 
     apply_pipeline_arguments(args, cfg)
-    path = Path(args.input)
+    files = [args.color, args.depth, args.intrinsics]
+    if args.input is None and not all(files):
+        raise InputError("detect: give a scene folder or cloud, or all of --color, --depth and --intrinsics")
+    if args.input is not None and any(files):
+        raise InputError("detect: give either a scene folder/cloud or --color/--depth/--intrinsics, not both")
+    path = Path(args.input) if args.input is not None else Path(args.color)
     target = parse_targets(args.target)
     for flag in ("json", "vis", "masks", "vis3d"):  # before any work: not after minutes of it
         check_output_path(getattr(args, flag), f"--{flag}")
@@ -56,7 +73,7 @@ def run(args, cfg) -> int:
         raise InputError("--labels: gives the classes of --masks-in; pass that too")
     if args.vis3d and Path(args.vis3d).suffix.lower() not in (".html", ".glb"):
         raise InputError(f"--vis3d {args.vis3d}: expected a .html or .glb file name")
-    if io.is_cloud_path(path):
+    if args.input is not None and io.is_cloud_path(path):
         if args.masks_in:
             raise InputError(f"--masks-in: {path} is a point cloud; instance masks need an RGB-D scene")
         if args.masks:
@@ -71,17 +88,29 @@ def run(args, cfg) -> int:
         T_world_camera = np.eye(4)
         frame = None
     else:
-        frame = io.read_scene(path, cfg.runtime.max_image_pixels)
+        if args.input is not None:
+            frame = io.read_scene(path, cfg.runtime.max_image_pixels)
+        else:
+            frame = io.read_rgbd_files(args.color, args.depth, args.intrinsics, args.depth_scale,
+                                       cfg.runtime.max_image_pixels)
+        exclude = None
+        if args.exclude_mask:
+            exclude = io.read_exclude_mask(args.exclude_mask, frame.shape, cfg.runtime.max_image_pixels)
         masks_in = io.read_instance_masks(args.masks_in, args.labels, frame.shape) if args.masks_in else None
         pipeline = GraspPipeline(cfg)
-        result = pipeline.run(frame, target, masks=masks_in)
+        result = pipeline.run(frame, target, masks=masks_in, exclude=exclude)
         T_world_camera = frame.T_world_camera
+    warning = None if result.support is None else result.support.warning()
+    if warning:
+        print(f"{path}: {warning}", file=sys.stderr)
     doc = output_document(result, T_world_camera, frame_out, args.all, args.out_format, pose, pipeline.gripper, cfg)
     if args.out_format == "graspnet":
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         io.atomic_write_bytes(Path(args.json), formats.graspnet_bytes(doc))
         n = len(doc)
     else:
+        if frame is not None:
+            doc["world_frame"] = "support_plane" if frame.world_from_support else "camera.json"
         doc["input"] = str(path)
         doc["config"] = cfg.to_dict()
         write_json(args.json, doc)

@@ -86,4 +86,11 @@ def run(args, cfg) -> int:
           f"{gt_counts['object_poses']} with object poses, {len(skipped)} skipped)  mask AP {s.get('mask_ap')}  "
           f"AP50 {s.get('mask_ap50')}  precision {s.get('precision')}  recall {s.get('recall')}")
     print(f"grasps: top-1 success {g['top1_success']}  AP {g['ap']}  collision-free {g['collision_free']}")
+    o = doc.get("observed")
+    if o:  # scenes without meshes, judged on their observation alone
+        print(f"ground truth: {doc['ground_truth']}  agnostic precision {s.get('agnostic_precision')}  "
+              f"recall {s.get('agnostic_recall')}")
+        print(f"observed ({o['chosen_grasps']} chosen grasps): one object {o.get('one_object')}  collision-free "
+              f"{o.get('collision_free')}  above support {o.get('above_support')}  antipodal {o.get('antipodal')} and "
+              f"all four {o.get('all')} (of the {o['counts'].get('antipodal_judged', 0)} the view can judge)")
     return EXIT_SCENES_SKIPPED if skipped else 0
