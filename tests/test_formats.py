@@ -96,7 +96,7 @@ def test_graspnet_default_frame_is_the_camera(ours, tmp_path):
 
 def test_gpd_and_every_pose_through_the_document(ours):
     """GraspConfig fields and --pose for the mrgpd JSON, from one pipeline result."""
-    from mrgpd.commands.common import output_document
+    from mrgpd.results import output_document
     from mrgpd.config import load_config
     from mrgpd.io import read_scene
     from mrgpd.pipeline import GraspPipeline
