@@ -169,7 +169,7 @@ class GraspService:
             io.check_image_budget(depth_data, "field 'depth_png'", max_pixels)
             io.parse_camera(body["camera"], "field 'camera'")  # a bad camera need not wait for the lock
             names = {"color": "field 'color_png'", "depth": "field 'depth_png'", "camera": "field 'camera'",
-                     "instances": "field 'instances_png'", "scene": "request"}
+                     "instances": "field 'instances'", "scene": "request"}
             instances_data = labels = None
             if "instances" in body:
                 instances_data = _b64(body, "instances")
