@@ -400,9 +400,9 @@ def build_frame(bgr: np.ndarray, depth_raw: np.ndarray, camera: dict, names: dic
             if unknown:
                 raise InputError(f"{names['instances']}: instance ids {unknown} have no entry in objects.json")
     if world_from_support:
-        from .support_plane import world_frame_from_support
-
-        T_world_camera = world_frame_from_support(depth_m, intr, names["camera"])
+        # Made from the support plane by the pipeline (support_plane.frame_in_world): fitting a
+        # plane is perception's work, not a reader's.
+        T_world_camera = None
     return RGBDFrame(color, depth_m, intr, T_world_camera, instances, objects or [], name=name,
                      world_from_support=world_from_support)
 

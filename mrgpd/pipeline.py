@@ -22,7 +22,7 @@ from .gripper import GripperGeometry
 from .perception import crop_workspace, object_clouds, points_to_cloud, scene_cloud
 from .screening import assign_nearest_object, label_points, screen_candidates, select_best_per_target
 from .segmentation.geometric import add_unexplained_clusters, cluster_cloud
-from .support_plane import SupportPlane
+from .support_plane import SupportPlane, frame_in_world
 from .types import GraspSet, InstanceMasks, ObjectCloud, RGBDFrame
 
 
@@ -217,6 +217,7 @@ class GraspPipeline:
             raise InputError(f"masks: {masks.masks.shape[2]}x{masks.masks.shape[1]} but the frame is "
                              f"{frame.shape[1]}x{frame.shape[0]}")
         workspace = self.cfg.perception.workspace if workspace is None else workspace
+        frame = frame_in_world(frame)  # a frame read without extrinsics gets its world frame here
         segment = self.segmenter.segment if masks is None else (lambda _frame: masks)
         timer = StageTimer()
         if self.cfg.runtime.threads > 1:
@@ -375,6 +376,7 @@ class GraspPlanner:
                 raise InputError(f"masks: expected InstanceMasks or an (H,W) integer id image, got "
                                  f"{ids.dtype} {ids.shape}")
             masks = InstanceMasks.from_id_image(ids, labels)
+        frame = frame_in_world(frame)
         grasps = self.pipeline.run(frame, target, masks=masks).grasps
         if frame_out == "camera":
             return grasps.transformed(invert(frame.T_world_camera), "camera")

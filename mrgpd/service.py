@@ -29,6 +29,7 @@ from .formats import FORMATS
 from .geometry import rigid_transform
 from .gripper import POSE_KINDS
 from .pipeline import GraspPipeline
+from .support_plane import frame_in_world
 
 MAX_BODY_BYTES = 32 * 1024 * 1024
 MAX_POINTS = 2_000_000
@@ -178,7 +179,7 @@ class GraspService:
             with self.lock:
                 bgr = io.decode_png(color_data, "field 'color_png'", max_pixels)
                 depth_raw = io.decode_png(depth_data, "field 'depth_png'", max_pixels)
-                frame = io.build_frame(bgr, depth_raw, body["camera"], names)
+                frame = frame_in_world(io.build_frame(bgr, depth_raw, body["camera"], names))
                 del bgr, depth_raw
                 masks = None
                 if instances_data is not None:

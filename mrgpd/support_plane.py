@@ -301,3 +301,14 @@ def world_frame_from_support(depth_m: np.ndarray, intrinsics, source: str = "cam
     T_camera_world[:3, :3] = np.stack([x, np.cross(n, x), n], axis=1)
     T_camera_world[:3, 3] = origin
     return invert(T_camera_world)
+
+
+def frame_in_world(frame):
+    """The RGBDFrame with its T_world_camera; one read without extrinsics (world_from_support)
+    gets the world frame of `world_frame_from_support` (InputError when no plane can be trusted)."""
+    if frame.T_world_camera is not None:
+        return frame
+    import dataclasses
+
+    T = world_frame_from_support(frame.depth_m, frame.intrinsics, f"{frame.name or 'frame'}: camera.json")
+    return dataclasses.replace(frame, T_world_camera=T)

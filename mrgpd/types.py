@@ -40,14 +40,15 @@ class RGBDFrame:
     in the world (optical frame: +z forward, +y image-down).
     instances: optional (H,W) uint16 ground-truth instance ids, 0 = background.
     objects: optional ground truth, one `ObjectInfo` per instance id.
-    world_from_support: True where the input had no T_world_camera and the world frame was made
-    from the support plane (z up, origin on the plane under the objects; support_plane).
+    world_from_support: True where the input had no T_world_camera and the world frame is made
+    from the support plane (z up, origin on the plane under the objects): T_world_camera is None
+    until `support_plane.frame_in_world` makes it (the pipeline does, first thing).
     """
 
     color: np.ndarray
     depth_m: np.ndarray
     intrinsics: CameraIntrinsics
-    T_world_camera: np.ndarray
+    T_world_camera: np.ndarray | None
     instances: np.ndarray | None = None
     objects: list[ObjectInfo] = field(default_factory=list)
     name: str = ""

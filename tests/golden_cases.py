@@ -30,7 +30,9 @@ RECORDINGS = {
 }
 # Planner configurations: the default one (Mask R-CNN), and the oracle segmenter, which runs every
 # later stage the same way in seconds rather than minutes on a CPU.
-PLANNERS = {"default": [], "oracle": ["segmentation.kind=oracle"]}
+# Both at fp32: runtime.precision's default (auto) is bf16 only on CPUs with native bf16, so a
+# golden must name its precision to hold on every machine.
+PLANNERS = {"default": ["runtime.precision=fp32"], "oracle": ["segmentation.kind=oracle", "runtime.precision=fp32"]}
 # The planners with goldens on the recorded scenes. The default one's Mask R-CNN took minutes a
 # scene on the loaded CPU without native bf16 where the goldens were made, so only the shipped
 # scene holds it; the oracle runs every later stage the same way.
@@ -38,7 +40,7 @@ RECORDED_PLANNERS = ["oracle"]
 # The seeded sim-trials run (oracle segmenter; 3 rounds, 10 attempts: 18 minutes on one worker on
 # the loaded CPU without native bf16 where the golden was made).
 TRIALS_ARGS = ["sim-trials", "--scene-type", "packed", "--objects", "3", "--rounds", "3", "--seed", "7",
-               "--split", "test", "--workers", "1", "--segmenter", "oracle"]
+               "--split", "test", "--workers", "1", "--segmenter", "oracle", "--set", "runtime.precision=fp32"]
 # Attempt keys that hold wall-clock times: not compared.
 TIMING_KEYS = ("planning_time_s", "stage_times_s")
 POSE_ATOL, SCORE_ATOL = 1e-6, 1e-4

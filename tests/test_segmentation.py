@@ -450,13 +450,17 @@ def test_shipped_maskrcnn_at_the_default_precision_finds_the_same_floor():
 
 
 def test_weights_file_inference_matches_the_training_model(tiny_model, tmp_path):
-    """Loaded weights keep conv/linear parameters in bf16 for speed; results must not change."""
+    """Loaded weights keep conv/linear parameters in bf16 for speed where the precision is bf16
+    (runtime.precision auto resolves to it only on hardware with native bf16); results must not
+    change."""
     from mrgpd.segmentation.maskrcnn import arch_from_config, save_weights
+    from mrgpd.torch_utils import resolve_precision
 
     cfg = tiny_cfg(score_thresh=0.0)
     save_weights(tmp_path / "w.pt", tiny_model, CLASSES, arch_from_config(cfg.segmentation))
     loaded = MaskRCNNSegmenter(cfg, weights=tmp_path / "w.pt")
-    assert loaded.model.backbone.body.stem.conv.weight.dtype == torch.bfloat16
+    bf16 = resolve_precision(cfg.runtime.precision, torch.device("cpu")) == "bf16"
+    assert loaded.model.backbone.body.stem.conv.weight.dtype == (torch.bfloat16 if bf16 else torch.float32)
     a = loaded.segment(make_frame(96, 128))
     tiny_model.half().float()  # the same fp16 rounding as the file
     b = MaskRCNNSegmenter(cfg, model=tiny_model, class_names=CLASSES).segment(make_frame(96, 128))

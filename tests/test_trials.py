@@ -47,12 +47,13 @@ def check_rates_are_the_counts(summary, attempts):
 
 
 def test_two_rounds_same_attempts_with_one_and_two_worker_processes(tmp_path):
-    """Seed 3, one object per round: round 1 slips once, then succeeds (3 attempts, 2 successes).
+    """Seed 11, one object per round: round 0 slips once, then succeeds; round 1 succeeds (3
+    attempts, 2 successes).
     The two-worker run goes through the process pool (spawned workers, each its own pipeline)."""
-    one, a1 = run_trials(tmp_path, "w1", objects=1, seed=3, workers=1)
-    two, a2 = run_trials(tmp_path, "w2", objects=1, seed=3, workers=2)
-    assert [r["round"] for r in a1] == [0, 1, 1]
-    assert [r["reason"] for r in a1] == ["success", "slipped", "success"]
+    one, a1 = run_trials(tmp_path, "w1", objects=1, seed=11, workers=1)
+    two, a2 = run_trials(tmp_path, "w2", objects=1, seed=11, workers=2)
+    assert [r["round"] for r in a1] == [0, 0, 1]
+    assert [r["reason"] for r in a1] == ["slipped", "success", "success"]
     assert without_timing(a1) == without_timing(a2)
     assert {k: v for k, v in one.items() if "time" not in k} == {k: v for k, v in two.items() if "time" not in k}
     check_rates_are_the_counts(one, a1)

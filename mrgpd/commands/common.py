@@ -142,7 +142,7 @@ def plan_of(result):
     """A PipelineResult as the trial loop's `Plan` (mrgpd.eval.trials)."""
     from ..eval.trials import Plan  # here: the trial loop loads PyBullet, which most subcommands do not need
 
-    return Plan(result.grasps, result.grasps_depth_tolerant, result.labels(), result.timing_s)
+    return Plan(result.grasps, result.grasps_depth_tolerant, result.labels(), result.timing_s, result)
 
 
 def pipeline_plan(cfg: Config, target=None):

@@ -12,6 +12,7 @@ from ..errors import InputError
 from ..formats import FORMATS
 from ..gripper import POSE_KINDS
 from ..results import output_document
+from ..support_plane import frame_in_world
 from .common import (add_pipeline_arguments, apply_pipeline_arguments, check_output_path,
                      parse_targets, write_json)
 
@@ -93,6 +94,7 @@ def run(args, cfg) -> int:
         else:
             frame = io.read_rgbd_files(args.color, args.depth, args.intrinsics, args.depth_scale,
                                        cfg.runtime.max_image_pixels)
+        frame = frame_in_world(frame)
         exclude = None
         if args.exclude_mask:
             exclude = io.read_exclude_mask(args.exclude_mask, frame.shape, cfg.runtime.max_image_pixels)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..progress import progress_bar
+from ..support_plane import frame_in_world
 from .common import add_pipeline_arguments, apply_pipeline_arguments, check_output_path, sidecar_path, write_json
 
 EXIT_SCENES_SKIPPED = 3
@@ -37,6 +38,8 @@ def _screen_scenes(scenes, cfg, segmentation_only: bool):
     for path in scenes:
         try:
             frame = io.read_scene(path, cfg.runtime.max_image_pixels)
+            if not segmentation_only:
+                frame_in_world(frame)  # a frame without extrinsics and no trusted plane: skipped here
         except InputError as e:
             skipped.append({"scene": str(path), "error": str(e)})
             continue

@@ -29,6 +29,7 @@ from .. import io
 from ..config import Config
 from ..errors import InputError
 from ..segmentation.metrics import evaluate_segmentation
+from ..support_plane import frame_in_world
 from ..types import GraspSet, InstanceMasks
 from .ground_truth import GraspJudge, scene_ground_truth
 
@@ -164,8 +165,10 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
     observed: dict[str, list[bool]] = {}
     truth_kinds = {"meshes": 0, "instances": 0, "observation_only": 0}
     for path in scene_paths:
-        frame = io.read_scene(path)
-        if not grasps:
+        frame = io.read_scene(path, cfg.runtime.max_image_pixels)
+        if grasps:
+            frame = frame_in_world(frame)
+        else:
             if frame.instances is None:
                 raise InputError(f"{path}: no instances.png, so no segmentation ground truth to evaluate against")
             t = time.perf_counter()

@@ -38,13 +38,15 @@ class Plan:
 
     grasps: world frame, best first (the loop executes the first).  depth_tolerant: (N,) bool per
     grasp, or None (recorded as False).  labels: the planner's class name per instance id it
-    uses.  timing_s: seconds per planning stage (recorded as they are).
+    uses.  timing_s: seconds per planning stage (recorded as they are).  result: the planner's
+    whole result where it has one (a mrgpd.pipeline.PipelineResult), for `--vis3d-dir`; else None.
     """
 
     grasps: GraspSet
     depth_tolerant: np.ndarray | None = None
     labels: dict[int, str] = field(default_factory=dict)
     timing_s: dict = field(default_factory=dict)
+    result: object = None
 
 
 PlanFn = Callable[[RGBDFrame], Plan]
@@ -84,10 +86,10 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
             result = plan(frame)
             planning_time = time.perf_counter() - t
             grasps = result.grasps
-            if spec.vis3d_dir:
+            if spec.vis3d_dir and result.result is not None:
                 from ..vis3d import write_vis3d
-                write_vis3d(f"{spec.vis3d_dir}/round{round_index:03d}_attempt{k}.html", result, grasps, world.gripper,
-                            frame, cfg, title=f"mrgpd: round {round_index}, attempt {k}")
+                write_vis3d(f"{spec.vis3d_dir}/round{round_index:03d}_attempt{k}.html", result.result, grasps,
+                            world.gripper, frame, cfg, title=f"mrgpd: round {round_index}, attempt {k}")
             rec = {"round": round_index, "seed": seed, "attempt": k, "objects_placed": num_placed,
                    "objects_left": len(world.objects()), "planning_time_s": planning_time,
                    "stage_times_s": {k_: round(float(v), 4) for k_, v in result.timing_s.items()},
