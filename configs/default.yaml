@@ -20,6 +20,38 @@ camera:
   gp_rate: 0.5
   gp_sigma: 0.005
   gp_scale: 4.0
+render:
+  randomize: false
+  texture_prob: 0.7
+  table_texture_prob: 0.7
+  texture_size: 128
+  distractors_max: 3
+  background_prob: 0.8
+  fx_range:
+  - 380.0
+  - 620.0
+  principal_jitter: 12.0
+  distance_range:
+  - 0.4
+  - 1.2
+  polar_range_deg:
+  - 0.0
+  - 65.0
+  roll_deg: 10.0
+  target_jitter: 0.05
+  light_elevation_deg:
+  - 20.0
+  - 90.0
+  ambient_range:
+  - 0.3
+  - 0.8
+  diffuse_range:
+  - 0.2
+  - 0.8
+  specular_range:
+  - 0.0
+  - 0.5
+  shadow_prob: 0.8
 sim:
   scene_type: pile
   objects: 5

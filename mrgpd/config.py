@@ -48,6 +48,30 @@ class CameraConfig:
 
 
 @dataclass
+class RenderConfig:
+    """Domain-randomised rendering for `mrgpd record` (mrgpd.sim.randomize); off by default, and
+    then nothing here is used. Ranges are [low, high], drawn uniformly per scene."""
+
+    randomize: bool = False
+    texture_prob: float = 0.7         # an object gets a procedural texture (else a flat random colour)
+    table_texture_prob: float = 0.7   # the table gets one (else a flat random colour)
+    texture_size: int = 128           # px, side of each texture image
+    distractors_max: int = 3          # flat surfaces (sheets, mats) on the table, 0..this many
+    background_prob: float = 0.8      # a floor and walls around the table (else the renderer's void)
+    fx_range: list = field(default_factory=lambda: [380.0, 620.0])  # px at 640 wide (scaled with camera.width)
+    principal_jitter: float = 12.0    # px, cx and cy off the image centre
+    distance_range: list = field(default_factory=lambda: [0.4, 1.2])  # m, camera to the look-at point
+    polar_range_deg: list = field(default_factory=lambda: [0.0, 65.0])  # 0 = overhead
+    roll_deg: float = 10.0            # +- camera roll about its optical axis
+    target_jitter: float = 0.05       # m, look-at point off the workspace centre
+    light_elevation_deg: list = field(default_factory=lambda: [20.0, 90.0])
+    ambient_range: list = field(default_factory=lambda: [0.3, 0.8])
+    diffuse_range: list = field(default_factory=lambda: [0.2, 0.8])
+    specular_range: list = field(default_factory=lambda: [0.0, 0.5])
+    shadow_prob: float = 0.8
+
+
+@dataclass
 class SimConfig:
     """The PyBullet world, scenes and grasp execution."""
 
@@ -225,6 +249,7 @@ class RuntimeConfig:
 @dataclass
 class Config:
     camera: CameraConfig = field(default_factory=CameraConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     candidates: CandidatesConfig = field(default_factory=CandidatesConfig)

@@ -21,6 +21,9 @@ from ..geometry import CameraIntrinsics, invert, look_at
 # Optical frame to OpenGL eye frame (x right, y up, z backwards).
 _T_GL_OPTICAL = np.diag([1.0, -1.0, -1.0, 1.0])
 
+#: the renderer's lighting arguments (pybullet.getCameraImage keywords) unless a Camera is given others
+DEFAULT_LIGHT = {"shadow": 1, "lightDirection": [0.3, 0.5, 1.0]}
+
 
 def intrinsics_from_config(cfg: CameraConfig) -> CameraIntrinsics:
     return CameraIntrinsics(cfg.width, cfg.height, cfg.fx, cfg.fy, cfg.cx, cfg.cy)
@@ -78,8 +81,11 @@ def apply_depth_noise(depth_m: np.ndarray, cfg: CameraConfig, rng: np.random.Gen
 class Camera:
     """Renders colour (H,W,3) uint8, depth (H,W) float32 metres and PyBullet's body-id mask (H,W) int32."""
 
-    def __init__(self, cfg: CameraConfig) -> None:
+    def __init__(self, cfg: CameraConfig, light: dict | None = None) -> None:
         self.cfg = cfg
+        # getCameraImage lighting keywords (lightDirection, lightColor, lightAmbientCoeff, ...);
+        # mrgpd.sim.randomize draws them per scene.
+        self.light = dict(DEFAULT_LIGHT) if light is None else dict(light)
         self.intrinsics = intrinsics_from_config(cfg)
         self._proj = projection_matrix(self.intrinsics, cfg.near, cfg.far)
 
@@ -88,7 +94,7 @@ class Camera:
         W, H = self.intrinsics.width, self.intrinsics.height
         _, _, rgba, zbuf, seg = client.getCameraImage(
             W, H, viewMatrix=view_matrix(T_world_camera), projectionMatrix=self._proj,
-            renderer=pybullet.ER_TINY_RENDERER, shadow=1, lightDirection=[0.3, 0.5, 1.0])
+            renderer=pybullet.ER_TINY_RENDERER, **self.light)
         rgba = np.asarray(rgba, dtype=np.uint8).reshape(H, W, 4)
         zbuf = np.asarray(zbuf, dtype=np.float32).reshape(H, W)
         seg = np.asarray(seg, dtype=np.int32).reshape(H, W)
