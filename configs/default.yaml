@@ -139,7 +139,11 @@ scoring:
 segmentation:
   kind: maskrcnn
   weights: ''
+  input: rgb
+  depth_normals: true
+  depth_range: 0.25
   norm: group
+  weight_std: false
   input_width: 320
   input_height: 240
   score_thresh: 0.5
@@ -151,6 +155,11 @@ segmentation:
   rpn_pre_nms_top_n: 500
   rpn_post_nms_top_n: 200
   box_batch_size_per_image: 256
+  rpn_pre_nms_top_n_train: 1000
+  rpn_post_nms_top_n_train: 1000
+  rpn_batch_size_per_image: 256
+  channels_last: false
+  train_cache: ''
   mask_head_channels: 256
   mask_head_layers: 4
   plane_distance: 0.005

@@ -206,7 +206,13 @@ class ScoringConfig:
 class SegmentationConfig:
     kind: str = "maskrcnn"            # maskrcnn | oracle | geometric
     weights: str = ""                 # empty = the weights shipped in the package
+    # What the network sees (mrgpd.segmentation.inputs): rgb | depth | rgbd. Weights record
+    # theirs; loading weights of another input is refused.
+    input: str = "rgb"
+    depth_normals: bool = True        # depth and rgbd: surface-normal channels beside the depth
+    depth_range: float = 0.25         # m, the depth channel spans +- this about the image's median depth
     norm: str = "group"               # group | batch
+    weight_std: bool = False          # weight-standardised convolutions in the backbone (with GroupNorm)
     input_width: int = 320            # the network runs at this resolution
     input_height: int = 240
     score_thresh: float = 0.5
@@ -218,6 +224,14 @@ class SegmentationConfig:
     rpn_pre_nms_top_n: int = 500      # proposals per level before NMS, at inference
     rpn_post_nms_top_n: int = 200     # proposals kept after NMS, at inference
     box_batch_size_per_image: int = 256  # sampled RoIs per training image
+    # Training cost (not stored with the weights): RPN proposals before/after NMS per level and
+    # image, the anchors sampled for the RPN loss, channels-last memory, and a folder of decoded,
+    # resized training images (empty: off) that later epochs and runs read instead of the PNGs.
+    rpn_pre_nms_top_n_train: int = 1000
+    rpn_post_nms_top_n_train: int = 1000
+    rpn_batch_size_per_image: int = 256
+    channels_last: bool = False
+    train_cache: str = ""
     mask_head_channels: int = 256     # mask head: layers x (3x3 conv, GroupNorm, ReLU)
     mask_head_layers: int = 4
     # geometric segmenter (table plane + Euclidean clustering)

@@ -101,7 +101,10 @@ class GraspPipeline:
         (the oracle), and then an absent class simply yields no grasps."""
         if self.cfg.segmentation.kind == "geometric":
             return ["object"]
-        names = getattr(self.segmenter, "class_names", None)
+        # A Mask R-CNN's generic class ("object") is no target: `target_classes` leaves it out.
+        names = getattr(self.segmenter, "target_classes", None)
+        if names is None:
+            names = getattr(self.segmenter, "class_names", None)
         return None if names is None else list(names)
 
     def _check_target(self, target) -> None:

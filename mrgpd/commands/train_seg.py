@@ -26,7 +26,11 @@ def add_arguments(p) -> None:
     p.add_argument("--warmup", type=int, default=300)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=0, help="data-loading worker processes")
-    p.add_argument("--classes", default=None, help="comma-separated class names (default: the object set's)")
+    p.add_argument("--classes", default=None,
+                   help="comma-separated class names (default: the object set's, then the generic 'object')")
+    p.add_argument("--adapt", action="store_true",
+                   help="with --resume: change the network to the config's segmentation.input and to the "
+                        "training classes (first convolution and class heads adapted; optimiser restarted)")
     p.add_argument("--export", nargs="?", const="", default=None, metavar="PATH",
                    help="write fp16 weights at the end (default path: mrgpd/weights/maskrcnn_preact50.pt); "
                         "with --resume and --steps 0 (or not above the checkpoint's step), only exports")
@@ -52,8 +56,11 @@ def run(args, cfg) -> int:
         workers=args.workers,
         export=None if args.export is None else (args.export or str(SHIPPED_WEIGHTS)),
         class_names=[c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else None,
+        adapt=args.adapt,
     )
-    if not opts.resume and not opts.class_names:
+    if args.adapt and not args.resume:
+        raise InputError("--adapt: needs --resume (the network to adapt)")
+    if (not opts.resume or opts.adapt) and not opts.class_names:
         opts.class_names = training_class_names(opts, cfg)
     result = train_segmentation(opts, cfg)
     print(f"train-seg: step {result['step']}, {result['seconds_per_step']:.2f} s/step, "

@@ -3,7 +3,8 @@
 A `Segmenter` turns an `RGBDFrame` into `InstanceMasks` at the frame's own
 resolution. Three kinds (`cfg.segmentation.kind`):
 
-- ``maskrcnn``: our Mask R-CNN on a pre-activation ResNet-50 + FPN (colour only);
+- ``maskrcnn``: our Mask R-CNN on a pre-activation ResNet-50 + FPN (colour, depth or both:
+  ``segmentation.input``);
 - ``oracle``: the simulator's ground truth (`frame.instances` + `frame.objects`);
 - ``geometric``: table-plane removal and Euclidean clustering of the depth cloud
   (no colour, no classes: every instance is labelled "object").
@@ -17,6 +18,8 @@ from ..errors import InputError
 from ..types import InstanceMasks, RGBDFrame
 
 SEGMENTER_KINDS = ("maskrcnn", "oracle", "geometric")
+#: the generic class: every shape not of a named class is trained as it; targets name the others
+GENERIC_CLASS = "object"
 
 
 @runtime_checkable
@@ -44,4 +47,4 @@ def load_segmenter(cfg: Config, kind: str | None = None) -> Segmenter:
     raise InputError(f"segmentation.kind: expected one of {', '.join(SEGMENTER_KINDS)}, got {kind!r}")
 
 
-__all__ = ["Segmenter", "load_segmenter", "SEGMENTER_KINDS"]
+__all__ = ["Segmenter", "load_segmenter", "SEGMENTER_KINDS", "GENERIC_CLASS"]

@@ -5,7 +5,12 @@ Two sources give raw samples (colour + instance masks + class indices):
 classes in objects.json); `CocoSource` reads COCO instance annotations, polygons or RLE,
 which is what labelme (via labelme2coco), CVAT and most labelling tools export.
 `SegmentationDataset` resizes them to the network's input size, augments them (flip,
-colour jitter, scale) and returns what torchvision's Mask R-CNN trains on.
+colour jitter, scale), encodes the input mode's channels (colour, depth, normals; see
+mrgpd.segmentation.inputs) and returns what torchvision's Mask R-CNN trains on. With a
+`cache_dir`, the decoded and resized samples are kept there (.npz) and read from it after.
+
+Classes: with the generic class ("object") in the class list, an instance of any class not
+in the list is trained as "object"; without it, such an instance is an error.
 
 Randomness: item k of a `SegmentationDataset` is the same whatever the worker or the
 order of calls: the scene is taken from a permutation seeded by (seed, epoch) and the
@@ -13,7 +18,9 @@ augmentation from a generator seeded by (seed, k).
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +30,8 @@ import torch
 
 from ..errors import InputError
 from ..io import list_scenes, read_scene
+from . import GENERIC_CLASS
+from .inputs import check_mode, encode_input
 
 
 @dataclass
@@ -31,12 +40,22 @@ class Sample:
 
     color: (H,W,3) uint8 RGB.  masks: (K,H,W) bool.  labels: (K,) int64 class indices,
     1-based (0 is the background).  name: where it came from (for errors and logs).
+    depth_m: (H,W) float32 metres (0 = no reading) and K: (3,3) intrinsics in pixels, where
+    the source has depth (recorded scenes), else None.
     """
 
     color: np.ndarray
     masks: np.ndarray
     labels: np.ndarray
     name: str
+    depth_m: np.ndarray | None = None
+    K: np.ndarray | None = None
+
+
+def class_index(class_names: list[str]) -> tuple[dict, int | None]:
+    """(class name -> 1-based label, the generic class's label or None)."""
+    index = {c: i + 1 for i, c in enumerate(class_names)}
+    return index, index.get(GENERIC_CLASS)
 
 
 class SceneFolderSource:
@@ -56,10 +75,15 @@ class SceneFolderSource:
         if not self.scenes:
             raise InputError(f"{roots[0]}: no scenes with ground truth (instances.png and objects.json)")
         self.class_names = list(class_names)
-        self._index = {c: i + 1 for i, c in enumerate(self.class_names)}
+        self._index, self._generic = class_index(self.class_names)
 
     def __len__(self) -> int:
         return len(self.scenes)
+
+    def cache_key(self, i: int) -> str:
+        """What identifies image i's content for the training cache (path and modification time)."""
+        p = self.scenes[i]
+        return f"{p}|{os.stat(p).st_mtime_ns}"
 
     def load(self, i: int) -> Sample:
         path = self.scenes[i]
@@ -71,13 +95,16 @@ class SceneFolderSource:
         labels = []
         for iid in ids:
             name = classes.get(iid)
+            if name not in self._index and self._generic is not None:
+                labels.append(self._generic)  # not a named class: a generic object
+                continue
             if name not in self._index:
                 raise InputError(f"{path / 'objects.json'}: instance {iid} has class {name!r}, which is not one of "
                                  f"the {len(self.class_names)} training classes")
             labels.append(self._index[name])
         masks = (np.stack([frame.instances == iid for iid in ids]) if ids
                  else np.zeros((0,) + frame.instances.shape, bool))
-        return Sample(frame.color, masks, np.array(labels, np.int64), str(path))
+        return Sample(frame.color, masks, np.array(labels, np.int64), str(path), frame.depth_m, frame.intrinsics.K)
 
 
 def scene_class_names(roots: list[str | Path]) -> list[str]:
@@ -132,9 +159,12 @@ class CocoSource:
         self.coco, self.json_path = coco, json_path
         cats = sorted(coco.loadCats(coco.getCatIds()), key=lambda c: c["id"])
         self.class_names = list(class_names) if class_names is not None else [c["name"] for c in cats]
-        index = {c: i + 1 for i, c in enumerate(self.class_names)}
+        index, generic = class_index(self.class_names)
         self._cat_to_label = {}
         for c in cats:
+            if c["name"] not in index and generic is not None:
+                self._cat_to_label[c["id"]] = generic
+                continue
             if c["name"] not in index:
                 raise InputError(f"{json_path}: category {c['name']!r} is not one of the training classes")
             self._cat_to_label[c["id"]] = index[c["name"]]
@@ -142,6 +172,12 @@ class CocoSource:
 
     def __len__(self) -> int:
         return len(self.image_ids)
+
+    def cache_key(self, i: int) -> str:
+        """What identifies image i's content for the training cache (image, annotations, times)."""
+        p = self.images_dir / self.coco.loadImgs(self.image_ids[i])[0]["file_name"]
+        stamp = os.stat(p).st_mtime_ns if p.exists() else 0
+        return f"{p}|{stamp}|{self.json_path}|{os.stat(self.json_path).st_mtime_ns}|{self.image_ids[i]}"
 
     def load(self, i: int) -> Sample:
         info = self.coco.loadImgs(self.image_ids[i])[0]
@@ -191,15 +227,29 @@ def _jitter_colour(color: np.ndarray, aug: Augment, rng: np.random.Generator) ->
     return cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB)
 
 
-def _zoom(color: np.ndarray, masks: np.ndarray, factor: float, rng: np.random.Generator):
-    """Zoom by `factor` about a random centre, keeping the image size (borders filled grey)."""
+def _zoom(color: np.ndarray, masks: np.ndarray, factor: float, rng: np.random.Generator, depth=None):
+    """Zoom by `factor` about a random centre, keeping the image size (borders filled grey; depth,
+    when given, nearest-neighbour with no reading at the borders). Returns (color, masks, depth,
+    the (3,3) pixel map applied)."""
     H, W = color.shape[:2]
     cx, cy = rng.uniform(0.3, 0.7) * W, rng.uniform(0.3, 0.7) * H
     A = np.array([[factor, 0.0, (1 - factor) * cx], [0.0, factor, (1 - factor) * cy]])
     color = cv2.warpAffine(color, A, (W, H), flags=cv2.INTER_LINEAR, borderValue=(124, 116, 104))
     masks = np.stack([cv2.warpAffine(m.astype(np.uint8), A, (W, H), flags=cv2.INTER_NEAREST) > 0 for m in masks]) \
         if len(masks) else masks
-    return color, masks
+    if depth is not None:
+        depth = cv2.warpAffine(depth, A, (W, H), flags=cv2.INTER_NEAREST, borderValue=0.0)
+    return color, masks, depth, np.vstack([A, [0.0, 0.0, 1.0]])
+
+
+def resize_depth(depth_m: np.ndarray, K: np.ndarray, width: int, height: int):
+    """Depth (H,W) resized to (height,width) nearest-neighbour (no mixing across edges), and K (3,3) with it."""
+    H, W = depth_m.shape
+    if (W, H) == (width, height):
+        return depth_m, K
+    sx, sy = width / W, height / H
+    S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+    return cv2.resize(depth_m, (width, height), interpolation=cv2.INTER_NEAREST), S @ K
 
 
 def resize_sample(color: np.ndarray, masks: np.ndarray, width: int, height: int):
@@ -234,10 +284,14 @@ class SegmentationDataset(torch.utils.data.Dataset):
     `length` (default: the source's size) lets an infinite-looking stream run over many
     epochs; `augment=None` switches augmentation off. Instances smaller than `min_area`
     pixels after resizing and augmenting are dropped (a few pixels cannot make a box).
+    `input_mode`, `depth_normals`, `depth_range`: the channels of the image (as
+    `segmentation.input` etc.; depth modes need sources with depth). `cache_dir`: keep each
+    decoded, resized sample there and read it from there afterwards.
     """
 
     def __init__(self, sources: list, width: int, height: int, augment: Augment | None = None, seed: int = 0,
-                 length: int | None = None, shuffle: bool = True, min_area: int = 12) -> None:
+                 length: int | None = None, shuffle: bool = True, min_area: int = 12, input_mode: str = "rgb",
+                 depth_normals: bool = True, depth_range: float = 0.25, cache_dir: str | Path | None = None) -> None:
         self.sources = list(sources)
         self._offsets = np.cumsum([0] + [len(s) for s in self.sources])
         self.size = int(self._offsets[-1])
@@ -246,6 +300,10 @@ class SegmentationDataset(torch.utils.data.Dataset):
         self.width, self.height = width, height
         self.augment, self.seed, self.shuffle, self.min_area = augment, seed, shuffle, min_area
         self.length = self.size if length is None else int(length)
+        self.input_mode, self.depth_normals, self.depth_range = check_mode(input_mode), depth_normals, depth_range
+        self.cache_dir = Path(cache_dir) if cache_dir else None
+        if self.cache_dir is not None:
+            self.cache_dir.mkdir(parents=True, exist_ok=True)
 
     def __len__(self) -> int:
         return self.length
@@ -261,26 +319,84 @@ class SegmentationDataset(torch.utils.data.Dataset):
         perm = np.random.default_rng([self.seed, k // self.size]).permutation(self.size)
         return int(perm[k % self.size])
 
-    def __getitem__(self, k: int):
-        sample = self.raw(self.index_of(int(k)))
+    def resized(self, i: int) -> Sample:
+        """Raw image `i` at the network's input size (from the cache when there is one)."""
+        path = None
+        if self.cache_dir is not None:
+            s = int(np.searchsorted(self._offsets, i, side="right") - 1)
+            src = self.sources[s]
+            name = src.cache_key(int(i - self._offsets[s])) if hasattr(src, "cache_key") else None
+            if name is not None:
+                key = hashlib.sha1(f"{name}|{self.width}x{self.height}".encode()).hexdigest()
+                path = self.cache_dir / f"{key}.npz"
+                if path.exists():
+                    return _read_cached(path)
+        sample = self.raw(i)
         color, masks = resize_sample(sample.color, sample.masks, self.width, self.height)
-        labels = sample.labels
+        depth, K = sample.depth_m, sample.K
+        if depth is not None:
+            depth, K = resize_depth(np.asarray(depth, np.float32), np.asarray(K, np.float64),
+                                    color.shape[1], color.shape[0])
+        out = Sample(color, masks, sample.labels, sample.name, depth, K)
+        if path is not None:
+            _write_cached(path, out)
+        return out
+
+    def __getitem__(self, k: int):
+        sample = self.resized(self.index_of(int(k)))
+        color, masks, labels = sample.color, sample.masks, sample.labels
+        depth, K = sample.depth_m, sample.K
+        if self.input_mode != "rgb" and depth is None:
+            raise InputError(f"{sample.name}: segmentation.input={self.input_mode} needs depth, and this "
+                             "training image has none")
+        if self.input_mode == "rgb":
+            depth = None
         if self.augment is not None:
             rng = np.random.default_rng([self.seed, 1, int(k)])
             aug = self.augment
             if rng.random() < aug.hflip:
                 color, masks = np.ascontiguousarray(color[:, ::-1]), np.ascontiguousarray(masks[:, :, ::-1])
+                if depth is not None:  # the image of a mirrored world: cx mirrored, so normals' x flips too
+                    depth = np.ascontiguousarray(depth[:, ::-1])
+                    K = K.copy()
+                    K[0, 2] = color.shape[1] - 1.0 - K[0, 2]
             lo, hi = aug.scale
             factor = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
-            color, masks = _zoom(color, masks, factor, rng)
+            color, masks, depth, A = _zoom(color, masks, factor, rng, depth)
+            if depth is not None:
+                K = A @ K
             color = _jitter_colour(color, aug, rng)
         keep = masks.sum(axis=(1, 2)) >= self.min_area
         masks, labels = masks[keep], labels[keep]
-        image = torch.from_numpy(np.ascontiguousarray(color)).permute(2, 0, 1).float().div_(255.0)
+        if self.input_mode == "rgb":
+            image = torch.from_numpy(np.ascontiguousarray(color)).permute(2, 0, 1).float().div_(255.0)
+        else:
+            image = encode_input(color, depth, K, self.input_mode, self.depth_normals, self.depth_range)
         target = {"boxes": torch.from_numpy(masks_to_boxes(masks)),
                   "labels": torch.from_numpy(np.asarray(labels, np.int64)),
                   "masks": torch.from_numpy(masks.astype(np.uint8))}
         return image, target
+
+
+def _write_cached(path: Path, s: Sample) -> None:
+    tmp = path.with_name(path.stem + f".{os.getpid()}.tmp.npz")
+    np.savez(tmp, color=s.color, masks=np.packbits(s.masks, axis=-1), shape=np.array(s.masks.shape, np.int64),
+             labels=s.labels, depth=np.zeros(0, np.float32) if s.depth_m is None else s.depth_m,
+             K=np.zeros(0) if s.K is None else s.K, name=np.array(s.name))
+    os.replace(tmp, path)
+
+
+def _read_cached(path: Path) -> Sample:
+    """A cached sample (.npz of plain arrays, read without pickle: files are data)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            shape = tuple(int(v) for v in z["shape"])
+            masks = np.unpackbits(z["masks"], axis=-1, count=shape[-1]).astype(bool).reshape(shape)
+            depth = z["depth"] if z["depth"].size else None
+            K = z["K"] if z["K"].size else None
+            return Sample(z["color"], masks, z["labels"].astype(np.int64), str(z["name"]), depth, K)
+    except (OSError, KeyError, ValueError) as e:
+        raise InputError(f"{path}: unreadable training cache entry ({e}); delete the cache folder") from None
 
 
 def collate(batch):
@@ -290,4 +406,4 @@ def collate(batch):
 
 
 __all__ = ["Sample", "SceneFolderSource", "CocoSource", "Augment", "SegmentationDataset", "collate",
-           "scene_class_names", "object_set_class_names", "masks_to_boxes", "resize_sample"]
+           "scene_class_names", "object_set_class_names", "masks_to_boxes", "resize_sample", "resize_depth"]

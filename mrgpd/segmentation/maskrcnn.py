@@ -1,9 +1,13 @@
 """Mask R-CNN (torchvision's heads and ops) on our pre-activation ResNet-50 + FPN.
 
 `build_maskrcnn` makes the network; `MaskRCNNSegmenter` runs it on an `RGBDFrame`
-(colour only) at `cfg.segmentation.input_width x input_height` and returns boolean
-masks at the frame's own resolution. Weights files (`save_weights` / `load_weights`)
-carry the class names and the architecture settings beside an fp16 state dict.
+(colour, depth or both: `segmentation.input`, see mrgpd.segmentation.inputs) at
+`cfg.segmentation.input_width x input_height` and returns boolean masks at the frame's own
+resolution. Weights files (`save_weights` / `load_weights`) carry the class names and the
+architecture settings (input mode included) beside an fp16 state dict.
+
+The class list may hold the generic class `GENERIC_CLASS` ("object": every shape that is not
+of a named class is trained as it); a target may only name the other classes.
 """
 from __future__ import annotations
 
@@ -20,42 +24,73 @@ from ..config import Config, RuntimeConfig, SegmentationConfig
 from ..errors import InputError
 from ..torch_utils import autocast, fp16_state, fp32_state, load_file, pick_device, save_atomic
 from ..types import InstanceMasks, RGBDFrame
-from .backbone import PreActResNetFPN, norm_factory
+from . import GENERIC_CLASS
+from .backbone import PreActResNetFPN, norm_factory, standardize_convs
+from .inputs import channel_names, check_mode, encode_input, mean_std
 
 #: where the shipped weights live
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "maskrcnn_preact50.pt"
 WEIGHTS_FORMAT = "mrgpd-maskrcnn-preact50-v1"
 
-# Architecture settings stored with the weights (everything that changes tensor shapes).
-ARCH_KEYS = ("norm", "mask_head_channels", "mask_head_layers")
+# Architecture settings stored with the weights (everything that changes tensor shapes or what
+# the network computes). Weights files from before a key existed have the value in LEGACY_ARCH.
+ARCH_KEYS = ("norm", "mask_head_channels", "mask_head_layers", "input", "depth_normals", "depth_range", "weight_std")
+LEGACY_ARCH = {"input": "rgb", "depth_normals": False, "depth_range": 0.25, "weight_std": False}
 
 
 def arch_from_config(seg: SegmentationConfig) -> dict:
-    return {"norm": seg.norm, "mask_head_channels": seg.mask_head_channels, "mask_head_layers": seg.mask_head_layers}
+    arch = {"norm": seg.norm, "mask_head_channels": seg.mask_head_channels, "mask_head_layers": seg.mask_head_layers}
+    mode = check_mode(seg.input)
+    if mode != "rgb" or seg.weight_std:  # an rgb network without them is written as before
+        arch.update(input=mode, depth_normals=bool(seg.depth_normals and mode != "rgb"),
+                    depth_range=float(seg.depth_range), weight_std=bool(seg.weight_std))
+    return arch
+
+
+def full_arch(arch: dict) -> dict:
+    """A weights file's `arch` with the keys it predates filled in (LEGACY_ARCH)."""
+    return dict(LEGACY_ARCH, **arch)
+
+
+def check_input_mode(arch: dict, seg: SegmentationConfig, where: str) -> None:
+    """An InputError when weights of input `arch['input']` are loaded with `segmentation.input` another."""
+    mode = full_arch(arch)["input"]
+    if mode != check_mode(seg.input):
+        raise InputError(f"{where}: these weights take segmentation.input={mode}, but the config says "
+                         f"{seg.input} (set --set segmentation.input={mode}, or give weights trained on {seg.input})")
 
 
 def build_maskrcnn(num_classes: int, seg: SegmentationConfig, arch: dict | None = None) -> MaskRCNN:
     """Mask R-CNN with `num_classes` classes *including* background (index 0).
 
+    `arch` (a weights file's) overrides the config's architecture keys; keys it lacks take the
+    config's, except those of LEGACY_ARCH when `arch` is given (an old file means an rgb net).
     The internal transform resizes every image so that it fits
     `seg.input_width x seg.input_height` (aspect ratio kept: a 640x480 frame runs at
     exactly 320x240 by default); `postprocess` pastes masks back at the input size.
     """
-    arch = dict(arch_from_config(seg), **(arch or {}))
-    backbone = PreActResNetFPN(norm=arch["norm"])
+    arch = full_arch(arch_from_config(seg)) if arch is None else dict(arch_from_config(seg), **full_arch(arch))
+    mode = check_mode(arch["input"])
+    in_channels = len(channel_names(mode, arch["depth_normals"]))
+    backbone = PreActResNetFPN(norm=arch["norm"], in_channels=in_channels, weight_std=arch["weight_std"])
     # Objects span roughly 15-150 px at 320x240, so the anchors start at 16 px on P2.
     anchors = AnchorGenerator(sizes=((16,), (32,), (64,), (128,), (256,)), aspect_ratios=((0.5, 1.0, 2.0),) * 5)
     box_head = TwoMLPHead(backbone.out_channels * 7 * 7, 1024)
     mask_head = MaskRCNNHeads(backbone.out_channels, [arch["mask_head_channels"]] * arch["mask_head_layers"], 1,
                               norm_layer=norm_factory(arch["norm"]))
+    if arch["weight_std"]:
+        standardize_convs(mask_head)
     mask_predictor = MaskRCNNPredictor(arch["mask_head_channels"], arch["mask_head_channels"], num_classes)
+    image_mean, image_std = mean_std(mode, arch["depth_normals"])
     model = MaskRCNN(
         backbone,
         num_classes=None,  # given by the two predictors
         min_size=min(seg.input_width, seg.input_height),
         max_size=max(seg.input_width, seg.input_height),
         rpn_anchor_generator=anchors,
-        rpn_pre_nms_top_n_train=1000, rpn_post_nms_top_n_train=1000,
+        image_mean=image_mean, image_std=image_std,
+        rpn_pre_nms_top_n_train=seg.rpn_pre_nms_top_n_train, rpn_post_nms_top_n_train=seg.rpn_post_nms_top_n_train,
+        rpn_batch_size_per_image=seg.rpn_batch_size_per_image,
         rpn_pre_nms_top_n_test=seg.rpn_pre_nms_top_n, rpn_post_nms_top_n_test=seg.rpn_post_nms_top_n,
         box_head=box_head,
         box_predictor=FastRCNNPredictor(1024, num_classes),
@@ -66,6 +101,11 @@ def build_maskrcnn(num_classes: int, seg: SegmentationConfig, arch: dict | None 
         mask_head=mask_head,
         mask_predictor=mask_predictor,
     )
+    model.input_mode = mode  # what `frame_input` feeds it
+    model.depth_normals = bool(arch["depth_normals"])
+    model.depth_range = float(arch["depth_range"])
+    if seg.channels_last:
+        model.to(memory_format=torch.channels_last)
     return model
 
 
@@ -88,6 +128,17 @@ def load_weights(path: str | Path) -> dict:
 def color_to_tensor(color: np.ndarray) -> torch.Tensor:
     """(H,W,3) uint8 RGB to (3,H,W) float32 in [0,1]."""
     return torch.from_numpy(np.ascontiguousarray(color)).permute(2, 0, 1).float().div_(255.0)
+
+
+def frame_input(frame: RGBDFrame, model: MaskRCNN) -> torch.Tensor:
+    """The (C,H,W) float32 input of `model` (its input mode) for one frame."""
+    mode = getattr(model, "input_mode", "rgb")
+    if mode == "rgb":
+        c = np.asarray(frame.color)
+        if c.ndim != 3 or c.shape[2] != 3 or c.dtype != np.uint8:
+            raise InputError(f"color: expected an (H,W,3) uint8 RGB image, got {c.dtype} {c.shape}")
+        return color_to_tensor(c)
+    return encode_input(frame.color, frame.depth_m, frame.intrinsics.K, mode, model.depth_normals, model.depth_range)
 
 
 def detections_to_masks(det: dict[str, torch.Tensor], class_names: list[str], mask_thresh: float,
@@ -125,7 +176,7 @@ def detections_to_masks(det: dict[str, torch.Tensor], class_names: list[str], ma
         masks = flat.reshape(masks.shape)
     labels_idx = det["labels"].cpu().numpy()[order]
     keep &= masks.any(axis=(1, 2))
-    labels = [class_names[int(i) - 1] if 0 < int(i) <= len(class_names) else "object" for i in labels_idx[keep]]
+    labels = [class_names[int(i) - 1] if 0 < int(i) <= len(class_names) else GENERIC_CLASS for i in labels_idx[keep]]
     masks = masks[keep]
     if len(masks) == 0:
         return InstanceMasks.empty(H, W)
@@ -163,6 +214,7 @@ class MaskRCNNSegmenter:
         else:
             path = Path(weights or seg.weights or SHIPPED_WEIGHTS)
             payload = load_weights(path)
+            check_input_mode(payload["arch"], seg, str(path))
             self.class_names = list(payload["class_names"])
             self.model = build_maskrcnn(len(self.class_names) + 1, seg, payload["arch"])
             missing, unexpected = self.model.load_state_dict(payload["state_dict"], strict=False)
@@ -173,22 +225,43 @@ class MaskRCNNSegmenter:
                 store_matmul_weights_bf16(self.model)
         self.model.to(self.device).eval()
 
+    @property
+    def input_mode(self) -> str:
+        return getattr(self.model, "input_mode", "rgb")
+
+    @property
+    def target_classes(self) -> list[str]:
+        """The classes a target may name: all but the generic one."""
+        return [c for c in self.class_names if c != GENERIC_CLASS]
+
     @torch.inference_mode()
+    def _run(self, images: list[torch.Tensor]) -> list[InstanceMasks]:
+        with autocast(self.device, self.precision):
+            dets = self.model([im.to(self.device) for im in images])
+        seg = self.cfg.segmentation
+        return [detections_to_masks(d, self.class_names, seg.mask_thresh, seg.exclusive_masks,
+                                    seg.min_exclusive_fraction) for d in dets]
+
     def segment_batch(self, colors: list[np.ndarray]) -> list[InstanceMasks]:
-        """Segment several (H,W,3) uint8 RGB images at once."""
+        """Segment several (H,W,3) uint8 RGB images at once (a network of input rgb only)."""
         if not colors:
             return []
+        if self.input_mode != "rgb":
+            raise InputError(f"segment_batch: this network takes segmentation.input={self.input_mode}, "
+                             "not colour images alone (use segment_frames)")
         images = []
         for c in colors:
             c = np.asarray(c)
             if c.ndim != 3 or c.shape[2] != 3 or c.dtype != np.uint8:
                 raise InputError(f"color: expected an (H,W,3) uint8 RGB image, got {c.dtype} {c.shape}")
-            images.append(color_to_tensor(c).to(self.device))
-        with autocast(self.device, self.precision):
-            dets = self.model(images)
-        seg = self.cfg.segmentation
-        return [detections_to_masks(d, self.class_names, seg.mask_thresh, seg.exclusive_masks,
-                                    seg.min_exclusive_fraction) for d in dets]
+            images.append(color_to_tensor(c))
+        return self._run(images)
+
+    def segment_frames(self, frames: list[RGBDFrame]) -> list[InstanceMasks]:
+        """Segment several frames at once, each fed as the network's input mode asks."""
+        return self._run([frame_input(f, self.model) for f in frames]) if frames else []
 
     def segment(self, frame: RGBDFrame) -> InstanceMasks:
-        return self.segment_batch([frame.color])[0]
+        if self.input_mode == "rgb":
+            return self.segment_batch([frame.color])[0]
+        return self.segment_frames([frame])[0]

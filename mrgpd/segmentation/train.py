@@ -14,6 +14,12 @@
 
 The data order and augmentation depend only on `opts.seed` and the step (see
 `datasets.SegmentationDataset`), so a resumed run sees what an uninterrupted one would.
+
+A resumed network keeps its architecture and classes; with `opts.adapt` it takes the config's
+input mode (`segmentation.input`) and `opts.class_names` instead (`adapt_state_dict`: the
+first convolution widened or re-made, the class heads' rows matched by class name), e.g.
+the shipped rgb weights continued as rgbd with the generic "object" class added. The
+optimiser then starts afresh.
 """
 from __future__ import annotations
 
@@ -31,10 +37,13 @@ import torch
 from ..config import Config
 from ..errors import InputError
 from ..io import list_scenes, read_scene
+from . import GENERIC_CLASS
 from .datasets import (Augment, CocoSource, SceneFolderSource, SegmentationDataset, collate, object_set_class_names,
                        scene_class_names)
 from ..torch_utils import autocast, fp32_state, load_file, pick_device, save_atomic
-from .maskrcnn import WEIGHTS_FORMAT, MaskRCNNSegmenter, arch_from_config, build_maskrcnn, save_weights
+from .inputs import channel_names
+from .maskrcnn import (WEIGHTS_FORMAT, MaskRCNNSegmenter, arch_from_config, build_maskrcnn, check_input_mode,
+                       full_arch, save_weights)
 from .metrics import evaluate_segmentation
 from .oracle import OracleSegmenter
 
@@ -65,6 +74,7 @@ class TrainOptions:
     workers: int = 0
     export: str | None = None                   # write fp16 weights here at the end
     class_names: list | None = None
+    adapt: bool = False                         # resumed network to the config's input and these classes
 
 
 def lr_factor(step: int, warmup: int, total: int) -> float:
@@ -100,15 +110,60 @@ def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
 
 def training_class_names(opts: TrainOptions, cfg: Config) -> list[str]:
     """Classes to train on: the object set's (`cfg.sim.object_set`, via mrgpd.sim.objects) when
-    the data are recorded scenes; else the COCO categories; else those found in the data."""
+    the data are recorded scenes; else the COCO categories; else those found in the data; in
+    each case with the generic class last (every other shape is trained as it)."""
+    names: list[str] = []
     if opts.data:
-        names = object_set_class_names(cfg)
-        if names:
-            return names
-        return scene_class_names(opts.data)
-    if opts.coco and opts.images:
-        return CocoSource(opts.coco, opts.images).class_names
-    return []
+        names = object_set_class_names(cfg) or scene_class_names(opts.data)
+    elif opts.coco and opts.images:
+        names = CocoSource(opts.coco, opts.images).class_names
+    return [n for n in names if n != GENERIC_CLASS] + [GENERIC_CLASS] if names else []
+
+
+#: state-dict keys whose first dimension runs over the classes (4 rows a class for box deltas)
+CLASS_ROWS = {"roi_heads.box_predictor.cls_score.weight": 1, "roi_heads.box_predictor.cls_score.bias": 1,
+              "roi_heads.box_predictor.bbox_pred.weight": 4, "roi_heads.box_predictor.bbox_pred.bias": 4,
+              "roi_heads.mask_predictor.mask_fcn_logits.weight": 1, "roi_heads.mask_predictor.mask_fcn_logits.bias": 1}
+FIRST_CONV = "backbone.body.stem.conv.weight"
+
+
+def adapt_state_dict(new_state: dict, old_state: dict, old_arch: dict, new_arch: dict, old_classes: list[str],
+                     new_classes: list[str]) -> dict:
+    """`old_state` carried into a network of `new_arch` / `new_classes` whose fresh state is
+    `new_state`: equal tensors copied; the first convolution's input channels matched by name
+    (colour to colour, depth to depth), new ones zero when some were kept, else fresh; class
+    rows matched by class name (background to background), new classes fresh."""
+    out = dict(new_state)
+    old_ch = channel_names(full_arch(old_arch)["input"], full_arch(old_arch)["depth_normals"])
+    new_ch = channel_names(full_arch(new_arch)["input"], full_arch(new_arch)["depth_normals"])
+    old_rows = {n: i for i, n in enumerate(["__background__"] + list(old_classes))}
+    new_rows = ["__background__"] + list(new_classes)
+    for k, v in old_state.items():
+        if k not in out:
+            continue
+        if out[k].shape == v.shape and k not in CLASS_ROWS and k != FIRST_CONV:
+            out[k] = v.clone()
+        elif k == FIRST_CONV:
+            w = out[k].clone()
+            kept = [(j, old_ch.index(n)) for j, n in enumerate(new_ch) if n in old_ch]
+            if kept:
+                w.zero_()
+                for j, i in kept:
+                    w[:, j] = v[:, i]
+            out[k] = w
+        elif k in CLASS_ROWS:
+            per = CLASS_ROWS[k]
+            w = out[k].clone()
+            for j, name in enumerate(new_rows):
+                i = old_rows.get(name)
+                if i is not None:
+                    w[j * per:(j + 1) * per] = v[i * per:(i + 1) * per]
+            out[k] = w
+        else:
+            raise InputError(f"--adapt: {k} has shape {tuple(v.shape)} in the checkpoint but "
+                             f"{tuple(out[k].shape)} in the network asked for (only the input mode and "
+                             "classes can change)")
+    return out
 
 
 def ds_size(sources: list) -> int:
@@ -185,10 +240,21 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
         if opts.export:
             result["exported"] = str(export_weights(opts.resume, opts.export))
         return result
-    class_names = list(ck["class_names"]) if ck else list(opts.class_names or [])
+    adapting = bool(ck and opts.adapt)
+    class_names = list(ck["class_names"]) if ck and not adapting else list(opts.class_names or [])
     if not class_names:
         raise InputError("train-seg: no class names (give --classes, or data whose objects.json name classes)")
-    arch = dict(ck["arch"]) if ck else arch_from_config(cfg.segmentation)
+    if ck and not adapting:
+        check_input_mode(ck["arch"], cfg.segmentation, f"--resume {opts.resume}")
+    if adapting:
+        old_arch = full_arch(ck["arch"])
+        if old_arch["weight_std"] != cfg.segmentation.weight_std:
+            raise InputError(f"--adapt: --resume {opts.resume} has weight_std={old_arch['weight_std']}; "
+                             "it cannot be switched on a trained network")
+        arch = dict(old_arch, **{k: v for k, v in full_arch(arch_from_config(cfg.segmentation)).items()
+                                 if k in ("input", "depth_normals", "depth_range")})
+    else:
+        arch = full_arch(ck["arch"]) if ck else arch_from_config(cfg.segmentation)
     for k, v in arch.items():  # the network trained is the one the checkpoint describes
         setattr(cfg.segmentation, k, v)
     cfg.save(out / "config.yaml")
@@ -200,12 +266,15 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
         model = build_maskrcnn(len(class_names) + 1, cfg.segmentation, arch)
         start = 0
         if ck:
-            model.load_state_dict(ck["model"])
+            state = ck["model"]
+            if adapting:
+                state = adapt_state_dict(model.state_dict(), state, ck["arch"], arch, ck["class_names"], class_names)
+            model.load_state_dict(state)
             start = int(ck["step"])
         model.to(device).train()
         params = [p for p in model.parameters() if p.requires_grad]
         opt = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
-        if ck and ck.get("optimizer"):
+        if ck and ck.get("optimizer") and not adapting:
             opt.load_state_dict(ck["optimizer"])
         if ck and ck.get("torch_rng") is not None:
             torch.set_rng_state(ck["torch_rng"])
@@ -213,8 +282,12 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
         val_scenes = validation_scenes(opts.val, opts.val_scenes) if opts.val else []
         data_info = {"train_images": ds_size(sources), "skipped_scenes": sum(getattr(s, "skipped", 0) for s in sources),
                      "val_scenes": len(val_scenes), "start_step": start}
-        ds = SegmentationDataset(sources, cfg.segmentation.input_width, cfg.segmentation.input_height,
-                                 augment=Augment(), seed=opts.seed, length=max(opts.steps, start) * opts.batch)
+        seg = cfg.segmentation
+        ds = SegmentationDataset(sources, seg.input_width, seg.input_height,
+                                 augment=Augment(), seed=opts.seed, length=max(opts.steps, start) * opts.batch,
+                                 input_mode=arch.get("input", "rgb"), depth_normals=arch.get("depth_normals", False),
+                                 depth_range=arch.get("depth_range", seg.depth_range),
+                                 cache_dir=seg.train_cache or None)
         loader = torch.utils.data.DataLoader(ds, batch_size=opts.batch, collate_fn=collate,
                                              sampler=range(start * opts.batch, opts.steps * opts.batch),
                                              num_workers=opts.workers, persistent_workers=opts.workers > 0)
