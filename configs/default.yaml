@@ -22,6 +22,7 @@ camera:
   gp_scale: 4.0
 render:
   randomize: false
+  arrangement: scene
   texture_prob: 0.7
   table_texture_prob: 0.7
   texture_size: 128

@@ -53,6 +53,9 @@ class RenderConfig:
     then nothing here is used. Ranges are [low, high], drawn uniformly per scene."""
 
     randomize: bool = False
+    # scene: the --scene-type's pile or packed generator; mixed: objects standing, lying,
+    # touching and stacked (mrgpd.sim.randomize.SceneRandomizer.reset_mixed)
+    arrangement: str = "scene"
     texture_prob: float = 0.7         # an object gets a procedural texture (else a flat random colour)
     table_texture_prob: float = 0.7   # the table gets one (else a flat random colour)
     texture_size: int = 128           # px, side of each texture image

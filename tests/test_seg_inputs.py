@@ -244,3 +244,16 @@ def test_bad_render_setting_is_an_input_error():
 
     with pytest.raises(InputError, match="render.distance_range"):
         SceneRandomizer(load_config(None, ["render.distance_range=[1.0, 0.5]"]))
+
+
+def test_mixed_arrangement_is_reproducible_and_keeps_its_objects(tmp_path):
+    from mrgpd.config import load_config
+    from mrgpd.sim.record import record_scenes
+
+    cfg = load_config(None, ["render.randomize=true", "render.arrangement=mixed", "camera.noise=none"])
+    a, b = (io.read_scene(record_scenes(tmp_path / n, 1, "packed", 3, 8, "train", cfg, progress=False)[0])
+            for n in ("a", "b"))
+    assert 1 <= len(a.objects) <= 3 and [o.label for o in a.objects] == [o.label for o in b.objects]
+    np.testing.assert_array_equal(a.instances, b.instances)
+    np.testing.assert_array_equal(a.color, b.color)
+    assert json.loads((tmp_path / "a" / "scene_00000" / "sim.json").read_text())["arrangement"] == "mixed"

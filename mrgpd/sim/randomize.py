@@ -16,6 +16,10 @@ re-dresses and photographs it:
   overhead to oblique (`polar_range_deg`) at `distance_range` from a jittered look-at point,
   with a small roll.
 
+With `render.arrangement: mixed`, `SceneRandomizer.reset_mixed` builds the scene instead of
+the pile / packed generators: each object, in turn, standing upright, lying on its side,
+touching an object already placed, or dropped onto one (stacked), then all settled.
+
 Depth noise is the world's (`camera.noise`, applied by `World.render`), so a sensor model
 selected there applies to randomised scenes too.
 
@@ -45,10 +49,13 @@ from ..errors import InputError
 from ..geometry import make_transform, matrix_to_quat_xyzw, rotation_about_z
 from ..types import RGBDFrame
 from .camera import Camera, side_view_pose
+from .world import _load_mesh
 
 #: second element of the render generator's seed (the scene's own stream is [seed] alone)
 RENDER_STREAM = 7
 TEXTURE_KINDS = ("noise", "stripes", "checkers", "dots", "field")
+ARRANGEMENTS = ("scene", "mixed")
+PLACEMENTS = ("standing", "lying", "touching", "stacked")
 
 
 def _check_range(name: str, r, lo: float = -np.inf, hi: float = np.inf) -> tuple[float, float]:
@@ -66,6 +73,8 @@ def validate_render_config(r: RenderConfig) -> None:
             raise InputError(f"render.{name}: expected a probability in [0, 1], got {v}")
     if not 8 <= r.texture_size <= 1024:
         raise InputError(f"render.texture_size: expected 8..1024 px, got {r.texture_size}")
+    if r.arrangement not in ARRANGEMENTS:
+        raise InputError(f"render.arrangement: expected one of {', '.join(ARRANGEMENTS)}, got {r.arrangement!r}")
     if r.distractors_max < 0:
         raise InputError(f"render.distractors_max: must be >= 0, got {r.distractors_max}")
     _check_range("fx_range", r.fx_range, 50.0, 5000.0)
@@ -307,10 +316,54 @@ class SceneRandomizer:
                 "distance": distance, "roll_deg": roll, "target": target.tolist(), "light": light}
         return camera, T_world_camera, info
 
+    # -- scenes --
+    def reset_mixed(self, world, num_objects: int, split: str) -> list:
+        """A new scene in `world` of `num_objects` objects of `split`, each standing, lying,
+        touching a placed one or stacked on one (drawn from the world's generator, so from the
+        scene's seed), settled, those outside the workspace removed; returns world.objects()."""
+        s = world.cfg.sim
+        rng = world.rng
+        world._reset_physics()
+        specs = world.object_set.sample(split, int(num_objects), rng)
+        lim = s.workspace_size / 2 - s.packed_margin
+        placed: list[int] = []
+        for spec in specs:
+            how = PLACEMENTS[int(rng.integers(len(PLACEMENTS)))] if placed else PLACEMENTS[int(rng.integers(2))]
+            yaw = rotation_about_z(rng.uniform(0, 2 * np.pi))
+            if how == "lying" or how == "stacked":
+                tilt = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # 90 degrees about x: on its side
+                R = yaw @ (tilt if how == "lying" or rng.random() < 0.5 else np.eye(3))
+            else:
+                R = yaw
+            verts = _load_mesh(str(spec.collision), spec.scale).vertices @ R.T
+            radius = float(np.linalg.norm(verts[:, :2], axis=1).max())
+            if how in ("touching", "stacked"):
+                base = world._bodies[placed[int(rng.integers(len(placed)))]]
+                pos, _ = world.client.getBasePositionAndOrientation(base.uid)
+                aabb_min, aabb_max = world.client.getAABB(base.uid)
+                if how == "touching":  # beside it, the gap closed (the hulls' radii along a random direction)
+                    d = rng.uniform(0, 2 * np.pi)
+                    reach = 0.5 * max(aabb_max[0] - aabb_min[0], aabb_max[1] - aabb_min[1]) + radius
+                    xy = np.asarray(pos[:2]) + reach * 0.8 * np.array([np.cos(d), np.sin(d)])
+                    z = -float(verts[:, 2].min()) + 0.001
+                else:  # dropped from just above its top, a little off centre
+                    xy = np.asarray(pos[:2]) + rng.uniform(-0.01, 0.01, 2)
+                    z = aabb_max[2] - float(verts[:, 2].min()) + 0.01
+            else:
+                xy = rng.uniform(-lim, lim, 2)
+                z = -float(verts[:, 2].min()) + 0.001
+            placed.append(world.add_object(spec, make_transform(R, np.r_[np.clip(xy, -lim, lim), z])))
+            world.settle(max_steps=int(0.5 / s.time_step))
+        world.settle()
+        world.remove_outside_workspace()
+        world._number()
+        return world.objects()
+
     # -- the whole --
     def render(self, world, seed: int, noise: bool = True) -> tuple[RGBDFrame, dict]:
         """Dress `world`'s settled scene and render it; returns (frame with ground truth, what was
-        drawn, for sim.json). The world's looks stay changed until its next `reset_scene`."""
+        drawn, for sim.json). The re-dressed objects are static bodies: until its next reset the
+        world is for rendering only (as `record` uses it)."""
         rng = np.random.default_rng([int(seed), RENDER_STREAM])
         info = {"objects": self._dress_objects(world, rng), **self._dress_surroundings(world, rng)}
         camera, T_world_camera, cam_info = self._camera(rng)
@@ -324,4 +377,4 @@ class SceneRandomizer:
         return frame, info
 
 
-__all__ = ["SceneRandomizer", "make_texture", "write_uv_obj", "validate_render_config", "TEXTURE_KINDS"]
+__all__ = ["SceneRandomizer", "ARRANGEMENTS", "PLACEMENTS", "make_texture", "write_uv_obj", "validate_render_config", "TEXTURE_KINDS"]

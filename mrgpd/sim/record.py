@@ -36,24 +36,28 @@ def record_scenes(out_dir: str | Path, num_scenes: int, scene_type: str, num_obj
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    world = World(cfg, 0)
     randomizer = None
-    if cfg.render.randomize:
+    if cfg.render.randomize:  # domain-randomised looks and camera (mrgpd.sim.randomize)
         from .randomize import SceneRandomizer
 
         randomizer = SceneRandomizer(cfg)
+    world = World(cfg, 0)
     try:
         world.object_set.instances(split)  # a bad split fails before any work
         for i in tqdm(range(num_scenes), desc="record", unit="scene", disable=not progress):
             s = scene_seed(seed, i)
             world.rng = np.random.default_rng(s)
-            world.reset_scene(scene_type, num_objects, split)
+            if randomizer is not None and cfg.render.arrangement == "mixed":
+                randomizer.reset_mixed(world, num_objects, split)
+            else:
+                world.reset_scene(scene_type, num_objects, split)
             sim = {"seed": s, "base_seed": int(seed), "index": i, "scene_type": scene_type,
                    "num_objects": num_objects, "split": split, "noise": cfg.camera.noise}
             if randomizer is None:
                 frame = world.render()
             else:
                 frame, sim["render"] = randomizer.render(world, s)
+                sim["arrangement"] = cfg.render.arrangement
             path = write_scene(out / f"scene_{i:05d}", frame, cfg.camera.depth_scale)
             (path / "sim.json").write_text(json.dumps(sim, indent=1))
             paths.append(path)
