@@ -48,6 +48,33 @@ class CameraConfig:
 
 
 @dataclass
+class RenderConfig:
+    """Domain-randomised rendering for `mrgpd record` (mrgpd.sim.randomize); off by default, and
+    then nothing here is used. Ranges are [low, high], drawn uniformly per scene."""
+
+    randomize: bool = False
+    # scene: the --scene-type's pile or packed generator; mixed: objects standing, lying,
+    # touching and stacked (mrgpd.sim.randomize.SceneRandomizer.reset_mixed)
+    arrangement: str = "scene"
+    texture_prob: float = 0.7         # an object gets a procedural texture (else a flat random colour)
+    table_texture_prob: float = 0.7   # the table gets one (else a flat random colour)
+    texture_size: int = 128           # px, side of each texture image
+    distractors_max: int = 3          # flat surfaces (sheets, mats) on the table, 0..this many
+    background_prob: float = 0.8      # a floor and walls around the table (else the renderer's void)
+    fx_range: list = field(default_factory=lambda: [380.0, 620.0])  # px at 640 wide (scaled with camera.width)
+    principal_jitter: float = 12.0    # px, cx and cy off the image centre
+    distance_range: list = field(default_factory=lambda: [0.4, 1.2])  # m, camera to the look-at point
+    polar_range_deg: list = field(default_factory=lambda: [0.0, 65.0])  # 0 = overhead
+    roll_deg: float = 10.0            # +- camera roll about its optical axis
+    target_jitter: float = 0.05       # m, look-at point off the workspace centre
+    light_elevation_deg: list = field(default_factory=lambda: [20.0, 90.0])
+    ambient_range: list = field(default_factory=lambda: [0.3, 0.8])
+    diffuse_range: list = field(default_factory=lambda: [0.2, 0.8])
+    specular_range: list = field(default_factory=lambda: [0.0, 0.5])
+    shadow_prob: float = 0.8
+
+
+@dataclass
 class SimConfig:
     """The PyBullet world, scenes and grasp execution."""
 
@@ -202,7 +229,13 @@ class ScoringConfig:
 class SegmentationConfig:
     kind: str = "maskrcnn"            # maskrcnn | oracle | geometric
     weights: str = ""                 # empty = the weights shipped in the package
+    # What the network sees (mrgpd.segmentation.inputs): rgb | depth | rgbd. Weights record
+    # theirs; loading weights of another input is refused.
+    input: str = "rgb"
+    depth_normals: bool = True        # depth and rgbd: surface-normal channels beside the depth
+    depth_range: float = 0.25         # m, the depth channel spans +- this about the image's median depth
     norm: str = "group"               # group | batch
+    weight_std: bool = False          # weight-standardised convolutions in the backbone (with GroupNorm)
     input_width: int = 320            # the network runs at this resolution
     input_height: int = 240
     score_thresh: float = 0.5
@@ -214,6 +247,14 @@ class SegmentationConfig:
     rpn_pre_nms_top_n: int = 500      # proposals per level before NMS, at inference
     rpn_post_nms_top_n: int = 200     # proposals kept after NMS, at inference
     box_batch_size_per_image: int = 256  # sampled RoIs per training image
+    # Training cost (not stored with the weights): RPN proposals before/after NMS per level and
+    # image, the anchors sampled for the RPN loss, channels-last memory, and a folder of decoded,
+    # resized training images (empty: off) that later epochs and runs read instead of the PNGs.
+    rpn_pre_nms_top_n_train: int = 1000
+    rpn_post_nms_top_n_train: int = 1000
+    rpn_batch_size_per_image: int = 256
+    channels_last: bool = False
+    train_cache: str = ""
     mask_head_channels: int = 256     # mask head: layers x (3x3 conv, GroupNorm, ReLU)
     mask_head_layers: int = 4
     # geometric segmenter (table plane + Euclidean clustering)
@@ -249,6 +290,7 @@ class RuntimeConfig:
 @dataclass
 class Config:
     camera: CameraConfig = field(default_factory=CameraConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     candidates: CandidatesConfig = field(default_factory=CandidatesConfig)

@@ -48,13 +48,18 @@ class RecordWorker:
         from ..sim.world import World
 
         self.world = World(cfg, 0)
+        self.randomizer = None
+        if cfg.render.randomize:
+            from ..sim.randomize import SceneRandomizer
+
+            self.randomizer = SceneRandomizer(cfg)
         self.args = (seed, scene_type, num_objects, split)
 
     def run(self, index: int):
         from ..sim.record import render_scene
 
         seed, scene_type, num_objects, split = self.args
-        return index, render_scene(self.world, seed, index, scene_type, num_objects, split)
+        return index, render_scene(self.world, seed, index, scene_type, num_objects, split, self.randomizer)
 
 
 class CallWorker:

@@ -22,12 +22,22 @@ def scene_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
 
 
-def render_scene(world: World, seed: int, index: int, scene_type: str, num_objects: int, split: str):
+def render_scene(world: World, seed: int, index: int, scene_type: str, num_objects: int, split: str,
+                 randomizer=None) -> tuple:
     """Scene `index` of a recording with base `seed`, rendered on `world` (reset with the scene's own
-    seed, so the frame does not depend on what the world held before)."""
-    world.rng = np.random.default_rng(scene_seed(seed, index))
-    world.reset_scene(scene_type, num_objects, split)
-    return world.render()
+    seed, so the frame does not depend on what the world held before). With a `randomizer`
+    (mrgpd.sim.randomize.SceneRandomizer), dressed and rendered with random looks and camera.
+    Returns (RGBDFrame, what sim.json records beyond the scene's settings: {} or the draws)."""
+    s = scene_seed(seed, index)
+    world.rng = np.random.default_rng(s)
+    if randomizer is not None and randomizer.r.arrangement == "mixed":
+        randomizer.reset_mixed(world, num_objects, split)
+    else:
+        world.reset_scene(scene_type, num_objects, split)
+    if randomizer is None:
+        return world.render(), {}
+    frame, drawn = randomizer.render(world, s)
+    return frame, {"render": drawn, "arrangement": randomizer.r.arrangement}
 
 
 def _finished_scene(path: Path, settings: dict) -> bool:
@@ -73,21 +83,26 @@ def record_scenes(out_dir: str | Path, num_scenes: int, scene_type: str, num_obj
     paths = [out / f"scene_{i:05d}" for i in range(num_scenes)
              if resume and _finished_scene(out / f"scene_{i:05d}", settings(i))]
     todo = [i for i in range(num_scenes) if out / f"scene_{i:05d}" not in set(paths)]
+    randomizer = None
+    if cfg.render.randomize:  # domain-randomised looks and camera (mrgpd.sim.randomize)
+        from .randomize import SceneRandomizer
+
+        randomizer = SceneRandomizer(cfg)
     world = World(cfg, 0)
     frames = None
     try:
         world.object_set.instances(split)  # a bad split fails before any work
         bar = progress_bar(len(todo), "record", "scene", enabled=progress)
         if render_frames is None:
-            frames = ((i, render_scene(world, seed, i, scene_type, num_objects, split)) for i in todo)
+            frames = ((i, render_scene(world, seed, i, scene_type, num_objects, split, randomizer)) for i in todo)
         else:
             frames = render_frames(todo)
-        for i, frame in frames:
+        for i, (frame, drawn) in frames:
             final = out / f"scene_{i:05d}"
             tmp = out / f".scene_{i:05d}.partial"
             shutil.rmtree(tmp, ignore_errors=True)
             write_scene(tmp, frame, cfg.camera.depth_scale)
-            (tmp / "sim.json").write_text(json.dumps(settings(i), indent=1))
+            (tmp / "sim.json").write_text(json.dumps({**settings(i), **drawn}, indent=1))
             if final.exists():
                 shutil.rmtree(final)
             tmp.rename(final)
@@ -98,4 +113,6 @@ def record_scenes(out_dir: str | Path, num_scenes: int, scene_type: str, num_obj
         if frames is not None:
             frames.close()  # a Ray session ends here, whatever happened
         world.close()
+        if randomizer is not None:
+            randomizer.close()
     return sorted(paths)
