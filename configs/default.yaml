@@ -14,13 +14,17 @@ camera:
   randomize_view: false
   polar_jitter_deg: 15.0
   distance_jitter: 0.1
+  azimuth_draw: attempt
+  target_height: 0.0
   noise: gamma
   gaussian_sigma: 0.001
   gamma_shape: 1000.0
   gp_rate: 0.5
   gp_sigma: 0.005
   gp_scale: 4.0
+  gp_interpolation: bicubic
 sim:
+  protocol: mrgpd
   scene_type: pile
   objects: 5
   split: train
@@ -42,6 +46,8 @@ sim:
   approach_contact: stop
   contact_backoff: 0.003
   approach_overshoot: 0.02
+  pregrasp_check: true
+  success_hold_s: 0.25
   solver_iterations: 150
   object_friction: 0.8
   table_friction: 0.6
@@ -49,6 +55,12 @@ sim:
   packed_margin: 0.04
   packed_gap: 0.004
   packed_attempts: 12
+  object_scale_pile:
+  - 1.0
+  - 1.0
+  object_scale_packed:
+  - 1.0
+  - 1.0
 perception:
   workspace_min:
   - -0.2

@@ -39,18 +39,27 @@ class CameraConfig:
     randomize_view: bool = False      # jitter polar/azimuth/distance (segmentation training data)
     polar_jitter_deg: float = 15.0
     distance_jitter: float = 0.1
+    # When the azimuth is drawn: "attempt" (every render of a round sees the scene from a new
+    # side), "round" (once per scene, then fixed for the round) or "fixed" (azimuth_deg, no draw).
+    azimuth_draw: str = "attempt"
+    target_height: float = 0.0        # m above the table top that the default view looks at
     noise: str = "gamma"             # none | gaussian | gamma (GIGA's dex-net style noise)
     gaussian_sigma: float = 0.001    # m
     gamma_shape: float = 1000.0      # multiplicative Gamma(k, 1/k) noise per image; larger = weaker
     gp_rate: float = 0.5             # probability of adding GIGA's correlated noise to an image
     gp_sigma: float = 0.005          # m, std of the correlated noise
     gp_scale: float = 4.0            # the correlated noise grid is this many times coarser than the image
+    gp_interpolation: str = "bicubic"  # how that grid is upsampled: bicubic | bilinear (GIGA's)
 
 
 @dataclass
 class SimConfig:
     """The PyBullet world, scenes and grasp execution."""
 
+    # mrgpd | giga. "giga" is a preset (configs/protocols/giga.yaml, applied under the config
+    # file and --set) plus GIGA's own scene generation, executor and round rules where they are
+    # not values (mrgpd.sim.world, mrgpd.sim.execution, mrgpd.eval.trials).
+    protocol: str = "mrgpd"
     scene_type: str = "pile"          # pile | packed
     objects: int = 5
     split: str = "train"              # train | test | unseen (random_urdfs 500-999)
@@ -79,13 +88,18 @@ class SimConfig:
     # guarded move to contact, which reaches an object seen nearer than it is (depth noise).
     # 0 is the benchmark's executor exactly (the hand aims at the grasp pose).
     approach_overshoot: float = 0.02
+    pregrasp_check: bool = True       # fail a trial whose hand touches anything at the pre-grasp pose
+    success_hold_s: float = 0.25      # s the lifted hand holds still before the success test
     solver_iterations: int = 150
     object_friction: float = 0.8
     table_friction: float = 0.6
     pile_box_size: float = 0.16       # m, inner side of the box the pile is dropped into
     packed_margin: float = 0.04       # m, packed object centres stay this far inside the workspace
     packed_gap: float = 0.004         # m, minimum gap between packed objects
-    packed_attempts: int = 12         # placement tries per object (as GIGA)
+    packed_attempts: int = 12         # placement tries per object ("giga": per scene, as GIGA)
+    # Each placed object's size is its mesh's times a factor drawn from U(lo, hi) (lo == hi: no draw).
+    object_scale_pile: list = field(default_factory=lambda: [1.0, 1.0])
+    object_scale_packed: list = field(default_factory=lambda: [1.0, 1.0])
 
 
 @dataclass
@@ -299,23 +313,44 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return key.strip().split("."), value
 
 
+PROTOCOLS = ("mrgpd", "giga")
+PROTOCOLS_DIR = Path(__file__).resolve().parent.parent / "configs" / "protocols"
+
+
+def _read_yaml(p: Path) -> dict:
+    if not p.exists():
+        raise InputError(f"{p}: config file not found")
+    try:
+        with open(p) as f:
+            return yaml.safe_load(f) or {}
+    except yaml.YAMLError as e:
+        raise InputError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
-    """Defaults, then the YAML file at `path` (if any), then `a.b=value` overrides."""
+    """Defaults, then the protocol preset (configs/protocols/<sim.protocol>.yaml, when the file
+    or an override names a protocol other than mrgpd), then the YAML file at `path` (if any),
+    then `a.b=value` overrides: what a user sets always wins over the preset."""
     cfg = Config()
-    if path:
-        p = Path(path)
-        if not p.exists():
-            raise InputError(f"{p}: config file not found")
-        try:
-            with open(p) as f:
-                d = yaml.safe_load(f) or {}
-        except yaml.YAMLError as e:
-            raise InputError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
-        _apply(cfg, d, str(p))
+    d = _read_yaml(Path(path)) if path else {}
+    parsed = []
     for text in overrides or []:
         keys, value = parse_override(text)
         nested: Any = value
         for k in reversed(keys):
             nested = {k: nested}
+        parsed.append((text, keys, nested))
+    protocol = (d.get("sim") or {}).get("protocol", "mrgpd") if isinstance(d.get("sim"), dict) else "mrgpd"
+    for _, keys, nested in parsed:
+        if keys == ["sim", "protocol"]:
+            protocol = nested["sim"]["protocol"]
+    if protocol not in PROTOCOLS:
+        raise InputError(f"sim.protocol: expected one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+    if protocol != "mrgpd":
+        preset = PROTOCOLS_DIR / f"{protocol}.yaml"
+        _apply(cfg, _read_yaml(preset), str(preset))
+    if path:
+        _apply(cfg, d, str(path))
+    for text, _, nested in parsed:
         _apply(cfg, nested, f"--set {text}")
     return cfg

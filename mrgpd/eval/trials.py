@@ -3,8 +3,10 @@
 A round: a fresh scene of K objects, then repeatedly: render the single (noisy)
 view, ask the planner, execute its best grasp, remove the object on success.
 The round stops when the table is clear, the planner finds nothing, or after
-`max_consecutive_failures` failures in a row. Success rate = successes / attempts,
-declutter rate = objects removed / objects placed.
+`max_consecutive_failures` failures in a row (and, protocol "mrgpd" only, after
+3 x objects attempts). Success rate = successes / attempts; declutter rate = successes /
+objects placed, GIGA's (experiments/clutter_removal.py: success / total_objs): an object
+knocked out of the workspace is not cleared, it is counted apart (`objects_knocked_out`).
 
 The loop takes any planner callable `planner(frame) -> PipelineResult` (its
 `grasps` in the world frame, best first, and its `timing_s` per stage), so
@@ -58,7 +60,10 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
         num_placed = len(objects)
         failures = 0
         k = 0
-        while world.objects() and failures < spec.max_consecutive_failures and k < 3 * num_placed:
+        # GIGA's rounds (experiments/clutter_removal.py, run) end on an empty table, no grasp, or
+        # MAX_CONSECUTIVE_FAILURES = 2 failures in a row, with no cap on the attempts.
+        cap = np.inf if cfg.sim.protocol == "giga" else 3 * num_placed
+        while world.objects() and failures < spec.max_consecutive_failures and k < cap:
             frame = world.render()
             t = time.perf_counter()
             result = planner(frame)
@@ -74,6 +79,7 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
                 attempts.append(rec)
                 break
             T_world_grasp, width = grasps.poses[0], float(grasps.widths[0])
+            knocked_before = world.knocked_out
             outcome = world.execute_grasp(T_world_grasp, width)
             # The planner's instance ids are its own (a segmenter's numbering); `label` is
             # the simulator's name of the object actually lifted, when one was, and
@@ -90,13 +96,15 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
                        touched=[labels.get(i, "table" if i == 0 else "") for i in outcome.touched],
                        approach_short_m=outcome.to_dict()["approach_short_m"],
                        depth_tolerant=bool(result.grasps_depth_tolerant[0]),
-                       camera_position=np.asarray(frame.T_world_camera)[:3, 3].tolist())
+                       camera_position=np.asarray(frame.T_world_camera)[:3, 3].tolist(),
+                       knocked_out=world.knocked_out - knocked_before)
             attempts.append(rec)
             failures = 0 if outcome.success else failures + 1
             k += 1
         cleared = num_placed - len(world.objects())
         for r in attempts:
-            r["objects_cleared_in_round"] = cleared
+            r["objects_cleared_in_round"] = cleared  # removed by any means (grasped or knocked out)
+            r["objects_knocked_out_in_round"] = world.knocked_out
     finally:
         world.close()
     return attempts
@@ -104,13 +112,14 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, planner: Planner, round_i
 
 def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
     """The sim-trials JSON of CONTRACTS section 5."""
-    by_round: dict[int, dict] = {}
+    by_round: dict[tuple, dict] = {}
     for r in attempts:
-        by_round[r["round"]] = r
+        by_round[_round_key(r)] = r
     real = [r for r in attempts if r["reason"] != "no_grasp"]
     successes = sum(1 for r in real if r["success"])
     objects_total = sum(r["objects_placed"] for r in by_round.values())
     objects_cleared = sum(r["objects_cleared_in_round"] for r in by_round.values())
+    knocked_out = sum(r.get("objects_knocked_out_in_round", 0) for r in by_round.values())
     times = np.array([r["planning_time_s"] for r in attempts], dtype=np.float64)
     stages = sorted({k for r in attempts for k in r["stage_times_s"]})
     reasons: dict[str, int] = {}
@@ -122,8 +131,10 @@ def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
         "successes": successes,
         "objects_total": objects_total,
         "objects_cleared": objects_cleared,
+        "objects_knocked_out": knocked_out,
         "success_rate": successes / len(real) if real else 0.0,
-        "declutter_rate": objects_cleared / objects_total if objects_total else 0.0,
+        "success_rate_ci95": wilson_interval(successes, len(real)),
+        "declutter_rate": declutter_rate(attempts),
         "planning_time_s": {"median": float(np.median(times)) if len(times) else None,
                             "p95": float(np.percentile(times, 95)) if len(times) else None},
         "stage_time_s_median": {k: float(np.median([r["stage_times_s"].get(k, 0.0) for r in attempts]))
@@ -131,6 +142,42 @@ def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
         "outcomes": reasons,
         "config": cfg.to_dict(),
     }
+
+
+def _round_key(r: dict) -> tuple:
+    """A round's identity among attempts of several base seeds (sim-trials --seeds)."""
+    return r.get("base_seed"), r["round"]
+
+
+def declutter_rate(attempts: list[dict]) -> float:
+    """GIGA's declutter rate (experiments/clutter_removal.py: success / total_objs): successful
+    grasps over the objects placed, summed over the rounds in `attempts` (one dict per attempt,
+    as run_round writes them; a round's objects counted once, from any of its records)."""
+    placed = {_round_key(r): r["objects_placed"] for r in attempts}
+    successes = sum(1 for r in attempts if r["reason"] != "no_grasp" and r["success"])
+    total = sum(placed.values())
+    return successes / total if total else 0.0
+
+
+def wilson_interval(k: int, n: int, z: float = 1.959964) -> list[float] | None:
+    """The Wilson score interval [lo, hi] (95 % by default) of a binomial rate k / n; None for n = 0."""
+    if n == 0:
+        return None
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [float(centre - half), float(centre + half)]
+
+
+def across_seeds(summaries: list[dict]) -> dict:
+    """Mean and sample standard deviation (ddof 1; 0 for one seed) of the success and declutter
+    rates over per-seed `summarize` results, and each seed's rates with its interval."""
+    out: dict = {"seeds": len(summaries)}
+    for key in ("success_rate", "declutter_rate"):
+        v = np.array([s[key] for s in summaries], dtype=np.float64)
+        out[key] = {"mean": float(v.mean()) if len(v) else None,
+                    "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0}
+    return out
 
 
 # ---- parallel rounds: each worker builds its pipeline once ------------------------------

@@ -6,7 +6,9 @@ Depth is in metres, 0 where nothing was hit. Noise models (config `camera.noise`
     gaussian  independent N(0, gaussian_sigma) per pixel
     gamma     GIGA's (Dex-Net's) model: the whole image multiplied by one Gamma(k, 1/k) draw,
               then, with probability gp_rate, smooth correlated noise: N(0, gp_sigma) on a grid
-              gp_scale times coarser than the image, upsampled bicubically.
+              gp_scale times coarser than the image, upsampled bicubically (`gp_interpolation`
+              "bicubic", Dex-Net's) or bilinearly ("bilinear": GIGA's `apply_dex_noise`, which
+              zooms the grid with scipy's order-1 spline, corners on corners; used here as is).
 """
 from __future__ import annotations
 
@@ -69,7 +71,14 @@ def apply_depth_noise(depth_m: np.ndarray, cfg: CameraConfig, rng: np.random.Gen
             H, W = depth_m.shape
             h, w = max(1, int(H / cfg.gp_scale)), max(1, int(W / cfg.gp_scale))
             coarse = rng.normal(0.0, cfg.gp_sigma, (h, w)).astype(np.float32)
-            out = out + cv2.resize(coarse, (W, H), interpolation=cv2.INTER_CUBIC)
+            if cfg.gp_interpolation == "bicubic":
+                out = out + cv2.resize(coarse, (W, H), interpolation=cv2.INTER_CUBIC)
+            elif cfg.gp_interpolation == "bilinear":
+                from scipy import ndimage
+
+                out = out + ndimage.zoom(coarse, (H / h, W / w), order=1)
+            else:
+                raise InputError(f"camera.gp_interpolation: expected bicubic|bilinear, got {cfg.gp_interpolation!r}")
     else:
         raise InputError(f"camera.noise: expected none|gaussian|gamma, got {cfg.noise!r}")
     return np.where(valid & (out > 0), out, 0.0).astype(np.float32), scale

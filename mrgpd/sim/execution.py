@@ -16,9 +16,14 @@ A trial (`execute_grasp`):
  3. the fingers close with the gripper's force; no object touching a finger -> no_contact;
  4. the hand lifts `sim.lift_height`, back along the approach, or straight up when the approach
     is more than `sim.lift_vertical_above_deg` from vertical;
- 5. success when an object still touches the fingers and the gap is above
-    `sim.success_min_gap_frac` of the maximum opening (else slipped). The grasped object is
-    then removed, the rest left to settle, and objects pushed out of the workspace removed.
+ 5. after `sim.success_hold_s` held still, success when an object still touches the fingers and
+    the gap is above `sim.success_min_gap_frac` of the maximum opening (else slipped). The
+    grasped object is then removed, the rest left to settle, and objects pushed out of the
+    workspace removed. `sim.pregrasp_check` false skips step 1's test.
+
+`sim.protocol` "giga" runs GIGA's executor instead (`_trial_giga`, after ClutterRemovalSim.
+execute_grasp with allow_contact=True in src/vgn/simulation.py and Gripper in btsim.py): no
+overshoot, no backoff, no hold, and no pre-grasp test that can fire.
 """
 from __future__ import annotations
 
@@ -73,6 +78,11 @@ def _wait_fingers(world, max_steps: int = 240) -> None:
         last = g
 
 
+# What GIGA's executor needs of the config (its values: none of our additions on top).
+_GIGA_EXECUTOR = {"approach_contact": "stop", "pregrasp_opening": "full", "approach_overshoot": 0.0,
+                  "contact_backoff": 0.0, "success_hold_s": 0.0, "pregrasp_check": False}
+
+
 def execute_grasp(world, T_world_grasp: np.ndarray, width: float) -> Outcome:
     """One grasp trial in `world` (a `mrgpd.sim.World`); see the module docstring.
 
@@ -86,6 +96,12 @@ def execute_grasp(world, T_world_grasp: np.ndarray, width: float) -> Outcome:
                                  ("pregrasp_opening", s.pregrasp_opening, PREGRASP_OPENINGS)):
         if value not in choices:
             raise InputError(f"sim.{name}: expected one of {', '.join(choices)}, got {value!r}")
+    giga = s.protocol == "giga"
+    if giga:
+        for name, value in _GIGA_EXECUTOR.items():
+            if getattr(s, name) != value:
+                raise InputError(f"sim.{name}: GIGA's executor (sim.protocol giga) needs {value!r}, "
+                                 f"got {getattr(s, name)!r}")
     width = float(width) if np.isfinite(width) else g.max_width
     opening = g.max_width if s.pregrasp_opening == "full" else float(
         np.clip(width + s.open_margin, g.min_width, g.max_width))
@@ -93,22 +109,22 @@ def execute_grasp(world, T_world_grasp: np.ndarray, width: float) -> Outcome:
     T_pre[:3, 3] -= s.pregrasp_offset * T_world_grasp[:3, 2]
     world.hand.spawn(T_pre, opening)
     try:
-        outcome = _trial(world, T_pre, T_world_grasp)
+        outcome = (_trial_giga if giga else _trial)(world, T_pre, T_world_grasp)
     finally:
         world.hand.remove()
     if outcome.success:
         world.remove_object(outcome.instance_id)
-    world.settle()
-    world.remove_outside_workspace()
+    world.settle_and_clear()
     return outcome
 
 
 def _trial(world, T_pre: np.ndarray, T_world_grasp: np.ndarray) -> Outcome:
     s, g, hand = world.cfg.sim, world.gripper, world.hand
     approach = T_world_grasp[:3, 2]
-    world.client.performCollisionDetection()
-    if hand.contacts():
-        return Outcome(False, "collision_pregrasp", touched=_touched(world))
+    if s.pregrasp_check:
+        world.client.performCollisionDetection()
+        if hand.contacts():
+            return Outcome(False, "collision_pregrasp", touched=_touched(world))
     touched: tuple[int, ...] = ()
     if s.approach_contact == "stop":
         T_aim = T_world_grasp.copy()
@@ -141,7 +157,7 @@ def _trial(world, T_pre: np.ndarray, T_world_grasp: np.ndarray) -> Outcome:
     T_up = T_lift.copy()
     T_up[:3, 3] += s.lift_height * lift
     _move(world, T_lift, T_up, stop_on="none")
-    world.step(int(0.25 / s.time_step))
+    world.step(int(round(s.success_hold_s / s.time_step)))
     gap = hand.gap()
     held = {b: f for b, f in hand.finger_contacts().items() if b != world.table}
     lut = world.body_to_instance()
@@ -150,6 +166,71 @@ def _trial(world, T_pre: np.ndarray, T_world_grasp: np.ndarray) -> Outcome:
         return Outcome(False, "slipped", width=gap, touched=touched, approach_short_m=short)
     return Outcome(True, "success", instance_id=lut[held_bodies[0]], width=gap, touched=touched,
                    approach_short_m=short)
+
+
+# ---- GIGA's executor --------------------------------------------------------------------------
+GIGA_CLOSE_S = 0.5          # btsim.py Gripper.move: 0.5 s of simulation after setting the targets
+GIGA_FINGER_SPEED = 0.2     # m/s, the finger joints' velocity limit in the Panda URDF (see the report)
+
+
+def _move_giga(world, T_to: np.ndarray, abort_on_contact: bool) -> bool:
+    """btsim.py Gripper.move_tcp_xyz: from the hand's current pose (its rotation kept) towards
+    T_to's position in int(distance / hand_step) equal waypoints, each held for
+    int(waypoint length / hand_speed / time_step) steps, no settling after the last; with
+    `abort_on_contact`, stop after the first waypoint at which PyBullet reports any contact of
+    the hand (Gripper.detect_contact: every point getContactPoints gives). False when it stopped."""
+    s, hand = world.cfg.sim, world.hand
+    T = hand.pose()
+    diff = T_to[:3, 3] - T[:3, 3]
+    n = int(np.linalg.norm(diff) / s.hand_step)
+    if n == 0:  # GIGA divides by n here; a move shorter than one waypoint is no move
+        return True
+    step = diff / n
+    steps_per_waypoint = int(np.linalg.norm(step) / s.hand_speed / s.time_step)
+    for _ in range(n):
+        T[:3, 3] += step
+        hand.set_target(T)
+        world.step(steps_per_waypoint)
+        if abort_on_contact and hand.contacts(penetration=np.inf):
+            return False
+    return True
+
+
+def _trial_giga(world, T_pre: np.ndarray, T_world_grasp: np.ndarray) -> Outcome:
+    """GIGA's execute_grasp (src/vgn/simulation.py) with allow_contact=True, as its clutter-removal
+    experiment calls it, on the hand spawned fully open at the pre-grasp pose.
+
+    Its pre-grasp test reads PyBullet's contacts before any physics step has run with the hand
+    in the world, so it finds none; here there is no test. The hand moves to the grasp pose,
+    halting at the first contact; the fingers close for 0.5 s whatever touched what; the hand
+    retreats to 0.1 m from the grasp pose, straight up when the approach is more than 60 degrees
+    from vertical, else back along the approach; success when anything touches the hand and
+    the gap is above success_min_gap_frac (0.1) of the maximum opening, tested at once. The
+    object lifted is the first object among the contacts (GIGA: the first contact's body)."""
+    s, g, hand = world.cfg.sim, world.gripper, world.hand
+    approach = T_world_grasp[:3, 2]
+    touched: tuple[int, ...] = ()
+    if not _move_giga(world, T_world_grasp, abort_on_contact=True):
+        touched = _touched(world)
+    short = _short(hand, T_world_grasp)
+    hand.close(speed=GIGA_FINGER_SPEED)
+    world.step(int(GIGA_CLOSE_S / s.time_step))
+    closed_on = {b for b in hand.finger_contacts() if b != world.table}
+    angle_from_vertical = np.degrees(np.arccos(np.clip(-approach[2], -1.0, 1.0)))
+    T_retreat = T_world_grasp.copy()
+    if angle_from_vertical > s.lift_vertical_above_deg:
+        T_retreat[:3, 3] += s.lift_height * np.array([0.0, 0.0, 1.0])
+    else:
+        T_retreat[:3, 3] -= s.lift_height * approach
+    _move_giga(world, T_retreat, abort_on_contact=False)
+    gap = hand.gap()
+    lut = world.body_to_instance()
+    contacts = world.client.getContactPoints(bodyA=hand.body)
+    held = [p[2] for p in contacts if p[2] in lut]
+    if not held or gap <= s.success_min_gap_frac * g.max_width:
+        return Outcome(False, "slipped" if closed_on else "no_contact", width=gap, touched=touched,
+                       approach_short_m=short)
+    return Outcome(True, "success", instance_id=lut[held[0]], width=gap, touched=touched, approach_short_m=short)
 
 
 def _short(hand, T_world_grasp: np.ndarray) -> float:

@@ -12,7 +12,7 @@ PyBullet state), and all randomness comes from the generator it was given.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -32,6 +32,10 @@ from .objects import ObjectSpec, load_object_set
 SCENE_TYPES = ("pile", "packed")
 _TABLE_HALF = 0.5      # m, half side of the table
 _TABLE_THICK = 0.02
+# GIGA's table top lies at z = finger_depth = 0.05 in its workspace frame (src/vgn/simulation.py,
+# ClutterRemovalSim.reset: table_height = gripper.finger_depth); ours is at z = 0.
+_GIGA_TABLE_HEIGHT = 0.05
+AZIMUTH_DRAWS = ("attempt", "round", "fixed")
 
 
 @dataclass
@@ -64,6 +68,8 @@ class World:
         self.object_set = load_object_set(cfg.sim.object_set)
         self.camera = Camera(cfg.camera)
         self.last_depth_scale = 1.0  # the last view's whole-image depth noise factor (trial records only)
+        self.knocked_out = 0         # objects removed outside the workspace since the scene was made
+        self._round_azimuth = 0.0    # the azimuth drawn for this scene (camera.azimuth_draw "round")
         self.client = BulletClient(connection_mode=pybullet.DIRECT)
         self._bodies: dict[int, _Body] = {}   # by instance id
         self._reset_physics()
@@ -183,17 +189,35 @@ class World:
             raise InputError(f"scene_type '{scene_type}': expected pile or packed")
         if num_objects < 0:
             raise InputError(f"num_objects {num_objects}: must be >= 0")
+        if s.protocol not in ("mrgpd", "giga"):
+            raise InputError(f"sim.protocol: expected mrgpd or giga, got {s.protocol!r}")
         self._reset_physics()
-        if specs is None:
-            specs = self.object_set.sample(split, num_objects, self.rng)
-        if scene_type == "pile":
-            self._make_pile(specs)
+        if scene_type == "packed" and s.protocol == "giga":
+            self._make_packed_giga(num_objects, split, specs)
         else:
-            self._make_packed(specs)
-        self.settle()
-        self.remove_outside_workspace()
+            if specs is None:
+                specs = self.object_set.sample(split, num_objects, self.rng)
+            if scene_type == "pile":
+                self._make_pile(specs)
+            else:
+                self._make_packed(specs)
+            self.settle_and_clear()
         self._number()
+        self.knocked_out = 0
+        if self.cfg.camera.azimuth_draw == "round":
+            self._round_azimuth = float(self.rng.uniform(0.0, 360.0))
         return self.objects()
+
+    def _scaled(self, spec: ObjectSpec, scene_type: str) -> ObjectSpec:
+        """`spec` with its size times a factor from `sim.object_scale_<scene_type>` (GIGA: U(0.8, 1.0)
+        in generate_pile_scene, U(0.7, 0.9) in generate_packed_scene); no draw when lo == hi."""
+        rng_lo_hi = self.cfg.sim.object_scale_pile if scene_type == "pile" else self.cfg.sim.object_scale_packed
+        if (not isinstance(rng_lo_hi, list) or len(rng_lo_hi) != 2
+                or not all(isinstance(v, (int, float)) and v > 0 for v in rng_lo_hi) or rng_lo_hi[0] > rng_lo_hi[1]):
+            raise InputError(f"sim.object_scale_{scene_type}: expected [lo, hi] with 0 < lo <= hi, got {rng_lo_hi!r}")
+        lo, hi = float(rng_lo_hi[0]), float(rng_lo_hi[1])
+        factor = lo if lo == hi else float(self.rng.uniform(lo, hi))
+        return spec if factor == 1.0 else replace(spec, scale=spec.scale * factor)
 
     def _lowest_z(self, spec: ObjectSpec, R: np.ndarray) -> float:
         """Lowest z of the collision geometry of `spec` rotated by R (3,3), object origin at 0."""
@@ -210,12 +234,20 @@ class World:
             col = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=[hx, hy, wall_h / 2])
             walls.append(c.createMultiBody(0, col, -1, basePosition=[dx + np.sign(dx) * 0.005,
                                                                       dy + np.sign(dy) * 0.005, wall_h / 2]))
+        giga = s.protocol == "giga"
         for spec in specs:
             R = _random_rotation(self.rng)
-            xy = self.rng.uniform(-half / 2, half / 2, 2)
-            z = s.drop_height + self.rng.uniform(0.0, 0.05)
-            self.add_object(spec, make_transform(R, np.r_[xy, z]))
-            self.settle(max_steps=int(0.6 / s.time_step))  # let each one land (GIGA waits too)
+            if giga:
+                # GIGA (src/vgn/simulation.py, generate_pile_scene): x, y ~ U(size/3, 2 size/3) of
+                # its corner-origin workspace, i.e. the middle third; exactly 0.2 m above the table;
+                # then wait_for_objects_to_rest(timeout=1.0).
+                xy = self.rng.uniform(-s.workspace_size / 6, s.workspace_size / 6, 2)
+                z, wait_s = s.drop_height, 1.0
+            else:
+                xy = self.rng.uniform(-half / 2, half / 2, 2)
+                z, wait_s = s.drop_height + self.rng.uniform(0.0, 0.05), 0.6
+            self.add_object(self._scaled(spec, "pile"), make_transform(R, np.r_[xy, z]))
+            self.settle(max_steps=int(round(wait_s / s.time_step)))  # let each one land (GIGA waits too)
         for w in walls:
             c.removeBody(w)
 
@@ -223,6 +255,7 @@ class World:
         s, c = self.cfg.sim, self.client
         lim = s.workspace_size / 2 - s.packed_margin
         for spec in specs:
+            spec = self._scaled(spec, "packed")
             for _ in range(s.packed_attempts):
                 R = rotation_about_z(self.rng.uniform(0, 2 * np.pi))
                 xy = self.rng.uniform(-lim, lim, 2)
@@ -235,48 +268,111 @@ class World:
                     break
                 self.remove_object(iid)
 
+    def _make_packed_giga(self, num_objects: int, split: str, specs: list[ObjectSpec] | None) -> None:
+        """GIGA's packed scene (src/vgn/simulation.py, generate_packed_scene): `sim.packed_attempts`
+        (12) tries for the whole scene, each a fresh object drawn from the set, upright at a
+        random yaw, its centre uniform in the middle 14 cm square (U(0.08, 0.22) of the 0.3 m
+        workspace: `packed_margin` 0.08 here), scaled, lowered to half its bounding box's height
+        plus 2 mm above the table; after one physics step any contact removes it and restores
+        the saved state, else the scene settles (remove_and_wait). `specs`, when given, are
+        tried in order instead of drawing."""
+        s, c = self.cfg.sim, self.client
+        lim = s.workspace_size / 2 - s.packed_margin
+        queue = list(specs) if specs is not None else None
+        attempts = 0
+        while len(self._bodies) < num_objects and attempts < s.packed_attempts:
+            if queue is not None and not queue:
+                break
+            state = c.saveState()
+            spec = queue.pop(0) if queue is not None else self.object_set.sample(split, 1, self.rng)[0]
+            xy = self.rng.uniform(-lim, lim, 2)
+            R = rotation_about_z(self.rng.uniform(0.0, 2.0 * np.pi))
+            iid = self.add_object(self._scaled(spec, "packed"), make_transform(R, np.r_[xy, 1.0 - _GIGA_TABLE_HEIGHT]))
+            uid = self._bodies[iid].uid
+            lower, upper = c.getAABB(uid)
+            z = 0.5 * (upper[2] - lower[2]) + 0.002
+            c.resetBasePositionAndOrientation(uid, np.r_[xy, z].tolist(), matrix_to_quat_xyzw(R).tolist())
+            self.step()
+            if c.getContactPoints(bodyA=uid):
+                self.remove_object(iid)
+                c.restoreState(stateId=state)
+            else:
+                self.settle_and_clear()
+            c.removeState(state)
+            attempts += 1
+
     def settle(self, max_steps: int | None = None) -> int:
-        """Step until every object is still (speed below `sim.settle_speed`); returns the steps run."""
+        """Step until every object is still (speed below `sim.settle_speed`); returns the steps run.
+
+        protocol "giga": GIGA's wait_for_objects_to_rest (src/vgn/simulation.py): 60 steps at a
+        time, still when the norm of each body's (linear, angular) velocity pair is at most
+        settle_speed (0.01), for at most settle_max_steps (2 s)."""
         s = self.cfg.sim
         max_steps = s.settle_max_steps if max_steps is None else max_steps
-        check_every = 10
+        giga = s.protocol == "giga"
+        check_every = 60 if giga else 10
         for n in range(0, max_steps, check_every):
             self.step(check_every)
             still = True
             for b in self._bodies.values():
                 lin, ang = self.client.getBaseVelocity(b.uid)
-                if np.linalg.norm(lin) > s.settle_speed or np.linalg.norm(ang) > 20 * s.settle_speed:
+                if giga:
+                    moving = np.linalg.norm([lin, ang]) > s.settle_speed
+                else:
+                    moving = np.linalg.norm(lin) > s.settle_speed or np.linalg.norm(ang) > 20 * s.settle_speed
+                if moving:
                     still = False
                     break
             if still:
                 return n + check_every
         return max_steps
 
+    def settle_and_clear(self) -> None:
+        """Let the objects come to rest and remove those outside the workspace: once, or
+        (protocol "giga") GIGA's remove_and_wait, repeated until nothing more is removed."""
+        self.settle()
+        while self.remove_outside_workspace() and self.cfg.sim.protocol == "giga":
+            self.settle()
+
     def remove_outside_workspace(self) -> list[int]:
         """Remove objects that left the workspace or fell off the table (as GIGA does after every
-        grasp); returns their instance ids."""
+        grasp); returns their instance ids and counts them in `knocked_out`.
+
+        protocol "giga": GIGA's remove_objects_outside_workspace, a body's origin outside its
+        0.3 m cube, the table at 0.05 (z from -0.05 to 0.25 here)."""
         lim = self.cfg.sim.workspace_size / 2
+        if self.cfg.sim.protocol == "giga":
+            z_lo, z_hi = -_GIGA_TABLE_HEIGHT, self.cfg.sim.workspace_size - _GIGA_TABLE_HEIGHT
+        else:
+            z_lo, z_hi = -0.01, np.inf
         removed = []
         for key, b in list(self._bodies.items()):
             p, _ = self.client.getBasePositionAndOrientation(b.uid)
-            if abs(p[0]) > lim or abs(p[1]) > lim or p[2] < -0.01:
+            if abs(p[0]) > lim or abs(p[1]) > lim or not z_lo <= p[2] <= z_hi:
                 self.client.removeBody(b.uid)
                 del self._bodies[key]
                 removed.append(key)
+        self.knocked_out += len(removed)
         return removed
 
     # ---- camera ----------------------------------------------------------------------
     def default_camera_pose(self) -> np.ndarray:
         """The GIGA-like side view, T_world_camera (4,4): `camera.polar_deg` from vertical at
-        `camera.distance` from the workspace centre, azimuth drawn from the world's generator;
-        polar, distance and the look-at point jittered when `camera.randomize_view`."""
+        `camera.distance` from the point `camera.target_height` above the workspace centre;
+        azimuth `camera.azimuth_deg` plus, by `camera.azimuth_draw`, a draw from the world's
+        generator at every view ("attempt"), one per scene ("round") or none ("fixed": GIGA's
+        side view, phi = -pi/2 in ClutterRemovalSim.acquire_tsdf); polar, distance and the
+        look-at point jittered when `camera.randomize_view`."""
         cam = self.cfg.camera
-        azimuth = cam.azimuth_deg + self.rng.uniform(0.0, 360.0)
-        polar, distance, target = cam.polar_deg, cam.distance, np.zeros(3)
+        if cam.azimuth_draw not in AZIMUTH_DRAWS:
+            raise InputError(f"camera.azimuth_draw: expected one of {', '.join(AZIMUTH_DRAWS)}, got {cam.azimuth_draw!r}")
+        azimuth = cam.azimuth_deg + {"attempt": lambda: self.rng.uniform(0.0, 360.0),
+                                     "round": lambda: self._round_azimuth, "fixed": lambda: 0.0}[cam.azimuth_draw]()
+        polar, distance, target = cam.polar_deg, cam.distance, np.array([0.0, 0.0, cam.target_height])
         if cam.randomize_view:
             polar = float(np.clip(polar + self.rng.uniform(-1, 1) * cam.polar_jitter_deg, 0.0, 80.0))
             distance = float(max(0.3, distance + self.rng.uniform(-1, 1) * cam.distance_jitter))
-            target = np.r_[self.rng.uniform(-0.03, 0.03, 2), 0.0]
+            target = np.r_[self.rng.uniform(-0.03, 0.03, 2), cam.target_height]
         return side_view_pose(polar, azimuth, distance, target)
 
     def render(self, T_world_camera: np.ndarray | None = None, noise: bool = True) -> RGBDFrame:
