@@ -55,16 +55,26 @@ def run(args, cfg) -> int:
     # The config written with the results must be the one that ran.
     cfg.sim.scene_type, cfg.sim.objects, cfg.sim.split = args.scene_type, args.objects, args.split
     spec = TrialSpec(args.scene_type, args.objects, args.split, target=parse_targets(args.target))
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
     bar = tqdm(total=args.rounds * len(seeds), desc="rounds", unit="round")
     attempts, per_seed = [], []
-    for seed in seeds:
-        done = run_trials(cfg, spec, args.rounds, seed, args.workers, progress=lambda _: bar.update(1))
-        for r in done:
-            r["base_seed"] = seed
-        attempts += done
-        one = summarize(done, args.rounds, cfg)
-        one.pop("config")
-        per_seed.append(dict(one, seed=seed))
+    # Each round's records go to the attempts file as the round ends, so a long run's finished
+    # rounds are on disk before the summary is.
+    with open(sidecar_path(out, ".attempts.jsonl"), "w") as log:
+        for seed in seeds:
+            def progress(records, seed=seed):
+                for r in records:
+                    r["base_seed"] = seed
+                    log.write(json.dumps(r) + "\n")
+                log.flush()
+                bar.update(1)
+
+            done = run_trials(cfg, spec, args.rounds, seed, args.workers, progress=progress)
+            attempts += done
+            one = summarize(done, args.rounds, cfg)
+            one.pop("config")
+            per_seed.append(dict(one, seed=seed))
     bar.close()
     summary = summarize(attempts, args.rounds * len(seeds), cfg)
     summary.update(scene_type=args.scene_type, split=args.split, seed=seeds[0] if len(seeds) == 1 else seeds,
@@ -72,11 +82,7 @@ def run(args, cfg) -> int:
     if len(seeds) > 1:
         summary["per_seed"] = per_seed
         summary["across_seeds"] = across_seeds(per_seed)
-    out = Path(args.json)
     write_json(out, summary)
-    with open(sidecar_path(out, ".attempts.jsonl"), "w") as f:
-        for r in attempts:
-            f.write(json.dumps(r) + "\n")
     print(f"{'seed':>6} {'rounds':>7} {'attempts':>8} {'success':>8} {'95% interval':>14} {'declutter':>9} "
           f"{'knocked out':>11} {'plan s (median)':>15}")
     for row in (per_seed if len(seeds) > 1 else []) + [dict(summary, seed="all")]:
