@@ -3,7 +3,10 @@
     .venv/bin/python scripts/trials_report.py r_packed.json r_pile.json [...]
 
 For each `--json` file (and the `.attempts.jsonl` beside it) it prints the README's row
-(success rate, declutter rate, planned class lifted, planning median, outcomes) and the
+(success rate with its 95 % Wilson interval, declutter rate = successes / objects placed as
+GIGA's, the objects knocked out of the workspace as a count apart, planned class lifted,
+planning median, outcomes), each base seed's rates and their mean +- sample sd when the run
+had several (`sim-trials --seeds`), and the
 success of the attempts binned by `depth_noise_scale`, the simulated camera's whole-image
 depth factor for the view planned on (the planner never sees it), the success of the chosen
 grasps that passed the depth-tolerance check and of those that did not, how many grasps went
@@ -18,8 +21,11 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from mrgpd.commands.common import sidecar_path  # noqa: E402 (the repository on the path first)
+from mrgpd.eval.trials import declutter_rate, wilson_interval  # noqa: E402
 
 SCALE_BINS = [(0.0, 0.97), (0.97, 0.99), (0.99, 1.01), (1.01, 1.03), (1.03, float("inf"))]
 
@@ -30,10 +36,27 @@ def report(path: Path) -> list[str]:
     attempts = [json.loads(line) for line in attempts_path.read_text().splitlines() if line.strip()]
     tried = [a for a in attempts if a["reason"] != "no_grasp"]
     on_class = sum(1 for a in tried if a["success"] and a["label"] == a["planned_label"])
-    lines = [f"{path.name}: success {doc['success_rate']:.3f} ({doc['successes']}/{doc['attempts']}), "
-             f"declutter {doc['declutter_rate']:.3f} ({doc['objects_cleared']}/{doc['objects_total']}), "
+    successes, total = doc["successes"], doc["objects_total"]
+    # Files written before the knocked-out count: every object cleared but not lifted was knocked out.
+    knocked = doc.get("objects_knocked_out", doc["objects_cleared"] - successes)
+    lines = [f"{path.name}: success {doc['success_rate']:.3f} ({successes}/{doc['attempts']}, 95% "
+             f"{_interval(successes, doc['attempts'])}), declutter {successes / total if total else 0.0:.3f} "
+             f"({successes}/{total}), knocked out {knocked}, "
              f"planned class lifted {on_class}/{doc['attempts']}, planning median "
              f"{doc['planning_time_s']['median']:.2f} s, outcomes {doc['outcomes']}"]
+    seeds = sorted({a["base_seed"] for a in attempts if a.get("base_seed") is not None})
+    if len(seeds) > 1:
+        rates = []
+        for seed in seeds:
+            mine = [a for a in attempts if a.get("base_seed") == seed]
+            real = [a for a in mine if a["reason"] != "no_grasp"]
+            ok = sum(a["success"] for a in real)
+            rates.append((ok / len(real) if real else 0.0, declutter_rate(mine)))
+            lines.append(f"  seed {seed}: success {rates[-1][0]:.3f} ({ok}/{len(real)}, 95% "
+                         f"{_interval(ok, len(real))}), declutter {rates[-1][1]:.3f}")
+        v = np.array(rates)
+        lines.append(f"  over {len(seeds)} seeds (mean +- sd): success {v[:, 0].mean():.3f} +- "
+                     f"{v[:, 0].std(ddof=1):.3f}, declutter {v[:, 1].mean():.3f} +- {v[:, 1].std(ddof=1):.3f}")
     if tried and "depth_noise_scale" in tried[0]:
         cells = []
         for lo, hi in SCALE_BINS:
@@ -57,6 +80,11 @@ def report(path: Path) -> list[str]:
     if left:
         lines.append(f"  left when nothing was found: {dict(left)}")
     return lines
+
+
+def _interval(k: int, n: int) -> str:
+    ci = wilson_interval(k, n)
+    return "-" if ci is None else f"{ci[0]:.3f}-{ci[1]:.3f}"
 
 
 def main() -> int:

@@ -48,7 +48,8 @@ def run(args, cfg) -> int:
     if first:
         save_rgb(args.vis, first["picture"])
     print(f"success rate {summary['successes']}/{summary['attempts']} = {summary['success_rate']:.2f}, "
-          f"cleared {summary['objects_cleared']}/{summary['objects_total']} ({args.scene_type}, {args.split} "
+          f"declutter {summary['successes']}/{summary['objects_total']}, knocked out "
+          f"{summary['objects_knocked_out']} ({args.scene_type}, {args.split} "
           f"split, seed {args.seed}, segmenter {cfg.segmentation.kind}, {time.perf_counter() - t0:.1f} s); "
           f"picture: {args.vis}")
     if args.json:
