@@ -189,3 +189,23 @@ def test_bench_grasp_stage_on_a_shipped_view(tmp_path):
     doc = json.loads(out.read_text())
     assert doc["candidates"] > 0 and doc["counts"]["table_plane"] is not None
     assert set(doc["timing_s"]) >= {"preprocess", "candidates", "descriptors", "scoring", "total"}
+
+
+def test_sim_trials_giga_protocol_over_seeds(tmp_path):
+    """--protocol giga --seeds: the preset is what ran, each seed summarised with its interval,
+    mean and sd over the seeds, every attempt tagged with its base seed."""
+    out = tmp_path / "g.json"
+    args = ["sim-trials", "--protocol", "giga", "--scene-type", "packed", "--objects", "1", "--rounds", "1",
+            "--seeds", "0-1", "--json", str(out), "--split", "test"]
+    for s in FAST:
+        args += ["--set", s]
+    assert main(args) == 0
+    doc = json.loads(out.read_text())
+    assert doc["protocol"] == "giga" and doc["config"]["sim"]["gripper"] == "panda_mesh"
+    assert doc["config"]["camera"]["gp_interpolation"] == "bilinear"
+    assert [s["seed"] for s in doc["per_seed"]] == [0, 1] and doc["rounds"] == 2
+    assert doc["across_seeds"]["success_rate"]["mean"] == pytest.approx(
+        np.mean([s["success_rate"] for s in doc["per_seed"]]))
+    assert "objects_knocked_out" in doc and doc["declutter_rate"] == pytest.approx(doc["successes"] / doc["objects_total"])
+    records = [json.loads(x) for x in (tmp_path / "g.attempts.jsonl").read_text().splitlines()]
+    assert {r["base_seed"] for r in records} == {0, 1}
