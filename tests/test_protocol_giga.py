@@ -286,3 +286,15 @@ def test_binomial_interval_and_seed_statistics():
     for bad in ("4-0", "a-b", "1,1", ""):
         with pytest.raises(InputError, match="--seeds"):
             parse_seeds(bad)
+
+
+@pytest.mark.parametrize("override, match", [
+    ("camera.gp_interpolation=nearest", "camera.gp_interpolation"),
+    ("camera.azimuth_draw=sometimes", "camera.azimuth_draw"),
+    ("sim.object_scale_packed=[0.9, 0.7]", "sim.object_scale_packed"),
+])
+def test_bad_protocol_values_are_input_errors(override, match):
+    cfg = load_config(None, ["camera.noise=gamma", override])
+    with World(cfg, seed=0) as w, pytest.raises(InputError, match=match):
+        w.reset_scene("packed", 2, "test")
+        w.render()

@@ -65,6 +65,8 @@ def apply_depth_noise(depth_m: np.ndarray, cfg: CameraConfig, rng: np.random.Gen
     if cfg.noise == "gaussian":
         out = depth_m + rng.normal(0.0, cfg.gaussian_sigma, depth_m.shape).astype(np.float32)
     elif cfg.noise == "gamma":
+        if cfg.gp_interpolation not in ("bicubic", "bilinear"):
+            raise InputError(f"camera.gp_interpolation: expected bicubic|bilinear, got {cfg.gp_interpolation!r}")
         scale = float(np.float32(rng.gamma(cfg.gamma_shape, 1.0 / cfg.gamma_shape)))
         out = depth_m * np.float32(scale)
         if rng.random() < cfg.gp_rate:
@@ -73,12 +75,10 @@ def apply_depth_noise(depth_m: np.ndarray, cfg: CameraConfig, rng: np.random.Gen
             coarse = rng.normal(0.0, cfg.gp_sigma, (h, w)).astype(np.float32)
             if cfg.gp_interpolation == "bicubic":
                 out = out + cv2.resize(coarse, (W, H), interpolation=cv2.INTER_CUBIC)
-            elif cfg.gp_interpolation == "bilinear":
+            else:
                 from scipy import ndimage
 
                 out = out + ndimage.zoom(coarse, (H / h, W / w), order=1)
-            else:
-                raise InputError(f"camera.gp_interpolation: expected bicubic|bilinear, got {cfg.gp_interpolation!r}")
     else:
         raise InputError(f"camera.noise: expected none|gaussian|gamma, got {cfg.noise!r}")
     return np.where(valid & (out > 0), out, 0.0).astype(np.float32), scale
