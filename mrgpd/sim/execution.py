@@ -157,7 +157,7 @@ def _trial(world, T_pre: np.ndarray, T_world_grasp: np.ndarray) -> Outcome:
     T_up = T_lift.copy()
     T_up[:3, 3] += s.lift_height * lift
     _move(world, T_lift, T_up, stop_on="none")
-    world.step(int(round(s.success_hold_s / s.time_step)))
+    world.step(int(s.success_hold_s / s.time_step))
     gap = hand.gap()
     held = {b: f for b, f in hand.finger_contacts().items() if b != world.table}
     lut = world.body_to_instance()

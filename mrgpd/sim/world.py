@@ -247,7 +247,7 @@ class World:
                 xy = self.rng.uniform(-half / 2, half / 2, 2)
                 z, wait_s = s.drop_height + self.rng.uniform(0.0, 0.05), 0.6
             self.add_object(self._scaled(spec, "pile"), make_transform(R, np.r_[xy, z]))
-            self.settle(max_steps=int(round(wait_s / s.time_step)))  # let each one land (GIGA waits too)
+            self.settle(max_steps=int(wait_s / s.time_step))  # let each one land (GIGA waits too)
         for w in walls:
             c.removeBody(w)
 
