@@ -21,6 +21,11 @@ def add_arguments(p) -> None:
     p.add_argument("--objects", type=int, default=5)
     p.add_argument("--rounds", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", default=None, metavar="A-B|A,B,..",
+                   help="run --rounds rounds for each of these base seeds (e.g. 0-4, as GIGA) and report "
+                        "each seed's rates with a 95%% binomial interval, and their mean and standard deviation")
+    p.add_argument("--protocol", choices=("mrgpd", "giga"), default=None,
+                   help="sim.protocol: giga runs GIGA's clutter-removal protocol (configs/protocols/giga.yaml)")
     p.add_argument("--json", required=True)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--backend", choices=("local", "ray"), default="local",
@@ -36,16 +41,16 @@ def add_arguments(p) -> None:
                    help="keep the rounds already in OUT.attempts.jsonl (a killed run) and run the rest")
 
 
-def _run_params(args, cfg, spec) -> dict:
+def _run_params(seeds: list[int], cfg, spec) -> dict:
     """What must match for a resumed run to continue the same experiment (not --rounds or
     --workers, nor runtime settings, which do not change results)."""
     config = cfg.to_dict()
     config.pop("runtime", None)
-    return {"seed": args.seed, "scene_type": spec.scene_type, "objects": spec.num_objects, "split": spec.split,
+    return {"seed": seeds[0] if len(seeds) == 1 else seeds, "scene_type": spec.scene_type, "objects": spec.num_objects, "split": spec.split,
             "target": spec.target, "max_consecutive_failures": spec.max_consecutive_failures, "config": config}
 
 
-def _check_resume(params_path: Path, params: dict, log, rounds: int, seed: int) -> None:
+def _check_resume(params_path: Path, params: dict, log, rounds: int, seeds: list[int]) -> None:
     import json
 
     from ..eval.trials import round_seed
@@ -61,15 +66,32 @@ def _check_resume(params_path: Path, params: dict, log, rounds: int, seed: int) 
         if diff:
             raise InputError(f"--resume: {log.path} was written by a run with other settings "
                              f"({', '.join(diff[:6])}{' ...' if len(diff) > 6 else ''} differ)")
-    for i, recs in log.rounds.items():
+    for (base, i), recs in log.rounds.items():
+        base = seeds[0] if base is None else base
         if i >= rounds:
             raise InputError(f"--resume: {log.path} holds round {i}, beyond --rounds {rounds}")
-        if any(r.get("seed") != round_seed(seed, i) for r in recs):
+        if base not in seeds or any(r.get("seed") != round_seed(base, i) for r in recs):
             raise InputError(f"--resume: {log.path} round {i} was run with another --seed")
 
 
+def parse_seeds(text: str) -> list[int]:
+    """'0-4' -> [0, 1, 2, 3, 4]; '0,3,7' -> [0, 3, 7]."""
+    try:
+        if "-" in text.strip().lstrip("-"):
+            a, b = text.split("-", 1)
+            seeds = list(range(int(a), int(b) + 1))
+        else:
+            seeds = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        seeds = []
+    if not seeds or any(x < 0 for x in seeds) or len(set(seeds)) != len(seeds):
+        raise InputError(f"--seeds {text!r}: expected A-B (A <= B) or a comma list of distinct seeds >= 0")
+    return seeds
+
+
 def run(args, cfg) -> int:
-    from ..eval.trials import AttemptsLog, TrialSpec, run_trials, summarize
+    from ..config import load_config
+    from ..eval.trials import AttemptsLog, TrialSpec, across_seeds, run_trials, summarize
 
     if args.rounds < 1 or args.objects < 1 or args.workers < 1:
         raise InputError("--rounds, --objects and --workers must be at least 1")
@@ -78,6 +100,9 @@ def run(args, cfg) -> int:
     if args.objects > MAX_OBJECTS:
         raise InputError(f"--objects {args.objects}: at most {MAX_OBJECTS} objects fit the workspace")
     out = check_output_path(args.json, "--json")
+    if args.protocol:  # the preset goes under the config file and --set, as sim.protocol in them would
+        cfg = load_config(args.config, [f"sim.protocol={args.protocol}"] + list(args.overrides))
+    seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
     apply_pipeline_arguments(args, cfg)
     # The config written with the results must be the one that ran.
     cfg.sim.scene_type, cfg.sim.objects, cfg.sim.split = args.scene_type, args.objects, args.split
@@ -85,7 +110,7 @@ def run(args, cfg) -> int:
                      vis3d_dir=args.vis3d_dir)
     attempts_path = sidecar_path(out, ".attempts.jsonl")
     params_path = sidecar_path(out, ".params.json")
-    params = _run_params(args, cfg, spec)
+    params = _run_params(seeds, cfg, spec)
     with OutputLock(out, "--json"):
         if not args.resume:
             if attempts_path.exists() and attempts_path.stat().st_size and not out.exists():
@@ -95,27 +120,51 @@ def run(args, cfg) -> int:
         log = AttemptsLog(attempts_path, resume=args.resume)
         try:
             if args.resume:
-                _check_resume(params_path, params, log, args.rounds, args.seed)
+                _check_resume(params_path, params, log, args.rounds, seeds)
             import json
 
             from ..io import atomic_write_bytes
 
             atomic_write_bytes(params_path, json.dumps(params, indent=1).encode())
-            done = set(log.rounds)
-            bar = progress_bar(args.rounds, "rounds", "round", initial=len(done))
-            run_trials(cfg, spec, args.rounds, args.seed, pipeline_plan, args.workers, progress=lambda _: bar.update(1),
-                       skip_rounds=done, on_round=log.append_round, backend=args.backend,
-                       address=args.address)
+            bar = progress_bar(args.rounds * len(seeds), "rounds", "round", initial=len(log.rounds))
+            for seed in seeds:
+                done = {i for (base, i) in log.rounds if base in (seed, None)}
+
+                def keep_round(i, records, seed=seed):  # each record says its base seed (--seeds)
+                    for r in records:
+                        r["base_seed"] = seed
+                    log.append_round(i, records)
+
+                run_trials(cfg, spec, args.rounds, seed, pipeline_plan, args.workers,
+                           progress=lambda _: bar.update(1), skip_rounds=done, on_round=keep_round,
+                           backend=args.backend, address=args.address)
             bar.close()
         finally:
             log.close()
         attempts = log.finish()
-        summary = summarize(attempts, args.rounds, cfg)
-        summary.update(scene_type=args.scene_type, split=args.split, seed=args.seed,
-                       segmenter=cfg.segmentation.kind, screening=cfg.screening.enabled)
+        per_seed = []
+        for seed in seeds:
+            one = summarize([r for r in attempts if r.get("base_seed", seed) == seed], args.rounds, cfg)
+            one.pop("config")
+            per_seed.append(dict(one, seed=seed))
+        summary = summarize(attempts, args.rounds * len(seeds), cfg)
+        summary.update(scene_type=args.scene_type, split=args.split, seed=seeds[0] if len(seeds) == 1 else seeds,
+                       segmenter=cfg.segmentation.kind, screening=cfg.screening.enabled, protocol=cfg.sim.protocol)
+        if len(seeds) > 1:
+            summary["per_seed"] = per_seed
+            summary["across_seeds"] = across_seeds(per_seed)
         write_json(out, summary)
-    print(f"{'rounds':>8} {'attempts':>8} {'success':>8} {'declutter':>9} {'plan s (median)':>15}")
-    pt = summary["planning_time_s"]["median"]
-    print(f"{summary['rounds']:>8} {summary['attempts']:>8} {summary['success_rate']:>8.3f} "
-          f"{summary['declutter_rate']:>9.3f} {pt if pt is None else round(pt, 3):>15}")
+    print(f"{'seed':>6} {'rounds':>7} {'attempts':>8} {'success':>8} {'95% interval':>14} {'declutter':>9} "
+          f"{'knocked out':>11} {'plan s (median)':>15}")
+    for row in (per_seed if len(seeds) > 1 else []) + [dict(summary, seed="all")]:
+        pt, ci = row["planning_time_s"]["median"], row["success_rate_ci95"]
+        ci_text = "-" if ci is None else f"{ci[0]:.3f}-{ci[1]:.3f}"
+        print(f"{row['seed']:>6} {row['rounds']:>7} {row['attempts']:>8} {row['success_rate']:>8.3f} {ci_text:>14} "
+              f"{row['declutter_rate']:>9.3f} {row['objects_knocked_out']:>11} "
+              f"{pt if pt is None else round(pt, 3):>15}")
+    if len(seeds) > 1:
+        a = summary["across_seeds"]
+        print(f"over {len(seeds)} seeds (mean +- sd): success {a['success_rate']['mean']:.3f} +- "
+              f"{a['success_rate']['std']:.3f}, declutter {a['declutter_rate']['mean']:.3f} +- "
+              f"{a['declutter_rate']['std']:.3f}")
     return 0

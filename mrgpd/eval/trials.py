@@ -3,8 +3,10 @@
 A round: a fresh scene of K objects, then repeatedly: render the single (noisy)
 view, ask the planner, execute its best grasp, remove the object on success.
 The round stops when the table is clear, the planner finds nothing, or after
-`max_consecutive_failures` failures in a row. Success rate = successes / attempts,
-declutter rate = objects removed / objects placed.
+`max_consecutive_failures` failures in a row (and, protocol "mrgpd" only, after
+3 x objects attempts). Success rate = successes / attempts; declutter rate = successes /
+objects placed, GIGA's (experiments/clutter_removal.py: success / total_objs): an object
+knocked out of the workspace is not cleared, it is counted apart (`objects_knocked_out`).
 
 As VGN's `run(grasp_plan_fn)`, the loop takes a plan function `plan(frame) -> Plan`
 and knows nothing of how it plans; `run_trials` takes a factory
@@ -80,7 +82,10 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
         num_placed = len(objects)
         failures = 0
         k = 0
-        while world.objects() and failures < spec.max_consecutive_failures and k < 3 * num_placed:
+        # GIGA's rounds (experiments/clutter_removal.py, run) end on an empty table, no grasp, or
+        # MAX_CONSECUTIVE_FAILURES = 2 failures in a row, with no cap on the attempts.
+        cap = np.inf if cfg.sim.protocol == "giga" else 3 * num_placed
+        while world.objects() and failures < spec.max_consecutive_failures and k < cap:
             frame = world.render()
             t = time.perf_counter()
             result = plan(frame)
@@ -100,6 +105,7 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
                 attempts.append(rec)
                 break
             T_world_grasp, width = grasps.poses[0], float(grasps.widths[0])
+            knocked_before = world.knocked_out
             outcome = world.execute_grasp(T_world_grasp, width)
             # The planner's instance ids are its own (a segmenter's numbering); `label` is
             # the simulator's name of the object actually lifted, when one was, and
@@ -116,13 +122,15 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
                        touched=[labels.get(i, "table" if i == 0 else "") for i in outcome.touched],
                        approach_short_m=outcome.to_dict()["approach_short_m"],
                        depth_tolerant=bool(result.depth_tolerant is not None and result.depth_tolerant[0]),
-                       camera_position=np.asarray(frame.T_world_camera)[:3, 3].tolist())
+                       camera_position=np.asarray(frame.T_world_camera)[:3, 3].tolist(),
+                       knocked_out=world.knocked_out - knocked_before)
             attempts.append(rec)
             failures = 0 if outcome.success else failures + 1
             k += 1
         cleared = num_placed - len(world.objects())
         for r in attempts:
-            r["objects_cleared_in_round"] = cleared
+            r["objects_cleared_in_round"] = cleared  # removed by any means (grasped or knocked out)
+            r["objects_knocked_out_in_round"] = world.knocked_out
     finally:
         world.close()
     return attempts
@@ -130,13 +138,14 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
 
 def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
     """The sim-trials JSON (docs/FORMATS.md)."""
-    by_round: dict[int, dict] = {}
+    by_round: dict[tuple, dict] = {}
     for r in attempts:
-        by_round[r["round"]] = r
+        by_round[_round_key(r)] = r
     real = [r for r in attempts if r["reason"] != "no_grasp"]
     successes = sum(1 for r in real if r["success"])
     objects_total = sum(r["objects_placed"] for r in by_round.values())
     objects_cleared = sum(r["objects_cleared_in_round"] for r in by_round.values())
+    knocked_out = sum(r.get("objects_knocked_out_in_round", 0) for r in by_round.values())
     times = np.array([r["planning_time_s"] for r in attempts], dtype=np.float64)
     stages = sorted({k for r in attempts for k in r["stage_times_s"]})
     reasons: dict[str, int] = {}
@@ -148,8 +157,10 @@ def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
         "successes": successes,
         "objects_total": objects_total,
         "objects_cleared": objects_cleared,
+        "objects_knocked_out": knocked_out,
         "success_rate": successes / len(real) if real else 0.0,
-        "declutter_rate": objects_cleared / objects_total if objects_total else 0.0,
+        "success_rate_ci95": wilson_interval(successes, len(real)),
+        "declutter_rate": declutter_rate(attempts),
         "planning_time_s": {"median": float(np.median(times)) if len(times) else None,
                             "p95": float(np.percentile(times, 95)) if len(times) else None},
         "stage_time_s_median": {k: float(np.median([r["stage_times_s"].get(k, 0.0) for r in attempts]))
@@ -159,11 +170,54 @@ def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
     }
 
 
+def _round_key(r: dict) -> tuple:
+    """A round's identity among attempts of several base seeds (sim-trials --seeds)."""
+    return r.get("base_seed"), r["round"]
+
+
+def _sort_key(key: tuple) -> tuple:
+    """A `_round_key` made sortable when some records (older files) carry no base seed."""
+    return (-1 if key[0] is None else key[0], key[1])
+
+
+def declutter_rate(attempts: list[dict]) -> float:
+    """GIGA's declutter rate (experiments/clutter_removal.py: success / total_objs): successful
+    grasps over the objects placed, summed over the rounds in `attempts` (one dict per attempt,
+    as run_round writes them; a round's objects counted once, from any of its records)."""
+    placed = {_round_key(r): r["objects_placed"] for r in attempts}
+    successes = sum(1 for r in attempts if r["reason"] != "no_grasp" and r["success"])
+    total = sum(placed.values())
+    return successes / total if total else 0.0
+
+
+def wilson_interval(k: int, n: int, z: float = 1.959964) -> list[float] | None:
+    """The Wilson score interval [lo, hi] (95 % by default) of a binomial rate k / n; None for n = 0."""
+    if n == 0:
+        return None
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [float(centre - half), float(centre + half)]
+
+
+def across_seeds(summaries: list[dict]) -> dict:
+    """Mean and sample standard deviation (ddof 1; 0 for one seed) of the success and declutter
+    rates over per-seed `summarize` results, and each seed's rates with its interval."""
+    out: dict = {"seeds": len(summaries)}
+    for key in ("success_rate", "declutter_rate"):
+        v = np.array([s[key] for s in summaries], dtype=np.float64)
+        out[key] = {"mean": float(v.mean()) if len(v) else None,
+                    "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0}
+    return out
+
+
 # ---- the attempts file: appended as rounds finish, so a killed run keeps them -----------------
 class AttemptsLog:
     """The attempts JSONL of a run, kept on disk as it grows.
 
-    Each finished round's lines are appended in one write, flushed and fsync'ed, so a run killed
+    Rounds are keyed by `_round_key` (base seed, round index): a run of several base seeds
+    (--seeds) holds each seed's rounds. Each finished round's lines are appended in one write,
+    flushed and fsync'ed, so a run killed
     (Ctrl-C, SIGKILL, power) loses at most the rounds in flight. A round is written whole because
     its lines carry its end (`objects_cleared_in_round`). `resume=True` keeps the rounds already
     there (a torn last write, and the round it belongs to, are dropped); otherwise the file starts
@@ -175,24 +229,24 @@ class AttemptsLog:
         from pathlib import Path
 
         self.path = Path(path)
-        self.rounds: dict[int, list[dict]] = {}
+        self.rounds: dict[tuple, list[dict]] = {}
         if resume and self.path.exists():
             self.rounds = self._read_complete_rounds()
         self._rewrite()  # the file now holds exactly the kept rounds (or nothing)
         self.file = open(self.path, "ab")
 
-    def _read_complete_rounds(self) -> dict[int, list[dict]]:
+    def _read_complete_rounds(self) -> dict[tuple, list[dict]]:
         data = self.path.read_bytes()
         end = data.rfind(b"\n") + 1
         torn = end < len(data)
-        rounds: dict[int, list[dict]] = {}
-        order: list[int] = []
+        rounds: dict[tuple, list[dict]] = {}
+        order: list[tuple] = []
         for n, line in enumerate(data[:end].splitlines(), 1):
             if not line.strip():
                 continue
             try:
                 rec = json.loads(line)
-                r = int(rec["round"])
+                r = (rec.get("base_seed"), int(rec["round"]))
             except (ValueError, KeyError, TypeError):
                 raise InputError(f"{self.path}: line {n} is not an attempt record; cannot resume from it") from None
             rounds.setdefault(r, []).append(rec)
@@ -206,13 +260,14 @@ class AttemptsLog:
         from ..io import atomic_write_bytes
 
         atomic_write_bytes(self.path, b"".join(json.dumps(r).encode() + b"\n"
-                                                for i in sorted(self.rounds) for r in self.rounds[i]))
+                                                for i in sorted(self.rounds, key=_sort_key) for r in self.rounds[i]))
 
     def append_round(self, round_index: int, attempts: list[dict]) -> None:
         self.file.write(b"".join(json.dumps(r).encode() + b"\n" for r in attempts))
         self.file.flush()
         os.fsync(self.file.fileno())
-        self.rounds[round_index] = attempts
+        base = attempts[0].get("base_seed") if attempts else None
+        self.rounds[(base, round_index)] = attempts
 
     def close(self) -> None:
         if not self.file.closed:
@@ -221,7 +276,7 @@ class AttemptsLog:
     def finish(self) -> list[dict]:
         self.close()
         self._rewrite()
-        return [r for i in sorted(self.rounds) for r in self.rounds[i]]
+        return [r for i in sorted(self.rounds, key=_sort_key) for r in self.rounds[i]]
 
 
 # ---- parallel rounds: each worker builds its planner once ------------------------------
