@@ -25,7 +25,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from mrgpd.commands.common import sidecar_path  # noqa: E402 (the repository on the path first)
-from mrgpd.eval.trials import declutter_rate, wilson_interval  # noqa: E402
+from mrgpd.eval.report import wilson_interval  # noqa: E402
+from mrgpd.eval.trials import declutter_rate  # noqa: E402
 
 SCALE_BINS = [(0.0, 0.97), (0.97, 0.99), (0.99, 1.01), (1.01, 1.03), (1.03, float("inf"))]
 

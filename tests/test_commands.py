@@ -68,7 +68,8 @@ def test_train_seg_a_step_on_the_recorded_scene_and_export(recorded, tmp_path):
     val = [x["val"] for x in log if "val" in x]
     assert val and {"mask_ap", "precision", "recall"} <= set(val[0])
     exported = torch.load(weights, weights_only=True)
-    assert exported["class_names"] == object_set_class_names(Config())
+    # The object set's classes, then the generic class every other shape is trained as.
+    assert exported["class_names"] == object_set_class_names(Config()) + ["object"]
     assert all(v.dtype == torch.float16 for v in exported["state_dict"].values() if v.is_floating_point())
 
 

@@ -410,7 +410,7 @@ def test_attempts_log_append_and_resume(tmp_path):
     with open(path, "ab") as f:  # round 1 torn half way through its second line
         f.write(b'{"round": 1, "attempt": 0}\n{"round": 1, "att')
     log = AttemptsLog(path, resume=True)
-    assert sorted(log.rounds) == [0, 2]
+    assert sorted(log.rounds) == [(None, 0), (None, 2)]  # (base seed: none given, round)
     log.append_round(1, [{"round": 1, "attempt": 0}])
     assert [(r["round"], r["attempt"]) for r in log.finish()] == [(0, 0), (1, 0), (2, 0), (2, 1)]
     assert [json.loads(x)["round"] for x in path.read_text().splitlines()] == [0, 1, 2, 2]

@@ -17,7 +17,6 @@ segmenter and future planners all run through the same loop.
 from __future__ import annotations
 
 import copy
-import copy
 import json
 import multiprocessing as mp
 import os
@@ -32,6 +31,7 @@ from ..errors import InputError
 from ..geometry import matrix_to_quat_xyzw
 from ..sim.world import World
 from ..types import GraspSet, RGBDFrame
+from .report import wilson_interval
 
 
 @dataclass
@@ -188,16 +188,6 @@ def declutter_rate(attempts: list[dict]) -> float:
     successes = sum(1 for r in attempts if r["reason"] != "no_grasp" and r["success"])
     total = sum(placed.values())
     return successes / total if total else 0.0
-
-
-def wilson_interval(k: int, n: int, z: float = 1.959964) -> list[float] | None:
-    """The Wilson score interval [lo, hi] (95 % by default) of a binomial rate k / n; None for n = 0."""
-    if n == 0:
-        return None
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return [float(centre - half), float(centre + half)]
 
 
 def across_seeds(summaries: list[dict]) -> dict:
