@@ -326,6 +326,10 @@ def test_metrics_perfect_missing_and_wrong_class():
     unseen = InstanceMasks(gt.masks, [1, 2], ["object", "object"], [1, 1])
     u = evaluate_segmentation([gt], [unseen], CLASSES)
     assert u["agnostic_recall"] == 1.0 and u["mask_ap"] is None and u["agnostic_mask_ap"] == pytest.approx(1.0)
+    # No ground truth of a known class (unseen objects, a real frame's instances.png): nothing
+    # class-aware can be judged, so those figures are None, not 0.
+    assert u["precision"] is None and u["recall"] is None and u["class_accuracy"] is None
+    assert u["agnostic_precision"] == 1.0
     json.dumps(u)  # no NaN, JSON-safe
 
 

@@ -162,8 +162,10 @@ def evaluate_segmentation(pred: list[InstanceMasks], gt: list[InstanceMasks], cl
     return {
         "images": len(gt), "gt_instances": n_gt, "pred_instances": n_pred,
         "mask_ap": coco["ap"], "mask_ap50": coco["ap50"], "per_class_ap": coco["per_class"],
-        "precision": _ratio(tp, n_pred), "recall": _ratio(tp, n_gt_known),
-        "class_accuracy": _ratio(correct_class, tp_agnostic),
+        # Class-aware figures only where some ground truth has a known class: real frames'
+        # instances.png (no classes) and unseen objects can judge the class-agnostic ones alone.
+        "precision": _ratio(tp, n_pred) if n_gt_known else None, "recall": _ratio(tp, n_gt_known),
+        "class_accuracy": _ratio(correct_class, tp_agnostic) if n_gt_known else None,
         "agnostic_mask_ap": coco_agnostic["ap"], "agnostic_mask_ap50": coco_agnostic["ap50"],
         "agnostic_precision": _ratio(tp_agnostic, n_pred), "agnostic_recall": _ratio(tp_agnostic, n_gt),
         "pr_curve": {"iou": 0.5, "recall": [round(float(r), 2) for r in _RECALL_POINTS],
