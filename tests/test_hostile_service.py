@@ -65,12 +65,7 @@ def healthy(addr) -> bool:
     return call(addr, "GET", "/v1/health") == (200, {"status": "ok"})
 
 
-def scene_body(**extra):
-    body = {"color_png": base64.b64encode((FIXTURE / "color.png").read_bytes()).decode(),
-            "depth_png": base64.b64encode((FIXTURE / "depth.png").read_bytes()).decode(),
-            "camera": json.loads((FIXTURE / "camera.json").read_text())}
-    body.update(extra)
-    return body
+from test_service import scene_body  # the shipped scene as a request body
 
 
 def cloud_points() -> list:

@@ -19,15 +19,7 @@ from mrgpd.segmentation.maskrcnn import (SHIPPED_WEIGHTS, MaskRCNNSegmenter, arc
 from mrgpd.segmentation.train import TrainOptions, adapt_state_dict, training_class_names
 from mrgpd.types import InstanceMasks, ObjectInfo, RGBDFrame
 
-CLASSES = ["box", "mug"]
-
-
-def tiny_cfg(**seg) -> Config:
-    cfg = Config()
-    cfg.segmentation.input_width, cfg.segmentation.input_height = 128, 96
-    for k, v in seg.items():
-        setattr(cfg.segmentation, k, v)
-    return cfg
+from test_segmentation import CLASSES, tiny_cfg  # the same tiny network settings
 
 
 def make_frame(h=96, w=128, third_label="mug") -> RGBDFrame:
