@@ -310,13 +310,18 @@ def test_detect_output_paths_checked_first(tmp_path, capsys, flag, value, needle
     assert time.perf_counter() - t < 5.0  # before any model loads
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root may write anywhere")
 def test_unwritable_output_folder(tmp_path, capsys):
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    ro.chmod(0o555)
-    rc, err = cli(capsys, "detect", FIXTURE, "--json", ro / "r.json", *FAST)
-    assert_one_line_error(rc, err, "--json", "permission denied")
+    # /sys takes no new files even from root (for whom os.access says yes); a folder without
+    # write permission stops everyone else.
+    folders = [Path("/sys")]
+    if os.geteuid() != 0:
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o555)
+        folders.append(ro)
+    for folder in folders:
+        rc, err = cli(capsys, "detect", FIXTURE, "--json", folder / "r.json", *FAST)
+        assert_one_line_error(rc, err, "--json", "permission denied")
 
 
 def test_failed_image_write_is_an_error(tmp_path):

@@ -17,6 +17,7 @@ from mrgpd.segmentation.inputs import channel_names, depth_channel, encode_input
 from mrgpd.segmentation.maskrcnn import (SHIPPED_WEIGHTS, MaskRCNNSegmenter, arch_from_config, build_maskrcnn,
                                          save_weights)
 from mrgpd.segmentation.train import TrainOptions, adapt_state_dict, training_class_names
+from mrgpd.torch_utils import autocast
 from mrgpd.types import InstanceMasks, ObjectInfo, RGBDFrame
 
 from test_segmentation import CLASSES, tiny_cfg  # the same tiny network settings
@@ -111,7 +112,7 @@ def test_every_input_mode_trains_a_step_and_segments(seg, tmp_path):
         assert isinstance(model.backbone.body.stem.conv, WSConv2d)
         assert model.backbone.body.stem.conv.weight.is_contiguous(memory_format=torch.channels_last)
     model.train()
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with autocast(torch.device("cpu"), "fp32"):  # bf16 steps: test_segmentation's slow variants
         losses = model([image], [target])
     total = sum(v.float() for v in losses.values())
     assert torch.isfinite(total) and len(losses) == 5
@@ -179,6 +180,24 @@ def test_adapt_rgb_weights_to_rgbd_with_the_generic_class():
     box = out["roi_heads.box_predictor.bbox_pred.weight"]
     assert torch.equal(box[4:8], old["roi_heads.box_predictor.bbox_pred.weight"][8:12])
     assert torch.equal(out["backbone.fpn.layer_blocks.0.0.weight"], old["backbone.fpn.layer_blocks.0.0.weight"])
+
+
+def test_adapted_run_counts_its_steps_and_schedule_from_zero(tmp_path):
+    """--adapt starts a new run: from a checkpoint at step 2, `--steps 1` trains one step of the
+    rgbd network (warm-up learning rate of step 0), not 'nothing left to train'."""
+    from mrgpd.segmentation.train import train_segmentation
+
+    io.write_scene(tmp_path / "d" / "s0", make_frame())
+    opts = dict(data=[str(tmp_path / "d")], batch=1, warmup=4, lr=1e-4, log_every=1, checkpoint_every=100,
+                class_names=CLASSES + [GENERIC_CLASS])
+    first = train_segmentation(TrainOptions(out=str(tmp_path / "rgb"), steps=2, **opts), tiny_cfg(), progress=False)
+    assert first["step"] == 2
+    res = train_segmentation(TrainOptions(out=str(tmp_path / "rgbd"), steps=1, resume=first["checkpoint"],
+                                          adapt=True, **opts), tiny_cfg(input="rgbd"), progress=False)
+    assert res["step"] == 1 and res["last_losses"]
+    log = [json.loads(x) for x in (tmp_path / "rgbd" / "log.jsonl").read_text().splitlines()]
+    assert log[0]["data"]["start_step"] == 0
+    assert [r["lr"] for r in log if "lr" in r] == [pytest.approx(1e-4 / 4)]  # lr_factor(0, 4, 1) = 1/4
 
 
 # ---- the training cache ------------------------------------------------------------------------

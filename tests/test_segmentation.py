@@ -23,6 +23,7 @@ from mrgpd.segmentation.maskrcnn import SHIPPED_WEIGHTS, MaskRCNNSegmenter, buil
 from mrgpd.segmentation.metrics import evaluate_segmentation
 from mrgpd.segmentation.oracle import OracleSegmenter
 from mrgpd.segmentation.train import TrainOptions, train_segmentation
+from mrgpd.torch_utils import autocast
 from mrgpd.types import InstanceMasks, ObjectInfo, RGBDFrame
 
 FIXTURES = Path(__file__).parent / "fixtures"
@@ -124,7 +125,13 @@ def tiny_model():
     return model
 
 
-@pytest.mark.parametrize("precision", ["bf16", "fp32"])
+# bf16 autocast is emulated on CPUs without AVX512-BF16 (25x slower than fp32 per convolution on an
+# AVX2 machine): the bf16 variants of the network tests are `make test-slow`'s; `make test` runs
+# them at fp32.
+BF16_SLOW = pytest.param("bf16", marks=pytest.mark.slow)
+
+
+@pytest.mark.parametrize("precision", ["fp32", BF16_SLOW])
 def test_segmenter_masks_at_input_resolution(tiny_model, precision):
     cfg = tiny_cfg(score_thresh=0.0)
     cfg.runtime.precision = precision
@@ -152,7 +159,8 @@ def test_segmenter_empty_result_and_bad_input(tiny_model):
         seg.segment_batch([np.zeros((10, 10), np.float32)])
 
 
-def test_training_step_finite_losses_with_and_without_objects(tiny_model):
+@pytest.mark.parametrize("precision", ["fp32", BF16_SLOW])
+def test_training_step_finite_losses_with_and_without_objects(tiny_model, precision):
     tiny_model.train()
     image = torch.rand(3, 96, 128)
     masks = torch.zeros(1, 96, 128, dtype=torch.uint8)
@@ -161,7 +169,7 @@ def test_training_step_finite_losses_with_and_without_objects(tiny_model):
     empty = {"boxes": torch.zeros(0, 4), "labels": torch.zeros(0, dtype=torch.int64),
              "masks": torch.zeros(0, 96, 128, dtype=torch.uint8)}
     for target in (with_obj, empty):
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with autocast(torch.device("cpu"), precision):
             losses = tiny_model([image], [target])
         assert set(losses) == {"loss_classifier", "loss_box_reg", "loss_mask", "loss_objectness", "loss_rpn_box_reg"}
         total = sum(v.float() for v in losses.values())
@@ -172,10 +180,7 @@ def test_training_step_finite_losses_with_and_without_objects(tiny_model):
     tiny_model.eval()
 
 
-# bf16 autocast is emulated on CPUs without AVX512-BF16 (25x slower than fp32 per convolution
-# on an AVX2 machine): the bf16 run of the whole train/resume/export path is `make test-slow`'s,
-# bf16 training steps stay in make test (test_training_step_finite_losses_with_and_without_objects).
-@pytest.mark.parametrize("precision", ["fp32", pytest.param("bf16", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("precision", ["fp32", BF16_SLOW])
 def test_train_resume_export_load(tmp_path, precision):
     data = tmp_path / "data"
     io.write_scene(data / "s0", make_frame(96, 128))

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 from pathlib import Path
 
 from ..config import Config
@@ -79,9 +80,22 @@ def check_output_path(path, flag: str, folder: bool = False) -> Path | None:
         parent = parent.parent
     if not parent.is_dir():
         raise InputError(f"{flag} {p}: {parent} is a file, not a folder")
-    if not os.access(parent, os.W_OK | os.X_OK):
+    if not _can_create_in(parent):
         raise InputError(f"{flag} {p}: cannot write in {parent} (permission denied)")
     return p
+
+
+def _can_create_in(folder: Path) -> bool:
+    """True when a file can be made in `folder`, found by making (and removing) one: os.access
+    answers yes to root everywhere, also on file systems where nothing can be created (sysfs, a
+    read-only mount)."""
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".mrgpd-write-check-", dir=folder)
+    except OSError:
+        return False
+    os.close(fd)
+    os.unlink(probe)
+    return True
 
 
 class OutputLock:

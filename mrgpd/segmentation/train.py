@@ -19,7 +19,7 @@ A resumed network keeps its architecture and classes; with `opts.adapt` it takes
 input mode (`segmentation.input`) and `opts.class_names` instead (`adapt_state_dict`: the
 first convolution widened or re-made, the class heads' rows matched by class name), e.g.
 the shipped rgb weights continued as rgbd with the generic "object" class added. The
-optimiser then starts afresh.
+optimiser, the step count and the learning-rate schedule then start afresh.
 """
 from __future__ import annotations
 
@@ -234,7 +234,7 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
     out.mkdir(parents=True, exist_ok=True)
     device = pick_device(cfg.runtime.device)
     ck = load_checkpoint(opts.resume) if opts.resume else None
-    if ck and opts.steps <= int(ck["step"]):  # nothing left to train: export only (no data needed)
+    if ck and not opts.adapt and opts.steps <= int(ck["step"]):  # nothing left to train: export only
         result = {"step": int(ck["step"]), "checkpoint": str(opts.resume), "last_losses": {},
                   "val": ck.get("last_val"), "seconds_per_step": 0.0, "class_names": ck["class_names"]}
         if opts.export:
@@ -270,13 +270,14 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
             if adapting:
                 state = adapt_state_dict(model.state_dict(), state, ck["arch"], arch, ck["class_names"], class_names)
             model.load_state_dict(state)
-            start = int(ck["step"])
+            # an adapted network is a new run: its steps, warm-up and schedule count from 0
+            start = 0 if adapting else int(ck["step"])
         model.to(device).train()
         params = [p for p in model.parameters() if p.requires_grad]
         opt = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
         if ck and ck.get("optimizer") and not adapting:
             opt.load_state_dict(ck["optimizer"])
-        if ck and ck.get("torch_rng") is not None:
+        if ck and ck.get("torch_rng") is not None and not adapting:
             torch.set_rng_state(ck["torch_rng"])
         sources = build_sources(opts, class_names)
         val_scenes = validation_scenes(opts.val, opts.val_scenes) if opts.val else []
@@ -360,8 +361,8 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
     result = {"step": step, "checkpoint": str(ckpt_path), "last_losses": last_losses, "val": last_val,
               "seconds_per_step": elapsed / max(1, step - start), "class_names": class_names}
     if opts.export:
-        if step == start and not ck:
-            raise InputError("--export: nothing trained and nothing resumed, so there are no weights to export")
+        if step == start and (not ck or adapting):
+            raise InputError("--export: nothing trained (and nothing resumed unchanged), so there are no weights to export")
         src = ckpt_path if step > start else Path(opts.resume)
         result["exported"] = str(export_weights(src, opts.export))
     return result

@@ -1,0 +1,52 @@
+"""Small scripts of scripts/: compare_attempts.py (run identity) and plot_training.py (curves)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_script(name: str, *args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / name), *map(str, args)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def _write(path: Path, rows: list[dict]) -> Path:
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return path
+
+
+ROWS = [{"round": r, "attempt": a, "success": True, "planning_time_s": 1.0 + r, "stage_times_s": {"total": 0.5}}
+        for r in range(2) for a in range(2)]
+
+
+def test_compare_attempts_ignores_order_and_wall_clock_only(tmp_path):
+    a = _write(tmp_path / "a.jsonl", ROWS)
+    shuffled = [dict(r, planning_time_s=9.9, stage_times_s={"total": 7.0}) for r in reversed(ROWS)]
+    b = _write(tmp_path / "b.jsonl", shuffled)
+    res = run_script("compare_attempts.py", a, b)
+    assert res.returncode == 0 and res.stdout.startswith("equal: 4 records, 2 rounds")
+    assert run_script("compare_attempts.py", a, b, "--keep-times").returncode == 1
+    other = _write(tmp_path / "c.jsonl", [dict(r, success=(r["round"], r["attempt"]) != (1, 0)) for r in ROWS])
+    res = run_script("compare_attempts.py", a, other)
+    assert res.returncode == 1 and "differ at record 2" in res.stdout
+    assert run_script("compare_attempts.py", a, _write(tmp_path / "d.jsonl", ROWS[:3])).returncode == 1
+    (tmp_path / "bad.jsonl").write_text('{"round": 0}\nnot json\n')
+    res = run_script("compare_attempts.py", a, tmp_path / "bad.jsonl")
+    assert res.returncode == 2 and "line 2: not JSON" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_plot_training_draws_the_logged_losses_and_points(tmp_path):
+    log = [{"step": 0, "data": {"train_images": 4}}]
+    log += [{"step": s, "loss": 2.0 / s, "loss_mask": 0.5 / s} for s in range(10, 110, 10)]
+    path = _write(tmp_path / "log.jsonl", log)
+    res = run_script("plot_training.py", path, "--out", tmp_path / "c.png", "--point", "50:real_recall=0.4")
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    res = run_script("plot_training.py", path, "--out", tmp_path / "d.png", "--point", "fifty")
+    assert res.returncode == 2 and "STEP:LABEL=VALUE" in res.stderr and not (tmp_path / "d.png").exists()
+    res = run_script("plot_training.py", _write(tmp_path / "e.jsonl", log[:1]), "--out", tmp_path / "e.png")
+    assert res.returncode == 2 and "no logged losses" in res.stderr
