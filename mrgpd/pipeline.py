@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import Config, load_config
+from .config import Config, load_config, parse_workspace
 from .errors import InputError
 from .geometry import invert, rigid_transform
 from .io import check_cloud_scale, finite_points
@@ -108,7 +108,6 @@ class GraspPipeline:
 
     def __init__(self, cfg: Config, segmenter=None, scorer=None, gripper: GripperGeometry | None = None) -> None:
         from .candidates import scene_candidates, seeded_scene_geometry, tolerant_among_best
-        from .config import parse_workspace
         from .descriptors.grasp_images import grasp_images_for
 
         import torch

@@ -23,7 +23,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 import numpy as np
 
 from . import io
-from .config import Config
+from .config import Config, parse_workspace
 from .errors import InputError
 from .formats import FORMATS
 from .geometry import rigid_transform
@@ -142,7 +142,6 @@ class GraspService:
         if not isinstance(all_grasps, bool):
             raise RequestError(422, "field 'all': expected true or false")
         try:
-            from .config import parse_workspace
             workspace = parse_workspace(body.get("workspace"), "field 'workspace'")  # world box, m
         except InputError as e:
             raise RequestError(422, str(e)) from None

@@ -561,3 +561,35 @@ def test_unexplained_clusters_find_the_object_a_segmenter_missed():
     # No masks at all: the clusters are the objects, the table is none of them.
     none = add_unexplained_clusters(InstanceMasks.empty(*frame.shape), scene, cfg.segmentation, frame.shape)
     assert len(none) >= 1 and (none.masks.any(axis=0) & gt.masks.any(axis=0)).sum() > 0.8 * none.masks.sum()
+
+
+def test_object_scores_keep_an_object_whose_probability_splits_between_classes(tiny_model):
+    """Two foreground classes at 0.4 each and background at 0.2: torchvision's per-class scores
+    (0.4) fall below a 0.5 threshold; objectness (0.8) keeps one detection, labelled by the
+    likelier class and boxed by that class's regression. A second proposal on nearly the same
+    box (objectness 0.7, another class) is suppressed across classes; a background one dropped."""
+    import types as pytypes
+
+    from mrgpd.segmentation.maskrcnn import object_scored_detections
+
+    heads = tiny_model.roi_heads
+    old = heads.score_thresh, heads.nms_thresh
+    heads.score_thresh, heads.nms_thresh = 0.5, 0.5
+    try:
+        proposals = [torch.tensor([[10.0, 10.0, 50.0, 40.0], [11.0, 10.0, 51.0, 40.0], [60.0, 5.0, 90.0, 30.0]])]
+        p = torch.tensor([[0.2, 0.35, 0.45], [0.3, 0.4, 0.3], [0.9, 0.05, 0.05]])
+        logits = p.log()
+        regression = torch.zeros(3, 3 * 4)
+        regression[0, 4:8] = torch.tensor([1.0, 0.0, 0.0, 0.0])  # class 1's box would be shifted
+        per_class = heads.postprocess_detections(logits, regression, proposals, [(96, 128)])
+        assert len(per_class[1][0]) == 0  # no class reaches 0.5: nothing survives per class
+        boxes, scores, labels = object_scored_detections(heads, logits, regression, proposals, [(96, 128)])
+        assert labels[0].tolist() == [2] and scores[0].tolist() == pytest.approx([0.8])
+        torch.testing.assert_close(boxes[0], torch.tensor([[10.0, 10.0, 50.0, 40.0]]))  # class 2's (zero) regression
+        # through the network: the config switch installs it
+        cfg = tiny_cfg(score_thresh=0.0, object_scores=True)
+        model = build_maskrcnn(len(CLASSES) + 1, cfg.segmentation)
+        assert isinstance(model.roi_heads.postprocess_detections, pytypes.MethodType)
+        assert model.roi_heads.postprocess_detections.__func__ is object_scored_detections
+    finally:
+        heads.score_thresh, heads.nms_thresh = old

@@ -6,7 +6,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from ..config import Config
+from ..config import Config, parse_workspace
 from ..errors import InputError
 from ..types import GraspSet
 
@@ -44,8 +44,6 @@ def apply_pipeline_arguments(args, cfg: Config) -> None:
         cfg.screening.enabled = False
     apply_gripper_argument(args, cfg)
     if getattr(args, "workspace", None):
-        from ..config import parse_workspace
-
         cfg.perception.workspace = parse_workspace(args.workspace, "--workspace")
 
 

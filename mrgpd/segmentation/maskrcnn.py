@@ -11,7 +11,9 @@ of a named class is trained as it); a target may only name the other classes.
 """
 from __future__ import annotations
 
+import types
 from pathlib import Path
+
 import numpy as np
 import torch
 from torch import nn
@@ -101,12 +103,43 @@ def build_maskrcnn(num_classes: int, seg: SegmentationConfig, arch: dict | None 
         mask_head=mask_head,
         mask_predictor=mask_predictor,
     )
+    if seg.object_scores:  # inference only: training never calls postprocess_detections
+        model.roi_heads.postprocess_detections = types.MethodType(object_scored_detections, model.roi_heads)
     model.input_mode = mode  # what `frame_input` feeds it
     model.depth_normals = bool(arch["depth_normals"])
     model.depth_range = float(arch["depth_range"])
     if seg.channels_last:
         model.to(memory_format=torch.channels_last)
     return model
+
+
+def object_scored_detections(heads, class_logits: torch.Tensor, box_regression: torch.Tensor,
+                             proposals: list[torch.Tensor], image_shapes: list[tuple[int, int]]):
+    """RoIHeads.postprocess_detections by objectness (`segmentation.object_scores`): each
+    proposal is one detection scored 1 - p(background), labelled with its likeliest foreground
+    class and boxed by that class's regression; score threshold, small-box removal and one NMS
+    across classes, then the top `detections_per_img`. Per image: boxes (K,4) in input pixels,
+    scores (K,), labels (K,) int64 >= 1."""
+    from torchvision.ops import boxes as box_ops
+
+    boxes_per_image = [len(p) for p in proposals]
+    pred_boxes = heads.box_coder.decode(box_regression, proposals)  # (R, C, 4)
+    probs = torch.softmax(class_logits.float(), -1)                  # (R, C)
+    out_boxes, out_scores, out_labels = [], [], []
+    for boxes, p, shape in zip(pred_boxes.split(boxes_per_image), probs.split(boxes_per_image), image_shapes):
+        boxes = box_ops.clip_boxes_to_image(boxes, shape)
+        labels = p[:, 1:].argmax(dim=1) + 1
+        scores = 1.0 - p[:, 0]
+        boxes = boxes[torch.arange(len(labels)), labels]
+        keep = torch.where(scores > heads.score_thresh)[0]
+        boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
+        keep = box_ops.remove_small_boxes(boxes, min_size=1e-2)
+        boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
+        keep = box_ops.nms(boxes, scores, heads.nms_thresh)[: heads.detections_per_img]
+        out_boxes.append(boxes[keep])
+        out_scores.append(scores[keep].to(class_logits.dtype))
+        out_labels.append(labels[keep])
+    return out_boxes, out_scores, out_labels
 
 
 # ---- weights files --------------------------------------------------------------------
