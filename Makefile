@@ -38,8 +38,9 @@ syslibs:
 demo: $(STAMP)
 	$(VENV)/bin/mrgpd demo
 
+# Two test processes: the suite's time is mostly independent network and simulator tests.
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow

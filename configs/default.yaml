@@ -163,7 +163,7 @@ segmentation:
   score_thresh: 0.5
   mask_thresh: 0.5
   nms_thresh: 0.5
-  object_scores: false
+  object_scores: true
   max_detections: 50
   exclusive_masks: true
   min_exclusive_fraction: 0.5

@@ -257,8 +257,9 @@ class SegmentationConfig:
     nms_thresh: float = 0.5           # box NMS of the detections (per class, or across classes with object_scores)
     # Detections scored by objectness, 1 - p(background), labelled by their likeliest class, one
     # NMS across classes (mrgpd.segmentation.maskrcnn.object_scored_detections); false: torchvision's
-    # per-class scores and NMS, where an object whose probability splits between classes is lost.
-    object_scores: bool = False
+    # per-class scores and NMS, where an object whose probability splits between classes is lost
+    # (shipped weights, rendered pile: class-agnostic recall 0.59 per class, 0.86 by objectness).
+    object_scores: bool = True
     max_detections: int = 50
     exclusive_masks: bool = True      # each pixel to the best-scored mask only
     min_exclusive_fraction: float = 0.5  # drop a mask keeping less of its pixels (a duplicate)

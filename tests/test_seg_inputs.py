@@ -187,12 +187,14 @@ def test_adapted_run_counts_its_steps_and_schedule_from_zero(tmp_path):
     rgbd network (warm-up learning rate of step 0), not 'nothing left to train'."""
     from mrgpd.segmentation.train import train_segmentation
 
+    from mrgpd.segmentation.maskrcnn import save_weights
+
     io.write_scene(tmp_path / "d" / "s0", make_frame())
+    rgb = build_maskrcnn(len(CLASSES) + 1, tiny_cfg().segmentation)
+    save_weights(tmp_path / "rgb.pt", rgb, CLASSES, arch_from_config(tiny_cfg().segmentation), extra={"step": 2})
     opts = dict(data=[str(tmp_path / "d")], batch=1, warmup=4, lr=1e-4, log_every=1, checkpoint_every=100,
                 class_names=CLASSES + [GENERIC_CLASS])
-    first = train_segmentation(TrainOptions(out=str(tmp_path / "rgb"), steps=2, **opts), tiny_cfg(), progress=False)
-    assert first["step"] == 2
-    res = train_segmentation(TrainOptions(out=str(tmp_path / "rgbd"), steps=1, resume=first["checkpoint"],
+    res = train_segmentation(TrainOptions(out=str(tmp_path / "rgbd"), steps=1, resume=str(tmp_path / "rgb.pt"),
                                           adapt=True, **opts), tiny_cfg(input="rgbd"), progress=False)
     assert res["step"] == 1 and res["last_losses"]
     log = [json.loads(x) for x in (tmp_path / "rgbd" / "log.jsonl").read_text().splitlines()]

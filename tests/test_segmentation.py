@@ -414,8 +414,11 @@ SHIPPED_SCENE = FIXTURES / "scene_packed"  # test-split instances of the trained
 # mug as a "cylinder" (0.45): below the threshold, so "prism not found" was the network's
 # accuracy, not a loading fault. These floors are what the network achieves today: raise them
 # as the weights improve (the goal is all 4).
-SHIPPED_FLOOR_FOUND = 2          # ground-truth objects matched at IoU >= 0.5
-SHIPPED_FLOOR_RIGHT_CLASS = 2    # of those, with the right class
+# The shipped scene holds 4 objects; the shipped network with objectness scores (the default)
+# finds all 4 with the right class at IoU 0.86-0.93 (per-class scores found 2).
+SHIPPED_FLOOR_FOUND = 4          # ground-truth objects matched at IoU >= 0.5
+SHIPPED_FLOOR_RIGHT_CLASS = 4    # of those, with the right class
+SHIPPED_FLOOR_IOU = 0.7          # every match at least this
 
 
 def shipped_weights_matches(precision: str) -> tuple[list[tuple[str, str, float]], InstanceMasks]:
@@ -448,6 +451,7 @@ def test_shipped_maskrcnn_finds_the_floor_of_objects_on_the_shipped_scene():
     found, pred = shipped_weights_matches("fp32")
     assert len(found) >= SHIPPED_FLOOR_FOUND, found
     assert sum(g == p for g, p, _ in found) >= SHIPPED_FLOOR_RIGHT_CLASS, found
+    assert all(iou > SHIPPED_FLOOR_IOU for _, _, iou in found), found
     assert all(0.5 < s <= 1.0 for s in pred.scores)
 
 
@@ -581,15 +585,18 @@ def test_object_scores_keep_an_object_whose_probability_splits_between_classes(t
         logits = p.log()
         regression = torch.zeros(3, 3 * 4)
         regression[0, 4:8] = torch.tensor([1.0, 0.0, 0.0, 0.0])  # class 1's box would be shifted
-        per_class = heads.postprocess_detections(logits, regression, proposals, [(96, 128)])
+        from torchvision.models.detection.roi_heads import RoIHeads
+
+        per_class = RoIHeads.postprocess_detections(heads, logits, regression, proposals, [(96, 128)])
         assert len(per_class[1][0]) == 0  # no class reaches 0.5: nothing survives per class
         boxes, scores, labels = object_scored_detections(heads, logits, regression, proposals, [(96, 128)])
         assert labels[0].tolist() == [2] and scores[0].tolist() == pytest.approx([0.8])
         torch.testing.assert_close(boxes[0], torch.tensor([[10.0, 10.0, 50.0, 40.0]]))  # class 2's (zero) regression
         # through the network: the config switch installs it
-        cfg = tiny_cfg(score_thresh=0.0, object_scores=True)
-        model = build_maskrcnn(len(CLASSES) + 1, cfg.segmentation)
+        model = build_maskrcnn(len(CLASSES) + 1, tiny_cfg(object_scores=True).segmentation)
         assert isinstance(model.roi_heads.postprocess_detections, pytypes.MethodType)
         assert model.roi_heads.postprocess_detections.__func__ is object_scored_detections
+        model = build_maskrcnn(len(CLASSES) + 1, tiny_cfg(object_scores=False).segmentation)
+        assert model.roi_heads.postprocess_detections.__func__ is RoIHeads.postprocess_detections
     finally:
         heads.score_thresh, heads.nms_thresh = old
