@@ -100,9 +100,11 @@ def main() -> int:
         metrics.setdefault(label, []).append((step, value))
     if metrics:
         ax2 = ax.twinx()
-        for k, pts in sorted(metrics.items()):
+        styles = [("black", "o"), ("tab:olive", "s"), ("tab:cyan", "^"), ("tab:pink", "D"), ("tab:gray", "v")]
+        for i, (k, pts) in enumerate(sorted(metrics.items())):  # colours apart from the losses'
             pts = sorted(pts)
-            ax2.plot([s for s, _ in pts], [v for _, v in pts], "o--", label=k, ms=5)
+            color, marker = styles[i % len(styles)]
+            ax2.plot([s for s, _ in pts], [v for _, v in pts], ls="--", marker=marker, color=color, label=k, ms=6)
         ax2.set_ylim(0, 1)
         ax2.set_ylabel("evaluation")
         ax2.legend(loc="lower left", fontsize=7)

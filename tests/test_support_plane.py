@@ -23,14 +23,6 @@ CAMERA = np.array([0.0, -0.35, 0.45])
 INTR = CameraIntrinsics(160, 120, 150.0, 150.0, 79.5, 59.5)
 
 
-def _shared_frames() -> Path | None:
-    repo = Path(__file__).resolve().parents[1]
-    for root in (repo.parent / "shared", repo.parent.parent / "shared"):
-        if (root / "real" / "frames").is_dir():
-            return root / "real" / "frames"
-    return None
-
-
 def _box_depth(T_world_camera, box_half=(0.03, 0.02, 0.04), intr=INTR):
     """Exact depth (H,W) of a table z = 0 with a box standing on it at the origin, by ray casting."""
     H, W = intr.height, intr.width
@@ -248,10 +240,8 @@ def test_world_frame_refused_without_a_plane():
         world_frame_from_support(depth, INTR)
 
 
-def test_support_plane_found_on_every_real_frame():
-    frames = _shared_frames()
-    if frames is None:
-        pytest.skip("../shared/real/frames not present")
+def test_support_plane_found_on_every_real_frame(shared_file):
+    frames = shared_file("real/frames")
     from mrgpd.perception import scene_cloud
     from mrgpd.pipeline import scene_support
 
