@@ -45,7 +45,9 @@ def test_record_writes_a_scene_the_readers_take(recorded):
 
 
 SMALL_SEG = ["--set", "segmentation.input_width=128", "--set", "segmentation.input_height=96",
-             "--set", "runtime.precision=fp32"]
+             "--set", "runtime.precision=fp32"] + [  # few training samples, as test_segmentation.tiny_cfg
+    x for kv in ("rpn_pre_nms_top_n_train=200", "rpn_post_nms_top_n_train=100", "rpn_batch_size_per_image=64",
+                 "box_batch_size_per_image=64") for x in ("--set", f"segmentation.{kv}")]
 
 
 def train_one_step(recorded, tmp_path):

@@ -31,8 +31,13 @@ CLASSES = ["box", "mug"]
 
 
 def tiny_cfg(**seg) -> Config:
+    """Small images and training samples (proposals, RoIs, anchors): the same code paths as the
+    defaults, a fraction of their cost per training step."""
     cfg = Config()
-    cfg.segmentation.input_width, cfg.segmentation.input_height = 128, 96
+    s = cfg.segmentation
+    s.input_width, s.input_height = 128, 96
+    s.rpn_pre_nms_top_n_train, s.rpn_post_nms_top_n_train = 200, 100
+    s.rpn_batch_size_per_image, s.box_batch_size_per_image = 64, 64
     for k, v in seg.items():
         setattr(cfg.segmentation, k, v)
     return cfg
