@@ -14,8 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
-MEASURED = ("planning_time_s", "stage_times_s")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mrgpd.eval.trials import without_wall_clock  # noqa: E402
 
 
 def canonical_lines(path: str, keep_times: bool) -> list[str]:
@@ -32,7 +35,7 @@ def canonical_lines(path: str, keep_times: bool) -> list[str]:
             if not isinstance(r, dict) or "round" not in r:
                 raise ValueError(f"{path} line {n}: not an attempt record (no 'round')")
             if not keep_times:
-                r = {k: v for k, v in r.items() if k not in MEASURED}
+                r = without_wall_clock(r)
             rows.append(r)
     rows.sort(key=lambda r: (r["round"], -1 if r.get("attempt") is None else r["attempt"]))
     return [json.dumps(r, sort_keys=True) for r in rows]

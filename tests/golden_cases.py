@@ -42,7 +42,6 @@ RECORDED_PLANNERS = ["oracle"]
 TRIALS_ARGS = ["sim-trials", "--scene-type", "packed", "--objects", "3", "--rounds", "3", "--seed", "7",
                "--split", "test", "--workers", "1", "--segmenter", "oracle", "--set", "runtime.precision=fp32"]
 # Attempt keys that hold wall-clock times: not compared.
-TIMING_KEYS = ("planning_time_s", "stage_times_s")
 POSE_ATOL, SCORE_ATOL = 1e-6, 1e-4
 
 
@@ -101,7 +100,9 @@ def run_trials(out_dir: Path) -> list[dict]:
     out = out_dir / "t.json"
     assert main([*TRIALS_ARGS, "--json", str(out), "--set", "runtime.threads=1"]) == 0
     lines = (out_dir / "t.attempts.jsonl").read_text().splitlines()
-    return [{k: v for k, v in json.loads(x).items() if k not in TIMING_KEYS} for x in lines]
+    from mrgpd.eval.trials import without_wall_clock
+
+    return [without_wall_clock(json.loads(x)) for x in lines]
 
 
 def assert_same_attempts(got: list[dict], want: list[dict]) -> None:

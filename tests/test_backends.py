@@ -6,16 +6,13 @@ import json
 import pytest
 
 from mrgpd.cli import main
+from mrgpd.eval.trials import without_wall_clock
 
 FAST = ["segmentation.kind=oracle", "scoring.kind=antipodal", "candidates.num_samples=120"]
-MEASURED = ("planning_time_s", "stage_times_s")  # wall-clock times: measured, so never equal between runs
 
 
 def _records(path) -> list[dict]:
-    rows = [json.loads(line) for line in path.read_text().splitlines()]
-    for r in rows:
-        for k in MEASURED:
-            r.pop(k)
+    rows = [without_wall_clock(json.loads(line)) for line in path.read_text().splitlines()]
     return sorted(rows, key=lambda r: (r["round"], r["attempt"] if r["attempt"] is not None else -1))
 
 

@@ -17,6 +17,8 @@ from mrgpd.cli import main
 from mrgpd.config import Config
 from mrgpd.sim.objects import resolve_mesh
 
+from test_segmentation import TINY_SEG  # the same small segmentation network
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -44,10 +46,8 @@ def test_record_writes_a_scene_the_readers_take(recorded):
     assert json.loads((Path(scene) / "sim.json").read_text())["scene_type"] == "packed"
 
 
-SMALL_SEG = ["--set", "segmentation.input_width=128", "--set", "segmentation.input_height=96",
-             "--set", "runtime.precision=fp32"] + [  # few training samples, as test_segmentation.tiny_cfg
-    x for kv in ("rpn_pre_nms_top_n_train=200", "rpn_post_nms_top_n_train=100", "rpn_batch_size_per_image=64",
-                 "box_batch_size_per_image=64") for x in ("--set", f"segmentation.{kv}")]
+SMALL_SEG = ["--set", "runtime.precision=fp32"] + [x for k, v in TINY_SEG.items()
+                                                   for x in ("--set", f"segmentation.{k}={v}")]
 
 
 def train_one_step(recorded, tmp_path):

@@ -24,6 +24,7 @@ from mrgpd import io
 from mrgpd.cli import main
 from mrgpd.config import load_config
 from mrgpd.errors import InputError
+from mrgpd.eval.trials import without_wall_clock
 from mrgpd.geometry import rigid_transform
 
 FIXTURE = Path(__file__).parent / "fixtures" / "scene_packed"
@@ -454,12 +455,9 @@ def test_sim_trials_refuses_to_overwrite_an_unfinished_run(tmp_path, capsys):
     assert_one_line_error(rc, err, "unfinished run", "--resume")
 
 
-TIMING_KEYS = ("planning_time_s", "stage_times_s")
-
-
 def _attempts(path: Path) -> list[dict]:
     recs = [json.loads(x) for x in path.read_text().splitlines()]
-    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in recs]
+    return [without_wall_clock(r) for r in recs]
 
 
 def _descendants(pid: int) -> list[int]:

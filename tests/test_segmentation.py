@@ -30,15 +30,15 @@ FIXTURES = Path(__file__).parent / "fixtures"
 CLASSES = ["box", "mug"]
 
 
+# Small images and training samples (proposals, RoIs, anchors): the same code paths as the
+# defaults, a fraction of their cost per training step (test_commands passes them as --set).
+TINY_SEG = dict(input_width=128, input_height=96, rpn_pre_nms_top_n_train=200, rpn_post_nms_top_n_train=100,
+                rpn_batch_size_per_image=64, box_batch_size_per_image=64)
+
+
 def tiny_cfg(**seg) -> Config:
-    """Small images and training samples (proposals, RoIs, anchors): the same code paths as the
-    defaults, a fraction of their cost per training step."""
     cfg = Config()
-    s = cfg.segmentation
-    s.input_width, s.input_height = 128, 96
-    s.rpn_pre_nms_top_n_train, s.rpn_post_nms_top_n_train = 200, 100
-    s.rpn_batch_size_per_image, s.box_batch_size_per_image = 64, 64
-    for k, v in seg.items():
+    for k, v in {**TINY_SEG, **seg}.items():
         setattr(cfg.segmentation, k, v)
     return cfg
 

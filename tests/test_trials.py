@@ -5,10 +5,10 @@ import json
 import pytest
 
 from mrgpd.cli import main
+from mrgpd.eval.trials import without_wall_clock
 
 FAST = ["--segmenter", "oracle", "--set", "scoring.kind=antipodal", "--set", "candidates.num_samples=40",
         "--set", "runtime.threads=2"]
-TIMING = ("planning_time_s", "stage_times_s")   # wall-clock, the only fields allowed to differ
 
 
 def run_trials(tmp_path, name, objects, seed, workers):
@@ -20,7 +20,7 @@ def run_trials(tmp_path, name, objects, seed, workers):
 
 
 def without_timing(attempts):
-    return [{k: v for k, v in r.items() if k not in TIMING} for r in attempts]
+    return [without_wall_clock(r) for r in attempts]  # wall-clock, the only fields allowed to differ
 
 
 def check_rates_are_the_counts(summary, attempts):

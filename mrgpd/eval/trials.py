@@ -52,6 +52,15 @@ class Plan:
 
 
 PlanFn = Callable[[RGBDFrame], Plan]
+
+#: Attempt-record fields that are measured wall-clock times, so never equal between two runs of
+#: the same seed; everything else in a record is (workers, backends and resumed runs alike).
+WALL_CLOCK_KEYS = ("planning_time_s", "stage_times_s")
+
+
+def without_wall_clock(record: dict) -> dict:
+    """An attempt record without its WALL_CLOCK_KEYS: what two runs of one seed must agree on."""
+    return {k: v for k, v in record.items() if k not in WALL_CLOCK_KEYS}
 PlannerFactory = Callable[[Config, object], PlanFn]  # (config, target) -> plan function
 
 
