@@ -234,13 +234,13 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
     out.mkdir(parents=True, exist_ok=True)
     device = pick_device(cfg.runtime.device)
     ck = load_checkpoint(opts.resume) if opts.resume else None
-    if ck and not opts.adapt and opts.steps <= int(ck["step"]):  # nothing left to train: export only
+    adapting = bool(ck and opts.adapt)
+    if ck and not adapting and opts.steps <= int(ck["step"]):  # nothing left to train: export only
         result = {"step": int(ck["step"]), "checkpoint": str(opts.resume), "last_losses": {},
                   "val": ck.get("last_val"), "seconds_per_step": 0.0, "class_names": ck["class_names"]}
         if opts.export:
             result["exported"] = str(export_weights(opts.resume, opts.export))
         return result
-    adapting = bool(ck and opts.adapt)
     class_names = list(ck["class_names"]) if ck and not adapting else list(opts.class_names or [])
     if not class_names:
         raise InputError("train-seg: no class names (give --classes, or data whose objects.json name classes)")
