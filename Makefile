@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-slow setup syslibs clean
+.PHONY: demo test test-slow test-ros setup syslibs clean
 
 setup: $(STAMP)
 
@@ -44,6 +44,10 @@ test: $(STAMP)
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
+
+# The ROS 2 node itself: source a ROS 2 install (rclpy, moveit_msgs) first.
+test-ros: $(STAMP)
+	$(PY) -m pytest -q -m ros
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

@@ -31,7 +31,7 @@ def test_address_needs_the_ray_backend(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_ray_backend_matches_local(tmp_path):
-    pytest.importorskip("ray")
+    import ray  # noqa: F401  (the dev extra installs it: a missing Ray fails here)
     local, on_ray = tmp_path / "local.json", tmp_path / "ray.json"
     assert main(_trials(local, "--workers", "1")) == 0
     # A private local Ray of 2 CPUs: 2 actors of one thread each.
@@ -47,7 +47,7 @@ def test_ray_backend_matches_local(tmp_path):
 
 @pytest.mark.slow
 def test_gen_grasp_data_on_ray_matches_local(tmp_path):
-    pytest.importorskip("ray")
+    import ray  # noqa: F401  (the dev extra installs it: a missing Ray fails here)
     import numpy as np
 
     from mrgpd.scoring.dataset import load_shards
@@ -68,7 +68,7 @@ def test_gen_grasp_data_on_ray_matches_local(tmp_path):
 
 @pytest.mark.slow
 def test_record_on_ray_matches_local(tmp_path):
-    pytest.importorskip("ray")
+    import ray  # noqa: F401  (the dev extra installs it: a missing Ray fails here)
     common = ["--scenes", "3", "--scene-type", "pile", "--objects", "3", "--seed", "5"]
     assert main(["record", "--out", str(tmp_path / "local"), *common]) == 0
     assert main(["record", "--out", str(tmp_path / "ray"), *common, "--backend", "ray", "--workers", "2"]) == 0
@@ -82,7 +82,7 @@ def test_record_on_ray_matches_local(tmp_path):
 @pytest.mark.parametrize("address, message", [("127.0.0.1:1", "no Ray head answers there"),
                                               ("nonsense", "expected auto, HOST:PORT")])
 def test_an_unreachable_ray_address_is_a_one_line_error(tmp_path, capsys, address, message):
-    pytest.importorskip("ray")
+    import ray  # noqa: F401  (the dev extra installs it: a missing Ray fails here)
     assert main(_trials(tmp_path / "t.json", "--backend", "ray", "--address", address)) == 2
     err = capsys.readouterr().err
     assert message in err and not (tmp_path / "t.json").exists()

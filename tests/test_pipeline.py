@@ -189,12 +189,10 @@ def test_bench_grasp_stage_on_a_shipped_view(tmp_path):
     assert set(doc["timing_s"]) >= {"preprocess", "candidates", "descriptors", "scoring", "total"}
 
 
-def test_bench_finds_the_candidates_detect_finds_on_a_real_scan(tmp_path, shared):
+def test_bench_finds_the_candidates_detect_finds_on_a_real_scan(tmp_path, shared_file):
     """One stage runner: the grasp-stage bench runs detect's point-cloud path, so on a merged real
     scan (camera inside the cloud's box) it finds the same candidates, not none."""
-    cloud = shared / "real" / "krylon.pcd"
-    if not cloud.exists():
-        pytest.skip("shared real cloud not present")
+    cloud = shared_file("real/krylon.pcd")
     common = ["--set", "scoring.kind=antipodal", "--set", "runtime.threads=1"]
     assert main(["detect", str(cloud), "--json", str(tmp_path / "d.json"), "--all", "--set",
                  "candidates.num_samples=60", *common]) == 0

@@ -78,7 +78,7 @@ def test_report_cli_writes_self_contained_html(tmp_path, capsys):
     assert "0.833 [0.436, 0.970] (5/6)" in page             # run_b success, side by side
     assert "run_a" in page and "run_b" in page
     assert "http://" not in page and "https://" not in page  # nothing fetched from the network
-    pytest.importorskip("matplotlib")
+    import matplotlib  # noqa: F401  (the dev extra installs it)
     pngs = sorted(p.name for p in out.parent.glob("report_*.png"))
     assert pngs == ["report_by_class.png", "report_by_depth_scale.png", "report_failures.png",
                     "report_planning_time.png", "report_rates.png"]
@@ -96,7 +96,7 @@ def test_report_of_an_evaluate_result(tmp_path):
     assert main(["report", str(tmp_path / "ev.json"), "--out", str(out)]) == 0
     page = out.read_text()
     assert "grasp AP at friction 1.2" in page and "0.500" in page
-    pytest.importorskip("matplotlib")
+    import matplotlib  # noqa: F401  (the dev extra installs it)
     assert (tmp_path / "ev_seg_pr.png").exists() and (tmp_path / "ev_grasp_ap_mu.png").exists()
 
 

@@ -1,4 +1,4 @@
-"""mrgpd.ros: the ROS 2 node's pure parts (run everywhere) and the node (only where rclpy imports)."""
+"""mrgpd.ros: the ROS 2 node's pure parts (run everywhere) and the node (marked `ros`: `make test-ros`)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -45,16 +45,16 @@ def test_bad_messages_are_input_errors():
         ros.image_to_array(short, "color")
 
 
-@pytest.mark.skipif(ros.ros_available(), reason="ROS 2 is installed: the node runs instead")
-def test_without_rclpy_the_node_says_so(capsys):
+def test_without_rclpy_the_node_says_so(capsys, monkeypatch):
+    monkeypatch.setattr(ros, "ros_available", lambda: False)  # as on a machine without ROS 2
     assert ros.main([]) == 2
     err = capsys.readouterr().err
     assert "rclpy" in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.ros  # `make test-ros`, in a sourced ROS 2 install; `make test` leaves it out
 def test_node_answers_grasp_planning():
-    pytest.importorskip("rclpy")
-    pytest.importorskip("moveit_msgs")
+    import rclpy  # noqa: F401
     from moveit_msgs.msg import Grasp
     from rosidl_runtime_py.set_message import set_message_fields
 

@@ -14,7 +14,7 @@ from mrgpd.segmentation import GENERIC_CLASS
 from mrgpd.segmentation.backbone import WSConv2d
 from mrgpd.segmentation.datasets import Augment, SceneFolderSource, SegmentationDataset
 from mrgpd.segmentation.inputs import channel_names, depth_channel, encode_input, normal_channels
-from mrgpd.segmentation.maskrcnn import (SHIPPED_WEIGHTS, MaskRCNNSegmenter, arch_from_config, build_maskrcnn,
+from mrgpd.segmentation.maskrcnn import (MaskRCNNSegmenter, arch_from_config, build_maskrcnn,
                                          save_weights)
 from mrgpd.segmentation.train import TrainOptions, adapt_state_dict, training_class_names
 from mrgpd.torch_utils import autocast
@@ -142,7 +142,6 @@ def test_weights_record_their_input_and_refuse_another(tmp_path):
         MaskRCNNSegmenter(tiny_cfg(input="rgbd"), weights=tmp_path / "old.pt")
 
 
-@pytest.mark.skipif(not SHIPPED_WEIGHTS.exists(), reason="shipped segmentation weights not present")
 def test_shipped_weights_load_as_rgb_without_the_generic_class():
     seg = MaskRCNNSegmenter(Config())
     assert seg.input_mode == "rgb" and GENERIC_CLASS not in seg.class_names

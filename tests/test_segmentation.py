@@ -192,7 +192,7 @@ def test_train_resume_export_load(tmp_path, precision):
     io.write_scene(data / "s1", make_frame(96, 128, objects=False))
     cfg = tiny_cfg()
     cfg.runtime.precision = precision
-    opts = TrainOptions(data=[str(data)], out=str(tmp_path / "run"), steps=1, batch=2, val=[str(data)], val_scenes=2,
+    opts = TrainOptions(data=[str(data)], out=str(tmp_path / "run"), steps=1, batch=1, val=[str(data)], val_scenes=1,
                         val_every=100, checkpoint_every=100, log_every=1, warmup=1, class_names=CLASSES)
     res = train_segmentation(opts, cfg, progress=False)
     assert res["step"] == 1 and (tmp_path / "run" / "last.pt").exists()

@@ -103,8 +103,12 @@ def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
         setattr(cfg.segmentation, k, v)
     model = build_maskrcnn(len(ck["class_names"]) + 1, cfg.segmentation, ck["arch"])
     model.load_state_dict(ck["model"])
-    save_weights(out, model, ck["class_names"], ck["arch"],
-                 extra={"step": int(ck["step"]), "val": ck.get("last_val"), "checkpoint": str(checkpoint)})
+    return _export_model(model, ck["class_names"], ck["arch"], int(ck["step"]), ck.get("last_val"), checkpoint, out)
+
+
+def _export_model(model, class_names: list[str], arch: dict, step: int, val, checkpoint, out: str | Path) -> Path:
+    """The fp16 weights file of a network in memory, saved at `step` of the run in `checkpoint`."""
+    save_weights(out, model, class_names, arch, extra={"step": step, "val": val, "checkpoint": str(checkpoint)})
     return Path(out)
 
 
@@ -363,6 +367,8 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
     if opts.export:
         if step == start and (not ck or adapting):
             raise InputError("--export: nothing trained (and nothing resumed unchanged), so there are no weights to export")
-        src = ckpt_path if step > start else Path(opts.resume)
-        result["exported"] = str(export_weights(src, opts.export))
+        if step > start:  # the network just saved in last.pt, written from memory
+            result["exported"] = str(_export_model(model, class_names, arch, step, last_val, ckpt_path, opts.export))
+        else:
+            result["exported"] = str(export_weights(opts.resume, opts.export))
     return result
