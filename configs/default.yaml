@@ -1,3 +1,4 @@
+gripper: panda
 camera:
   width: 640
   height: 480
@@ -62,13 +63,11 @@ sim:
   objects: 5
   split: train
   object_set: meshes/objects.yaml
-  gripper: panda
   time_step: 0.004166666666666667
   workspace_size: 0.3
   drop_height: 0.2
   settle_max_steps: 2000
   settle_speed: 0.005
-  pregrasp_offset: 0.05
   lift_height: 0.1
   lift_vertical_above_deg: 60.0
   success_min_gap_frac: 0.1
@@ -108,6 +107,8 @@ perception:
   normal_max_nn: 30
   min_object_points: 30
   table_height: null
+  table_distance: 0.005
+  table_min_fraction: 0.2
   workspace: null
 candidates:
   num_samples: 500
@@ -125,8 +126,6 @@ candidates:
   approach_distance: 0.05
   point_radius: 0.0015
   table_remove: true
-  table_distance: 0.005
-  table_min_fraction: 0.2
   table_clearance: 0.002
   pregrasp_table_clearance: 0.015
   friction_deg: 20.0
@@ -177,7 +176,6 @@ segmentation:
   train_cache: ''
   mask_head_channels: 256
   mask_head_layers: 4
-  plane_distance: 0.005
   plane_min_fraction: 0.1
   cluster_eps: 0.01
   cluster_voxel: 0.003

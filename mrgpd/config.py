@@ -4,10 +4,16 @@ The dataclass defaults below are the one source of defaults; `configs/default.ya
 lists the same values (a test keeps them equal). Overrides come as `a.b=value`
 strings (the CLI's `--set`); values are parsed with YAML's safe loader and then
 checked against the field's type; nothing is ever `eval`ed.
+
+Configs are frozen: a `Config` is never changed in place, so one handed to a worker, a
+pipeline or a saved run stays what it was. A changed copy comes from `with_values(cfg,
+{"sim.objects": 3})`, which checks types and values as YAML and `--set` do, or from
+`dataclasses.replace` on one section where code holds only that section.
 """
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,7 +24,7 @@ import yaml
 from .errors import InputError
 
 
-@dataclass
+@dataclass(frozen=True)
 class CameraConfig:
     """The simulated camera (and the default intrinsics of recorded scenes)."""
 
@@ -52,7 +58,7 @@ class CameraConfig:
     gp_interpolation: str = "bicubic"  # how that grid is upsampled: bicubic | bilinear (GIGA's)
 
 
-@dataclass
+@dataclass(frozen=True)
 class RenderConfig:
     """Domain-randomised rendering for `mrgpd record` (mrgpd.sim.randomize); off by default, and
     then nothing here is used. Ranges are [low, high], drawn uniformly per scene."""
@@ -79,7 +85,7 @@ class RenderConfig:
     shadow_prob: float = 0.8
 
 
-@dataclass
+@dataclass(frozen=True)
 class SimConfig:
     """The PyBullet world, scenes and grasp execution."""
 
@@ -91,13 +97,11 @@ class SimConfig:
     objects: int = 5
     split: str = "train"              # train | test | unseen (random_urdfs 500-999)
     object_set: str = "meshes/objects.yaml"
-    gripper: str = "panda"
     time_step: float = 1.0 / 240.0
     workspace_size: float = 0.30      # m, square workspace on the table, centred at origin
     drop_height: float = 0.2          # m, pile scenes drop objects from about this height
     settle_max_steps: int = 2000
     settle_speed: float = 0.005       # m/s, considered still below this
-    pregrasp_offset: float = 0.05     # m, back along the approach
     lift_height: float = 0.10         # m
     lift_vertical_above_deg: float = 60.0  # lift straight up when approach is further from vertical
     success_min_gap_frac: float = 0.10     # finger gap above this fraction of max width
@@ -129,9 +133,10 @@ class SimConfig:
     object_scale_packed: list = field(default_factory=lambda: [1.0, 1.0])
 
 
-@dataclass
+@dataclass(frozen=True)
 class PerceptionConfig:
-    """Depth to clouds: workspace crop, voxels, normals (world frame)."""
+    """Depth to clouds: workspace crop, voxels, normals (world frame), and the table (support
+    plane, mrgpd.support_plane) that the candidates, the segmenters and the judges share."""
 
     # The floor of the crop lies well below the table: a depth scale error of a few per cent
     # moves the whole table several centimetres along the rays, and the planner needs it seen
@@ -146,6 +151,12 @@ class PerceptionConfig:
     # that the table it shows lies there, which undoes a whole-image depth scale error (the
     # benchmark's Gamma noise). None: off, depth is taken as measured.
     table_height: float | None = None
+    # m, RANSAC inlier distance of the table plane (its smallest band): the planner's, the
+    # geometric segmenter's and the observed judge's.
+    table_distance: float = 0.005
+    # The plane must hold this fraction of the points to be a table (the planner's and the
+    # observed judge's; the geometric segmenter has its own, segmentation.plane_min_fraction).
+    table_min_fraction: float = 0.2
     # The target box [xmin, ymin, zmin, xmax, ymax, zmax] (m, world frame): points outside it stay
     # obstacles but are never grasped (a robot's fingers or a bin's rim in view). None: no box.
     workspace: list | None = None
@@ -168,7 +179,7 @@ def parse_workspace(value, where: str) -> list[float] | None:
     return box
 
 
-@dataclass
+@dataclass(frozen=True)
 class CandidatesConfig:
     """GPD's candidate generation (see mrgpd.candidates)."""
 
@@ -186,12 +197,11 @@ class CandidatesConfig:
     # m, the same where the table stopped the push: the fingertips are down at the table, so an
     # object flatter than min_grasp_depth (a bar lying down) is held over its whole height.
     min_grasp_depth_at_table: float = 0.008
-    approach_distance: float = 0.05   # m, the hand comes in along its approach from this far back
-                                      # (the robot's pre-grasp offset); that path must be free too
+    # m, the pre-grasp offset: the hand comes in along its approach from this far back, and that
+    # path must be free too; the simulator's hand starts there, MoveIt's pre_grasp_approach is it.
+    approach_distance: float = 0.05
     point_radius: float = 0.0015      # m, each observed point is a solid of this radius for collision
-    table_remove: bool = True         # find the table plane (RANSAC) in scene clouds and drop it
-    table_distance: float = 0.005     # m, RANSAC inlier distance of the table plane
-    table_min_fraction: float = 0.2   # the plane must hold this fraction of the points to be a table
+    table_remove: bool = True         # find the table plane (perception.table_*) in scene clouds and drop it
     table_clearance: float = 0.002    # m, the hand must stay this far above the table plane
     # m, the open hand at the pre-grasp (approach_distance back along the approach) must stay this
     # far above the table plane: a table seen through depth noise can be higher than it looks.
@@ -209,7 +219,7 @@ class CandidatesConfig:
     depth_tolerance_top_k: int = 32
 
 
-@dataclass
+@dataclass(frozen=True)
 class DescriptorsConfig:
     """GPD's grasp images (see mrgpd.descriptors.grasp_images)."""
 
@@ -226,7 +236,7 @@ class DescriptorsConfig:
     dtype: str = "uint8"              # uint8 (0..255, GPD's storage) | float32 (0..1)
 
 
-@dataclass
+@dataclass(frozen=True)
 class ScoringConfig:
     """Grasp scoring (see mrgpd.scoring)."""
 
@@ -239,7 +249,7 @@ class ScoringConfig:
     # kind=antipodal takes its friction cone and contact counts from the candidates section.
 
 
-@dataclass
+@dataclass(frozen=True)
 class SegmentationConfig:
     kind: str = "maskrcnn"            # maskrcnn | oracle | geometric
     weights: str = ""                 # empty = the weights shipped in the package
@@ -276,9 +286,10 @@ class SegmentationConfig:
     train_cache: str = ""
     mask_head_channels: int = 256     # mask head: layers x (3x3 conv, GroupNorm, ReLU)
     mask_head_layers: int = 4
-    # geometric segmenter (table plane + Euclidean clustering)
-    plane_distance: float = 0.005     # m, RANSAC inlier distance of the table plane
-    plane_min_fraction: float = 0.1   # the support plane must hold this fraction of the points
+    # geometric segmenter: table plane (inlier distance perception.table_distance) + Euclidean clustering.
+    # The plane must hold this fraction of the points: the segmenter's own, looser than the
+    # planner's perception.table_min_fraction.
+    plane_min_fraction: float = 0.1
     cluster_eps: float = 0.01         # m, DBSCAN neighbourhood radius
     cluster_voxel: float = 0.003      # m, points are clustered as voxel centroids of this size
     cluster_density: int = 5          # DBSCAN min_points (voxels within cluster_eps)
@@ -289,14 +300,14 @@ class SegmentationConfig:
     unexplained_margin: float = 0.01  # m
 
 
-@dataclass
+@dataclass(frozen=True)
 class ScreeningConfig:
     enabled: bool = True
     iou_i: float = 0.7                # closing-region points on the target: more than this
     iou_j: float = 0.1                # on any other instance: less than this
 
 
-@dataclass
+@dataclass(frozen=True)
 class RuntimeConfig:
     precision: str = "auto"           # auto (bf16 where the hardware has it) | bf16 | fp32 (torch_utils)
     device: str = "auto"              # auto | cpu | cuda
@@ -306,8 +317,9 @@ class RuntimeConfig:
     max_image_pixels: int = 8_388_608
 
 
-@dataclass
+@dataclass(frozen=True)
 class Config:
+    gripper: str = "panda"            # a preset of configs/gripper or a gripper YAML file: planner and simulator
     camera: CameraConfig = field(default_factory=CameraConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     sim: SimConfig = field(default_factory=SimConfig)
@@ -353,26 +365,63 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if tp in (list, "list"):
         if not isinstance(value, list):
             raise InputError(f"{where}: expected a list, got {value!r}")
-        return value
+        return list(value)  # the config's own list, not one the caller may change later
     return value
 
 
-def _apply(obj: Any, d: dict, source: str, path: str = "") -> None:
-    """Set `obj`'s fields from the mapping `d`; errors read '<source>: <dotted key>: <problem>'."""
+# Keys that were renamed or merged into another: naming the old one is an error that says the new.
+_MOVED = {
+    "sim.gripper": "gripper",
+    "sim.pregrasp_offset": "candidates.approach_distance",
+    "candidates.table_distance": "perception.table_distance",
+    "candidates.table_min_fraction": "perception.table_min_fraction",
+    "segmentation.plane_distance": "perception.table_distance",
+}
+
+
+def _apply(obj: Any, d: dict, source: str, path: str = "") -> Any:
+    """A copy of `obj` with its fields set from the mapping `d`; errors read
+    '<source>: <dotted key>: <problem>'."""
     where = f"{source}: {path}" if path else source
     if not isinstance(d, dict):
         raise InputError(f"{where}: expected a mapping, got {d!r}")
     hints = typing.get_type_hints(type(obj))
     names = {f.name for f in dataclasses.fields(obj)}
+    changes = {}
     for key, value in d.items():
         dotted = f"{path}.{key}" if path else str(key)
         if key not in names:
+            if dotted in _MOVED:
+                raise InputError(f"{source}: '{dotted}' is now '{_MOVED[dotted]}'")
             raise InputError(f"{where}: unknown key '{key}' (known: {', '.join(sorted(names))})")
         current = getattr(obj, key)
         if dataclasses.is_dataclass(current):
-            _apply(current, value, source, dotted)
+            changes[key] = _apply(current, value, source, dotted)
         else:
-            setattr(obj, key, _coerce(value, hints[key], f"{source}: {dotted}"))
+            changes[key] = _coerce(value, hints[key], f"{source}: {dotted}")
+    return dataclasses.replace(obj, **changes)
+
+
+def with_values(cfg: Config, values: dict[str, Any], source: str = "with_values") -> Config:
+    """A copy of `cfg` with the dotted keys of `values` set ({"sim.objects": 3,
+    "screening.enabled": False}), type-coerced and validated as YAML and --set are: a wrong type,
+    value or key is an InputError naming `source` and the key. `cfg` itself is left as it was."""
+    nested: dict = {}
+    for key, value in values.items():
+        parts = str(key).split(".")
+        if not all(parts):
+            raise InputError(f"{source}: {key!r}: expected a dotted key, e.g. candidates.num_samples")
+        node = nested
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise InputError(f"{source}: {key}: also given as a value of its own")
+        if isinstance(node.get(parts[-1]), dict):
+            raise InputError(f"{source}: {key}: also given as a section of keys")
+        node[parts[-1]] = value
+    changed = _apply(cfg, nested, source)
+    validate(changed, source)
+    return changed
 
 
 # Value rules beyond the type: every number finite; these may be negative; these must be > 0;
@@ -383,14 +432,14 @@ _POSITIVE = {
                "gp_scale"},
     "sim": {"time_step", "workspace_size", "hand_speed", "hand_step", "solver_iterations", "pile_box_size",
             "packed_attempts"},
-    "perception": {"voxel_size", "normal_radius", "normal_max_nn"},
+    "perception": {"voxel_size", "normal_radius", "normal_max_nn", "table_distance"},
     "candidates": {"num_samples", "num_orientations", "num_finger_placements", "frame_radius", "axis_radius",
-                   "approach_step", "table_distance"},
+                   "approach_step"},
     "descriptors": {"image_size", "shadow_resolution", "shadow_pixel_deg"},
     "scoring": {"batch_size"},
     "segmentation": {"input_width", "input_height", "max_detections", "rpn_pre_nms_top_n", "rpn_post_nms_top_n",
                      "box_batch_size_per_image", "mask_head_channels", "mask_head_layers", "cluster_eps",
-                     "cluster_voxel", "cluster_density", "plane_distance"},
+                     "cluster_voxel", "cluster_density"},
     "runtime": {"threads", "max_image_pixels"},
 }
 _FRACTIONS = {"gp_rate", "success_min_gap_frac", "table_min_fraction", "score_thresh", "mask_thresh", "nms_thresh",
@@ -400,10 +449,10 @@ _FRACTIONS = {"gp_rate", "success_min_gap_frac", "table_min_fraction", "score_th
 def validate(cfg: "Config", source: str) -> None:
     """Refuse values that would run but answer wrongly (NaN thresholds, negative voxel sizes or
     sample counts, an empty workspace); errors read '<source>: <section.key>: <problem>'."""
-    import math
-
     for section in dataclasses.fields(cfg):
         sub = getattr(cfg, section.name)
+        if not dataclasses.is_dataclass(sub):  # a top-level value (gripper), no section
+            continue
         for f in dataclasses.fields(sub):
             value, where = getattr(sub, f.name), f"{source}: {section.name}.{f.name}"
             if isinstance(value, list) and f.name.startswith("workspace_"):
@@ -484,13 +533,13 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         raise InputError(f"sim.protocol: expected one of {', '.join(PROTOCOLS)}, got {protocol!r}")
     if protocol != "mrgpd":
         preset = PROTOCOLS_DIR / f"{protocol}.yaml"
-        _apply(cfg, _read_yaml(preset), str(preset))
+        cfg = _apply(cfg, _read_yaml(preset), str(preset))
         validate(cfg, str(preset))
     if path:
-        _apply(cfg, d, str(path))
+        cfg = _apply(cfg, d, str(path))
         validate(cfg, str(path))
     for text, _, nested in parsed:
         source = f"--set {text if text.isprintable() else repr(text)}"  # one line, whatever was typed
-        _apply(cfg, nested, source)
+        cfg = _apply(cfg, nested, source)
         validate(cfg, source)
     return cfg

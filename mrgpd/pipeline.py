@@ -115,7 +115,7 @@ class GraspPipeline:
         self.cfg = cfg
         parse_workspace(cfg.perception.workspace, "perception.workspace")  # a bad box fails before any work
         torch.set_num_threads(max(1, cfg.runtime.threads))  # runtime.threads, for every user of the pipeline
-        self.gripper = gripper or GripperGeometry.load(cfg.sim.gripper)
+        self.gripper = gripper or GripperGeometry.load(cfg.gripper)
         if scorer is None:
             from .scoring import load_scorer
             scorer = load_scorer(cfg)
@@ -169,10 +169,11 @@ class GraspPipeline:
         cfg = self.cfg
         counts: dict = {}
         with timer("candidates"):
-            geometry = self._scene_geometry(scene.points, cfg.candidates, seed, approach_viewpoint, support=support,
-                                            up=up)
-            cands = self._candidates(objects, scene.points, self.gripper, cfg.candidates, seed, approach_viewpoint,
-                                     threads=cfg.runtime.threads, frame=scene.frame, scene=geometry, counts=counts)
+            geometry = self._scene_geometry(scene.points, cfg.candidates, cfg.perception, seed, approach_viewpoint,
+                                            support=support, up=up)
+            cands = self._candidates(objects, scene.points, self.gripper, cfg.candidates, cfg.perception, seed,
+                                     approach_viewpoint, threads=cfg.runtime.threads, frame=scene.frame,
+                                     scene=geometry, counts=counts)
             if workspace is not None and scene.frame == "world":
                 box = np.asarray(workspace, dtype=np.float64)
                 cands = cands[crop_workspace(cands.poses[:, :3, 3], box[:3], box[3:])]
@@ -242,7 +243,8 @@ class GraspPipeline:
         with timer("cloud"):
             support = scene_support(scene.points, self.cfg, seed, camera_world)
             if self.cfg.segmentation.unexplained_clusters and self.cfg.segmentation.kind != "geometric":
-                masks = add_unexplained_clusters(masks, scene, self.cfg.segmentation, frame.shape, seed, support)
+                masks = add_unexplained_clusters(masks, scene, self.cfg.segmentation,
+                                                 self.cfg.perception.table_distance, frame.shape, seed, support)
             objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
             objects = restrict_targets(objects, workspace, exclude, frame.shape, self.cfg.perception.min_object_points)
         best, tolerant, cands, found = self._grasp_objects(scene, objects, masks, timer, seed, camera_world,
@@ -276,7 +278,7 @@ class GraspPipeline:
             scene_camera = points_to_cloud(points, np.zeros(3), self.cfg.perception, "camera",
                                            outward_from_centroid=viewpoint is None)
         with timer("segmentation"):
-            labels = cluster_cloud(scene_camera.points, self.cfg.segmentation)
+            labels = cluster_cloud(scene_camera.points, self.cfg.segmentation, self.cfg.perception.table_distance)
         with timer("cloud"):
             R, p = T_world_camera[:3, :3], T_world_camera[:3, 3]
             scene = ObjectCloud(0, "scene", scene_camera.points @ R.T + p, scene_camera.normals @ R.T,
@@ -303,16 +305,17 @@ UP_WORLD = np.array([0.0, 0.0, 1.0])
 
 def scene_support(points_world: np.ndarray, cfg: Config, seed: int, camera_world: np.ndarray) -> SupportPlane | None:
     """The support plane of a world-frame scene cloud (K,3), found once per frame and shared by
-    every stage: up is world +z, cfg.perception.table_height is used when set, RANSAC draws from
-    the candidates' support stream of `seed`. None with cfg.candidates.table_remove off."""
+    every stage: up is world +z, cfg.perception's table settings (table_height used when set),
+    RANSAC draws from the candidates' support stream of `seed`. None with
+    cfg.candidates.table_remove off."""
     from .candidates.generate import support_rng
     from .support_plane import find_support_plane
 
-    c = cfg.candidates
-    if not c.table_remove:
+    if not cfg.candidates.table_remove:
         return None
-    return find_support_plane(points_world, support_rng(seed), c.table_distance, c.table_min_fraction,
-                              camera_world, UP_WORLD, cfg.perception.table_height)
+    p = cfg.perception
+    return find_support_plane(points_world, support_rng(seed), p.table_distance, p.table_min_fraction,
+                              camera_world, UP_WORLD, p.table_height)
 
 
 def restrict_targets(objects: list[ObjectCloud], workspace, exclude: np.ndarray | None,

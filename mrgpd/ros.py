@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
             gripper = self.declare_parameter("gripper", "panda").value
             self.world_frame = self.declare_parameter("world_frame", "world").value
             self.pose = self.declare_parameter("pose", "flange").value
-            self.cfg = load_config(config or None, [f"sim.gripper={gripper}"])
+            self.cfg = load_config(config or None, [f"gripper={gripper}"])
             self.pipeline = GraspPipeline(self.cfg)
             self.tf = Buffer()
             self.tf_listener = TransformListener(self.tf, self)

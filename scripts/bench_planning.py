@@ -34,14 +34,14 @@ def main() -> int:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
     from mrgpd import io
-    from mrgpd.config import load_config
+    from mrgpd.config import load_config, with_values
     from mrgpd.eval.offline import timing_summary
     from mrgpd.pipeline import GraspPipeline
 
     cfg = load_config(None, a.overrides)
     if a.segmenter:
-        cfg.segmentation.kind = a.segmenter
-    cfg.runtime.threads = a.threads  # the pipeline applies it
+        cfg = with_values(cfg, {"segmentation.kind": a.segmenter}, "--segmenter")
+    cfg = with_values(cfg, {"runtime.threads": a.threads}, "--threads")  # the pipeline applies it
     scenes = [p for d in a.dataset for p in io.list_scenes(d)[:a.limit]]
     if not scenes:
         print("no scenes found", file=sys.stderr)

@@ -24,7 +24,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mrgpd.config import Config  # noqa: E402
+from mrgpd.config import Config, with_values  # noqa: E402
 from mrgpd.geometry import CameraIntrinsics  # noqa: E402
 from mrgpd.io import read_scene  # noqa: E402
 from mrgpd.segmentation.maskrcnn import (SHIPPED_WEIGHTS, MaskRCNNSegmenter, arch_from_config,  # noqa: E402
@@ -57,15 +57,15 @@ def main() -> int:
               "max_detections": args.max_detections, "median_s": {}, "detections": {}}
     model = names = None
     for precision in ("bf16", "fp32"):
-        cfg = Config()
-        cfg.runtime.precision = precision
-        cfg.runtime.device = "cpu"
+        values = {"runtime.precision": precision, "runtime.device": "cpu"}
         if args.max_detections is not None:
-            cfg.segmentation.max_detections = args.max_detections
+            values["segmentation.max_detections"] = args.max_detections
+        if not weights:
+            values["segmentation.score_thresh"] = 0.0  # an untrained net: every detection counts
+        cfg = with_values(Config(), values, "bench_segmentation.py")
         if weights:
             seg = MaskRCNNSegmenter(cfg, weights=weights)
         else:
-            cfg.segmentation.score_thresh = 0.0
             if model is None:
                 names = [f"class_{i}" for i in range(10)]
                 with torch.random.fork_rng():

@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from mrgpd.config import load_config  # noqa: E402
+from mrgpd.config import load_config, with_values  # noqa: E402
 from mrgpd.geometry import make_transform, rotation_about_z  # noqa: E402
 from mrgpd.sim import World, top_down_grasp  # noqa: E402
 
@@ -35,8 +35,7 @@ def main() -> int:
     ap.add_argument("--config", default=None)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
-    cfg = load_config(args.config)
-    cfg.camera.noise = "none"
+    cfg = with_values(load_config(args.config), {"camera.noise": "none"}, "validate_gt_grasps.py")
     rng = np.random.default_rng(args.seed)
     world = World(cfg, rng)
     stats: dict = collections.defaultdict(lambda: {"alone": [], "packed": []})

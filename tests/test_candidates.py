@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mrgpd.candidates import SceneCollider, antipodal_test, generate_candidates
-from mrgpd.config import CandidatesConfig
+from mrgpd.config import CandidatesConfig, PerceptionConfig
 from mrgpd.errors import InputError
 from mrgpd.geometry import make_transform
 from mrgpd.gripper import GripperGeometry
@@ -18,6 +18,7 @@ from mrgpd.types import ObjectCloud
 VIEWPOINT = np.array([0.0, -0.45, 0.45])
 STEP = 0.003
 BOX = np.array([0.05, 0.12, 0.06])  # 5 cm across x fits the hand, 12 cm along y does not
+TABLE = PerceptionConfig()          # the table (support plane) settings
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +78,7 @@ def candidates_on(points, normals, gripper, seed=0, **overrides):
     cfg = CandidatesConfig(num_samples=120, **overrides)
     obj = ObjectCloud(1, "thing", points, normals, np.full(len(points), -1), 1.0, "world")
     scene = np.concatenate([points, table()])
-    return generate_candidates(obj, scene, gripper, cfg, np.random.default_rng(seed), viewpoint=VIEWPOINT)
+    return generate_candidates(obj, scene, gripper, cfg, TABLE, np.random.default_rng(seed), viewpoint=VIEWPOINT)
 
 
 def test_box_gets_antipodal_grasps_across_opposite_faces(gripper):
@@ -164,13 +165,13 @@ def test_candidates_never_cross_the_table_or_a_neighbour(gripper):
     cfg = CandidatesConfig(num_samples=120)
     obj = ObjectCloud(1, "thing", p, n, np.full(len(p), -1), 1.0, "world")
     scene = np.concatenate([p, neighbour, table()])
-    g = generate_candidates(obj, scene, gripper, cfg, np.random.default_rng(0), viewpoint=VIEWPOINT)
+    g = generate_candidates(obj, scene, gripper, cfg, TABLE, np.random.default_rng(0), viewpoint=VIEWPOINT)
     assert len(g) > 0
     # No observed point (the neighbour included) inside a finger or the palm, nothing below z = 0.
     collider = SceneCollider(np.concatenate([p, neighbour]), np.array([0, 0, 1.0, 0]), point_radius=0.0)
     assert np.all(collider.collision_free(g.poses, gripper))
     # Without the neighbour in the scene, some hands would have gone through it.
-    alone = generate_candidates(obj, np.concatenate([p, table()]), gripper, cfg, np.random.default_rng(0),
+    alone = generate_candidates(obj, np.concatenate([p, table()]), gripper, cfg, TABLE, np.random.default_rng(0),
                                 viewpoint=VIEWPOINT)
     assert not np.all(collider.collision_free(alone.poses, gripper))
 
@@ -191,18 +192,19 @@ def test_bad_and_tiny_clouds(gripper):
     def cloud(points, normals):
         return ObjectCloud(1, "x", points, normals, np.full(len(points), -1), 1.0, "world")
 
-    empty = generate_candidates(cloud(np.zeros((0, 3)), np.zeros((0, 3))), None, gripper, cfg, rng)
+    empty = generate_candidates(cloud(np.zeros((0, 3)), np.zeros((0, 3))), None, gripper, cfg, TABLE, rng)
     assert len(empty) == 0 and empty.frame == "world"
     tiny = np.array([[0.0, 0, 0.05], [0.001, 0, 0.05]])
-    assert len(generate_candidates(cloud(tiny, np.tile([0, 0, 1.0], (2, 1))), None, gripper, cfg, rng)) == 0
+    assert len(generate_candidates(cloud(tiny, np.tile([0, 0, 1.0], (2, 1))), None, gripper, cfg, TABLE, rng)) == 0
     with pytest.raises(InputError, match="normals"):
-        generate_candidates(cloud(tiny, None), None, gripper, cfg, rng)
+        generate_candidates(cloud(tiny, None), None, gripper, cfg, TABLE, rng)
     nan = tiny.copy()
     nan[0, 1] = np.nan
     with pytest.raises(InputError, match="NaN"):
-        generate_candidates(cloud(nan, np.tile([0, 0, 1.0], (2, 1))), None, gripper, cfg, rng)
+        generate_candidates(cloud(nan, np.tile([0, 0, 1.0], (2, 1))), None, gripper, cfg, TABLE, rng)
     with pytest.raises(InputError, match="scene_points"):
-        generate_candidates(cloud(tiny, np.tile([0, 0, 1.0], (2, 1))), np.full((3, 3), np.nan), gripper, cfg, rng)
+        generate_candidates(cloud(tiny, np.tile([0, 0, 1.0], (2, 1))), np.full((3, 3), np.nan), gripper, cfg, TABLE,
+                            rng)
     # No hand at all on an empty batch of poses.
     assert SceneCollider(tiny).collision_free(np.zeros((0, 4, 4)), gripper).shape == (0,)
     assert antipodal_test(np.zeros((0, 4, 4)), tiny, np.tile([0, 0, 1.0], (2, 1)), gripper).antipodal.shape == (0,)
@@ -264,11 +266,28 @@ def test_approach_path_must_be_free(gripper):
     assert collider.approach_free(pose[None], gripper, 0.02).tolist() == [True]
 
 
-def test_planner_approach_matches_the_executor_default():
-    from mrgpd.config import Config
+def test_the_executor_starts_the_hand_where_the_planner_checked_the_approach():
+    """One key, candidates.approach_distance: the corridor the candidate search checks free is the
+    one the simulated hand comes in along (it appears that far back along the approach)."""
+    from types import SimpleNamespace
 
-    cfg = Config()  # the planner checks the path the simulated robot takes
-    assert cfg.candidates.approach_distance == cfg.sim.pregrasp_offset
+    from mrgpd.config import Config, with_values
+    from mrgpd.sim.execution import execute_grasp
+
+    class Spawned(Exception):
+        pass
+
+    def spawn(T_pre, opening):
+        raise Spawned(T_pre)
+
+    grasp = make_transform(np.diag([1.0, -1.0, -1.0]), [0.0, 0.0, 0.05])  # approach straight down
+    for distance in (0.05, 0.08):
+        cfg = with_values(Config(), {"candidates.approach_distance": distance})
+        world = SimpleNamespace(cfg=cfg, gripper=GripperGeometry.load("panda"),
+                                hand=SimpleNamespace(spawn=spawn, remove=lambda: None))
+        with pytest.raises(Spawned) as spawned:
+            execute_grasp(world, grasp, 0.05)
+        np.testing.assert_allclose(spawned.value.args[0][:3, 3], [0.0, 0.0, 0.05 + distance])
 
 
 def test_pregrasp_table_clearance_keeps_the_open_hand_above_the_table(gripper):

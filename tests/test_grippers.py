@@ -97,7 +97,7 @@ def test_each_preset_grasps_and_lifts_a_box_in_simulation(name):
     from mrgpd.sim import World
 
     cfg = load_config(None, ["segmentation.kind=oracle", "scoring.kind=antipodal", "candidates.num_samples=200",
-                             f"sim.gripper={name}", "camera.noise=none", "runtime.threads=1"])
+                             f"gripper={name}", "camera.noise=none", "runtime.threads=1"])
     with World(cfg, seed=0) as w:
         assert w.gripper.name == name and w.hand.gripper.name == name
         spec = next(s for s in w.object_set.instances("train") if s.label == "box")
@@ -124,7 +124,7 @@ def test_gripper_flag_on_detect_and_the_other_commands(tmp_path, capsys):
                  "--set", "segmentation.kind=oracle", "--set", "scoring.kind=antipodal",
                  "--set", "candidates.num_samples=200"]) == 0
     doc = json.loads(out.read_text())
-    assert doc["config"]["sim"]["gripper"] == "robotiq_2f85" and len(doc["grasps"]) >= 1
+    assert doc["config"]["gripper"] == "robotiq_2f85" and len(doc["grasps"]) >= 1
     g = GripperGeometry.load("robotiq_2f85")
     grasps = from_moveit(doc["grasps"], g, "flange")
     for m, w in zip(doc["grasps"], grasps.widths):

@@ -548,7 +548,9 @@ def test_added_cluster_mask_is_filled_not_dotted():
     pts = np.c_[x, y, np.where(top, 0.05, 0.0)]
     pix = np.round((y + 0.15) / 0.001).astype(np.int64) * 300 + np.round((x + 0.15) / 0.001).astype(np.int64)
     scene = ObjectCloud(0, "scene", pts, None, pix)
-    out = add_unexplained_clusters(InstanceMasks.empty(300, 300), scene, Config().segmentation, (300, 300))
+    cfg = Config()
+    out = add_unexplained_clusters(InstanceMasks.empty(300, 300), scene, cfg.segmentation,
+                                   cfg.perception.table_distance, (300, 300))
     assert len(out) == 1
     box = np.zeros((300, 300), bool)
     box[pix[top].min() // 300: pix[top].max() // 300 + 1, pix[top].min() % 300: pix[top].max() % 300 + 1] = True

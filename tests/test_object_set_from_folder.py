@@ -9,7 +9,7 @@ import pytest
 import trimesh
 import yaml
 
-from mrgpd.config import Config
+from mrgpd.config import Config, with_values
 from mrgpd.sim import World
 from mrgpd.sim.objects import ObjectSet
 
@@ -64,8 +64,7 @@ def test_converts_urdf_and_ycb_folders_to_a_loadable_set(tmp_path):
     refs = [i[k] for c in doc["classes"].values() for i in c["instances"] for k in ("visual", "collision")]
     assert not any(Path(r).is_absolute() for r in refs)  # relative to the YAML: the set moves with its folder
     # the simulator places them
-    cfg = Config()
-    cfg.sim.object_set = str(out)
+    cfg = with_values(Config(), {"sim.object_set": str(out)})
     with World(cfg, seed=0) as w:
         objects = w.reset_scene("packed", 3, "test")
         assert len(objects) >= 2

@@ -215,7 +215,7 @@ def test_sim_trials_giga_protocol_over_seeds(tmp_path):
         args += ["--set", s]
     assert main(args) == 0
     doc = json.loads(out.read_text())
-    assert doc["protocol"] == "giga" and doc["config"]["sim"]["gripper"] == "panda_mesh"
+    assert doc["protocol"] == "giga" and doc["config"]["gripper"] == "panda_mesh"
     assert doc["config"]["camera"]["gp_interpolation"] == "bilinear"
     assert [s["seed"] for s in doc["per_seed"]] == [0, 1] and doc["rounds"] == 2
     assert doc["across_seeds"]["success_rate"]["mean"] == pytest.approx(

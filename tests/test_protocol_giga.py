@@ -7,7 +7,7 @@ import pybullet
 import pytest
 import trimesh
 
-from mrgpd.config import Config, load_config
+from mrgpd.config import Config, load_config, with_values
 from mrgpd.errors import InputError
 from mrgpd.geometry import invert, make_transform, transform_points
 from mrgpd.gripper import GripperGeometry
@@ -30,10 +30,10 @@ def _lone_box(world: World, xy=(0.0, 0.0)) -> int:
 # ---- the preset -----------------------------------------------------------------------------
 def test_preset_sits_under_the_users_settings():
     cfg = load_config(None, ["sim.protocol=giga", "sim.drop_height=0.3"])
-    assert cfg.sim.gripper == "panda_mesh" and cfg.camera.gp_interpolation == "bilinear"
+    assert cfg.gripper == "panda_mesh" and cfg.camera.gp_interpolation == "bilinear"
     assert cfg.sim.approach_overshoot == 0.0 and cfg.sim.contact_backoff == 0.0 and cfg.sim.success_hold_s == 0.0
     assert cfg.sim.drop_height == 0.3                    # --set wins over the preset
-    assert load_config(None, []).sim.protocol == "mrgpd" and Config().sim.gripper == "panda"
+    assert load_config(None, []).sim.protocol == "mrgpd" and Config().gripper == "panda"
     with pytest.raises(InputError, match="sim.protocol"):
         load_config(None, ["sim.protocol=vgn"])
 
@@ -66,8 +66,7 @@ def test_camera_is_fixed_across_attempts_within_a_round():
 
 
 def test_round_draw_keeps_one_azimuth_per_scene():
-    cfg = Config()
-    cfg.camera.azimuth_draw = "round"
+    cfg = with_values(Config(), {"camera.azimuth_draw": "round"})
     with World(cfg, seed=1) as w:
         w.reset_scene("packed", 2, "test")
         a, b = w.render().T_world_camera, w.render().T_world_camera
@@ -104,8 +103,7 @@ def test_gp_noise_is_upsampled_bilinearly_as_giga():
 
     from mrgpd.sim.camera import apply_depth_noise
 
-    cfg = _giga("gamma").camera
-    cfg.gp_rate = 1.0
+    cfg = with_values(_giga("gamma"), {"camera.gp_rate": 1.0}).camera
     depth = np.full((48, 64), 0.6, np.float32)
     out, scale = apply_depth_noise(depth, cfg, np.random.default_rng(0))
     rng = np.random.default_rng(0)  # the same draws, in the same order

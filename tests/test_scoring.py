@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from mrgpd.config import Config
+from mrgpd.config import Config, with_values
 from mrgpd.descriptors import grasp_images_for
 from mrgpd.errors import InputError
 from mrgpd.gripper import GripperGeometry
@@ -108,9 +108,7 @@ def labelled_box_grasps() -> tuple[GraspSet, np.ndarray]:
 @pytest.mark.parametrize("channels", [15, 3])
 def test_shipped_weights_classify_a_labelled_set(channels):
     """Accuracy at 0.5 on a balanced labelled set, computed here (not the training run's figure)."""
-    cfg = Config()
-    cfg.descriptors.channels = channels
-    cfg.runtime.precision = "fp32"
+    cfg = with_values(Config(), {"descriptors.channels": channels, "runtime.precision": "fp32"})
     grasps, labels = labelled_box_grasps()
     scores = load_scorer(cfg).score(fixture_images(cfg, grasps), grasps)
     accuracy = np.mean((scores >= 0.5) == labels)
@@ -122,9 +120,7 @@ def test_shipped_weights_classify_a_labelled_set(channels):
 
 @pytest.mark.parametrize("channels,precision", [(15, "bf16"), (15, "fp32"), (3, "bf16")])
 def test_shipped_weights_rank_an_antipodal_grasp_above_bad_ones(channels, precision):
-    cfg = Config()
-    cfg.descriptors.channels = channels
-    cfg.runtime.precision = precision
+    cfg = with_values(Config(), {"descriptors.channels": channels, "runtime.precision": precision})
     grasps = grasp_set(good_grasp(), edge_grasp(), air_grasp())
     scores = load_scorer(cfg).score(fixture_images(cfg, grasps), grasps)
     assert scores[0] > scores[1] and scores[0] > scores[2], scores
@@ -144,16 +140,11 @@ def test_heuristic_scorer_prefers_the_antipodal_grasp():
 
 
 def test_load_scorer_kinds():
-    cfg = Config()
-    cfg.scoring.kind = "antipodal"
-    s = load_scorer(cfg)
+    s = load_scorer(with_values(Config(), {"scoring.kind": "antipodal"}))
     assert isinstance(s, AntipodalHeuristicScorer) and not s.needs_images
-    cfg.scoring.kind = "magic"
     with pytest.raises(InputError, match="scoring.kind"):
-        load_scorer(cfg)
-    cfg = Config()
-    cfg.descriptors.channels = 3
-    cfg.scoring.weights = str(SHIPPED)
+        load_scorer(with_values(Config(), {"scoring.kind": "magic"}))
+    cfg = with_values(Config(), {"descriptors.channels": 3, "scoring.weights": str(SHIPPED)})
     with pytest.raises(InputError, match="descriptors.channels"):
         load_scorer(cfg)
 

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from mrgpd import io
-from mrgpd.config import Config
+from mrgpd.config import Config, with_values
 from mrgpd.errors import InputError
 from mrgpd.geometry import CameraIntrinsics
 from mrgpd.segmentation import load_segmenter
@@ -37,10 +37,7 @@ TINY_SEG = dict(input_width=128, input_height=96, rpn_pre_nms_top_n_train=200, r
 
 
 def tiny_cfg(**seg) -> Config:
-    cfg = Config()
-    for k, v in {**TINY_SEG, **seg}.items():
-        setattr(cfg.segmentation, k, v)
-    return cfg
+    return with_values(Config(), {f"segmentation.{k}": v for k, v in {**TINY_SEG, **seg}.items()})
 
 
 def make_frame(h=144, w=192, objects=True) -> RGBDFrame:
@@ -138,8 +135,7 @@ BF16_SLOW = pytest.param("bf16", marks=pytest.mark.slow)
 
 @pytest.mark.parametrize("precision", ["fp32", BF16_SLOW])
 def test_segmenter_masks_at_input_resolution(tiny_model, precision):
-    cfg = tiny_cfg(score_thresh=0.0)
-    cfg.runtime.precision = precision
+    cfg = with_values(tiny_cfg(score_thresh=0.0), {"runtime.precision": precision})
     seg = MaskRCNNSegmenter(cfg, model=tiny_model, class_names=CLASSES)
     frame = make_frame(144, 192)
     out = seg.segment(frame)
@@ -190,8 +186,7 @@ def test_train_resume_export_load(tmp_path, precision):
     data = tmp_path / "data"
     io.write_scene(data / "s0", make_frame(96, 128))
     io.write_scene(data / "s1", make_frame(96, 128, objects=False))
-    cfg = tiny_cfg()
-    cfg.runtime.precision = precision
+    cfg = with_values(tiny_cfg(), {"runtime.precision": precision})
     opts = TrainOptions(data=[str(data)], out=str(tmp_path / "run"), steps=1, batch=1, val=[str(data)], val_scenes=1,
                         val_every=100, checkpoint_every=100, log_every=1, warmup=1, class_names=CLASSES)
     res = train_segmentation(opts, cfg, progress=False)
@@ -293,9 +288,8 @@ def test_oracle_reproduces_ground_truth():
 
 def test_geometric_segmenter_finds_the_two_boxes():
     frame = make_frame()
-    cfg = Config()
-    cfg.segmentation.kind = "geometric"
-    cfg.perception.workspace_min, cfg.perception.workspace_max = [-1, -1, -0.05], [1, 1, 1]
+    cfg = with_values(Config(), {"segmentation.kind": "geometric", "perception.workspace_min": [-1, -1, -0.05],
+                                 "perception.workspace_max": [1, 1, 1]})
     out = load_segmenter(cfg).segment(frame)
     assert len(out) == 2 and out.labels == ["object", "object"] and out.masks.shape[1:] == frame.shape
     gt = OracleSegmenter().segment(frame)
@@ -310,13 +304,14 @@ def test_cluster_cloud_on_a_bare_cloud():
     a = rng.normal([0.05, 0.0, 0.04], 0.01, (800, 3))
     b = rng.normal([-0.08, 0.05, 0.04], 0.01, (800, 3))
     pts = np.vstack([table, a, b, [[np.nan, 0, 0]]])
-    labels = cluster_cloud(pts, Config().segmentation, up=np.array([0, 0, 1.0]))
+    cfg = Config()
+    labels = cluster_cloud(pts, cfg.segmentation, cfg.perception.table_distance, up=np.array([0, 0, 1.0]))
     assert labels.shape == (len(pts),) and labels[-1] == -1
     assert np.mean(labels[:4000] == -1) > 0.99
     la, lb = np.bincount(labels[4000:4800][labels[4000:4800] >= 0]).argmax(), \
         np.bincount(labels[4800:5600][labels[4800:5600] >= 0]).argmax()
     assert la != lb and np.mean(labels[4000:4800] == la) > 0.9 and np.mean(labels[4800:5600] == lb) > 0.9
-    assert (cluster_cloud(np.zeros((0, 3)), Config().segmentation) == -1).all()
+    assert (cluster_cloud(np.zeros((0, 3)), cfg.segmentation, cfg.perception.table_distance) == -1).all()
 
 
 # ---- metrics ------------------------------------------------------------------------------------
@@ -431,9 +426,7 @@ def shipped_weights_matches(precision: str) -> tuple[list[tuple[str, str, float]
     shipped network finds at IoU >= 0.5 (best-IoU prediction, one-to-one), and its masks."""
     assert SHIPPED_WEIGHTS.exists(), "the shipped Mask R-CNN weights are part of the package"
     frame = io.read_scene(SHIPPED_SCENE)
-    cfg = Config()
-    cfg.runtime.precision = precision
-    seg = MaskRCNNSegmenter(cfg)
+    seg = MaskRCNNSegmenter(with_values(Config(), {"runtime.precision": precision}))
     assert seg.class_names[:4] == ["box", "cylinder", "bottle", "mug"] and "prism" in seg.class_names
     pred = seg.segment(frame)
     assert pred.masks.shape[1:] == frame.shape and pred.masks.sum(axis=0).max() <= 1
@@ -518,7 +511,7 @@ def test_unexplained_points_within_1_cm_of_a_masked_object_are_not_a_new_object(
     table = np.stack(np.meshgrid(g, g, [0.0], indexing="ij"), -1).reshape(-1, 3)
     s = np.arange(-0.015, 0.01501, 0.002)
     block = np.stack(np.meshgrid(s, s, np.arange(0.0, 0.0401, 0.002), indexing="ij"), -1).reshape(-1, 3)
-    cfg = Config().segmentation
+    cfg, table_distance = Config().segmentation, Config().perception.table_distance
     assert cfg.unexplained_margin == 0.01
     for gap, margin, new_objects in ((0.008, 0.01, 0), (0.013, 0.01, 1), (0.008, 0.005, 1)):
         x = 0.015 + gap + np.array([0.0, 0.001])
@@ -530,7 +523,8 @@ def test_unexplained_points_within_1_cm_of_a_masked_object_are_not_a_new_object(
         block_mask = np.zeros(shape[0] * shape[1], bool)
         block_mask[len(table):len(table) + len(block)] = True
         masks = InstanceMasks(block_mask.reshape(1, *shape), [1], ["box"], [0.9])
-        out = add_unexplained_clusters(masks, scene, dataclasses.replace(cfg, unexplained_margin=margin), shape)
+        out = add_unexplained_clusters(masks, scene, dataclasses.replace(cfg, unexplained_margin=margin),
+                                       table_distance, shape)
         assert len(out) == 1 + new_objects, (gap, margin)
         if new_objects:
             wall_pixels = np.zeros(shape[0] * shape[1], bool)
@@ -552,12 +546,13 @@ def test_unexplained_clusters_find_the_object_a_segmenter_missed():
     scene = scene_cloud(frame, cfg.perception)
     gt = OracleSegmenter().segment(frame)
     # Every object masked: nothing is left to explain.
-    assert add_unexplained_clusters(gt, scene, cfg.segmentation, frame.shape) is gt
+    table_distance = cfg.perception.table_distance
+    assert add_unexplained_clusters(gt, scene, cfg.segmentation, table_distance, frame.shape) is gt
     for k in range(len(gt)):
         keep = np.arange(len(gt)) != k
         missed = InstanceMasks(gt.masks[keep], gt.instance_ids[keep], [gt.labels[i] for i in np.flatnonzero(keep)],
                                gt.scores[keep])
-        out = add_unexplained_clusters(missed, scene, cfg.segmentation, frame.shape)
+        out = add_unexplained_clusters(missed, scene, cfg.segmentation, table_distance, frame.shape)
         added = slice(len(missed), len(out))
         assert len(out) > len(missed) and set(out.labels[added]) == {"object"} and not out.scores[added].any()
         assert not set(out.instance_ids[added]) & set(missed.instance_ids)
@@ -568,7 +563,8 @@ def test_unexplained_clusters_find_the_object_a_segmenter_missed():
         assert np.all((new & truth).sum(axis=(1, 2)) > 0.8 * new.sum(axis=(1, 2)))
         assert (new.any(axis=0) & truth).sum() > 0.8 * truth.sum()
     # No masks at all: the clusters are the objects, the table is none of them.
-    none = add_unexplained_clusters(InstanceMasks.empty(*frame.shape), scene, cfg.segmentation, frame.shape)
+    none = add_unexplained_clusters(InstanceMasks.empty(*frame.shape), scene, cfg.segmentation, table_distance,
+                                    frame.shape)
     assert len(none) >= 1 and (none.masks.any(axis=0) & gt.masks.any(axis=0)).sum() > 0.8 * none.masks.sum()
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from mrgpd import io
-from mrgpd.config import load_config
+from mrgpd.config import load_config, with_values
 from mrgpd.service import MAX_BODY_BYTES, GraspService, make_server
 
 FIXTURE = Path(__file__).parent / "fixtures" / "scene_packed"
@@ -23,7 +23,7 @@ def url():
     cfg = load_config(None, ["segmentation.kind=oracle", "scoring.kind=antipodal", "candidates.num_samples=120"])
     # The oracle segmenter reads ground truth from the frame, which a request does not carry:
     # the geometric segmenter stands in for Mask R-CNN here (no class names, label "object").
-    cfg.segmentation.kind = "geometric"
+    cfg = with_values(cfg, {"segmentation.kind": "geometric"})
     server = make_server(GraspService(cfg), "127.0.0.1", 0)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()

@@ -6,16 +6,14 @@ import json
 import numpy as np
 import pytest
 
-from mrgpd.config import Config
+from mrgpd.config import Config, with_values
 from mrgpd.geometry import deproject, make_transform, transform_points
 from mrgpd.sim import World, top_down_grasp
 from mrgpd.sim.objects import load_object_set, resolve_mesh
 
 
 def _cfg(noise: str = "none") -> Config:
-    cfg = Config()
-    cfg.camera.noise = noise
-    return cfg
+    return with_values(Config(), {"camera.noise": noise})
 
 
 def _lone(world: World, label: str, split: str = "train"):
@@ -138,8 +136,7 @@ def test_grasp_through_the_table_is_a_collision(world):
 def test_too_deep_grasp_follows_the_approach_contact_rule(rule, success, reason):
     """A grasp planned 2 cm too deep (fingertips into the table): the benchmark's rule halts the
     hand at the contact and closes there; the strict rule calls it a blocked approach."""
-    cfg = _cfg()
-    cfg.sim.approach_contact = rule
+    cfg = with_values(_cfg(), {"sim.approach_contact": rule})
     with World(cfg, seed=0) as w:
         iid = _lone(w, "box")
         T, width = top_down_grasp(w.object_mesh(iid), w.gripper)
@@ -154,7 +151,7 @@ def test_too_deep_grasp_follows_the_approach_contact_rule(rule, success, reason)
 def test_unknown_execution_rule_is_an_input_error(world, name):
     from mrgpd.errors import InputError
 
-    setattr(world.cfg.sim, name, "maybe")
+    world.cfg = with_values(world.cfg, {f"sim.{name}": "maybe"})
     with pytest.raises(InputError, match=f"sim.{name}"):
         world.execute_grasp(np.eye(4), 0.05)
 
@@ -188,8 +185,7 @@ def test_record_writes_readable_scenes(tmp_path):
 def test_depth_noise_models_keep_holes(noise):
     from mrgpd.sim.camera import apply_depth_noise
 
-    cfg = _cfg(noise).camera
-    cfg.gp_rate = 1.0
+    cfg = with_values(_cfg(noise), {"camera.gp_rate": 1.0}).camera
     depth = np.full((48, 64), 0.6, np.float32)
     depth[:, :8] = 0.0
     out, scale = apply_depth_noise(depth, cfg, np.random.default_rng(0))
@@ -216,8 +212,7 @@ def test_bad_split_is_an_input_error():
 def test_shallow_grasp_reaches_the_object_with_an_overshoot(overshoot, success):
     """A grasp planned 4.5 cm too shallow (the object farther than it looked): the fingertips
     stop 5 mm above the box. Aiming the guarded approach past the pose lets it go on to contact."""
-    cfg = _cfg()
-    cfg.sim.approach_overshoot = overshoot
+    cfg = with_values(_cfg(), {"sim.approach_overshoot": overshoot})
     with World(cfg, seed=0) as w:
         iid = _lone(w, "box")
         T, width = top_down_grasp(w.object_mesh(iid), w.gripper)

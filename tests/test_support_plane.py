@@ -11,7 +11,7 @@ import pytest
 from mrgpd import io
 from mrgpd.candidates import scene_candidates, seeded_scene_geometry
 from mrgpd.candidates.collision import boxes_below_plane
-from mrgpd.config import Config, parse_workspace
+from mrgpd.config import Config, parse_workspace, with_values
 from mrgpd.errors import InputError
 from mrgpd.geometry import CameraIntrinsics, deproject, look_at, transform_points
 from mrgpd.gripper import GripperGeometry
@@ -65,9 +65,9 @@ def _candidates_on_box(noise: float, cfg: Config):
     points, box = _scene(noise)
     normals = estimate_normals(points, CAMERA, 0.015, 30, workers=1)
     obj = ObjectCloud(1, "box", points[box], normals[box], np.full(int(box.sum()), -1), 1.0, "world")
-    geometry = seeded_scene_geometry(points, cfg.candidates, 0, CAMERA, up=np.array([0.0, 0.0, 1.0]))
+    geometry = seeded_scene_geometry(points, cfg.candidates, cfg.perception, 0, CAMERA, up=np.array([0.0, 0.0, 1.0]))
     gripper = GripperGeometry.load("panda")
-    grasps = scene_candidates([obj], points, gripper, cfg.candidates, 0, CAMERA, scene=geometry)
+    grasps = scene_candidates([obj], points, gripper, cfg.candidates, cfg.perception, 0, CAMERA, scene=geometry)
     return grasps, geometry, gripper, points
 
 
@@ -76,14 +76,13 @@ def test_noisy_table_is_found_and_no_grasp_goes_through_the_hidden_table():
     grasps, geometry, gripper, _ = _candidates_on_box(0.003, cfg)   # 3 mm: the old fixed-band test refused it
     assert geometry.support.found, geometry.support.reason
     assert abs(geometry.support.plane[2]) > 0.99 and abs(geometry.support.plane[3]) < 0.003
-    assert geometry.support.band > cfg.candidates.table_distance  # the band grew with the noise
+    assert geometry.support.band > cfg.perception.table_distance  # the band grew with the noise
     assert len(grasps) > 0
     assert not boxes_below_plane(grasps.poses, gripper, np.array([0.0, 0.0, 1.0, 0.0]), 0.0).any()
 
 
 def test_refused_table_keeps_hands_above_the_lowest_points():
-    cfg = Config()
-    cfg.candidates.table_min_fraction = 0.99   # no plane can hold that: the table is refused
+    cfg = with_values(Config(), {"perception.table_min_fraction": 0.99})  # no plane holds that: the table is refused
     grasps, geometry, gripper, points = _candidates_on_box(0.003, cfg)
     s = geometry.support
     assert not s.found and s.reason and s.plane is None
@@ -142,10 +141,9 @@ def test_fingers_in_view_get_no_grasp_outside_the_workspace():
     pts = np.r_[table, obj, finger]
     T_world_camera = look_at(np.array([0.0, 0.0, 0.6]), np.zeros(3), up=(0.0, 1.0, 0.0))
     points_camera = transform_points(np.linalg.inv(T_world_camera), pts)
-    cfg = Config()
-    cfg.scoring.kind = "antipodal"
-    cfg.runtime.threads = 1
-    cfg.perception.workspace_min, cfg.perception.workspace_max = [-0.3, -0.3, -0.06], [0.3, 0.3, 0.3]
+    cfg = with_values(Config(), {"scoring.kind": "antipodal", "runtime.threads": 1,
+                                 "perception.workspace_min": [-0.3, -0.3, -0.06],
+                                 "perception.workspace_max": [0.3, 0.3, 0.3]})
     pipeline = GraspPipeline(cfg)
     free = pipeline.run_cloud(points_camera, T_world_camera)
     assert np.any(free.candidates.poses[:, 0, 3] > 0.15)    # without the box the finger is grasped

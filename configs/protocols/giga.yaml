@@ -4,6 +4,8 @@
 # remove_and_wait, the executor, the round rules) follow sim.protocol in mrgpd.sim.world,
 # mrgpd.sim.execution and mrgpd.eval.trials. Our frame: the table top at z = 0, the workspace
 # centred on the origin; GIGA's: the workspace's corner at the origin, the table at z = 0.05.
+# The Panda hand's meshes from pybullet_data; the sampler's boxes in the same file enclose them.
+gripper: panda_mesh
 camera:
   # src/vgn/simulation.py ClutterRemovalSim.__init__: 640 x 480, fx = fy = 540, centre (320, 240),
   # near 0.1, far 2.0 (the intrinsics are our defaults already).
@@ -28,8 +30,6 @@ camera:
   gp_interpolation: bilinear
 sim:
   protocol: giga
-  # The Panda hand's meshes from pybullet_data; the sampler's boxes in the same file enclose them.
-  gripper: panda_mesh
   time_step: 0.004166666666666667   # btsim.py BtWorld: dt = 1/240, 150 solver iterations
   solver_iterations: 150
   workspace_size: 0.3               # ClutterRemovalSim: size = 6 x finger_depth
@@ -47,10 +47,10 @@ sim:
   # wait_for_objects_to_rest: timeout 2 s, tol 0.01.
   settle_speed: 0.01
   settle_max_steps: 480
-  # execute_grasp: pre-grasp 5 cm back, retreat 10 cm (straight up beyond 60 degrees from
-  # vertical), success above 0.1 x the maximum opening; Gripper.move_tcp_xyz: eef_step 2 mm at
-  # 0.1 m/s. No overshoot, no backoff, no hold, no pre-grasp test that fires (see execution.py).
-  pregrasp_offset: 0.05
+  # execute_grasp: pre-grasp 5 cm back (candidates.approach_distance), retreat 10 cm (straight up
+  # beyond 60 degrees from vertical), success above 0.1 x the maximum opening; Gripper.move_tcp_xyz:
+  # eef_step 2 mm at 0.1 m/s. No overshoot, no backoff, no hold, no pre-grasp test that fires
+  # (see execution.py).
   lift_height: 0.1
   lift_vertical_above_deg: 60.0
   success_min_gap_frac: 0.1
@@ -63,7 +63,7 @@ sim:
   success_hold_s: 0.0
   pregrasp_check: false
 candidates:
-  approach_distance: 0.05           # the planner checks the path from GIGA's pre-grasp offset
+  approach_distance: 0.05           # GIGA's pre-grasp offset: the hand starts there, the planner checks that path
 descriptors:
   # Not GIGA's: the grasp-image volume the shipped scorer was trained on (derived from
   # configs/gripper/panda.yaml), kept so that the hand change does not change the network's input.

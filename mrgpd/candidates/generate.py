@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..config import CandidatesConfig
+from ..config import CandidatesConfig, PerceptionConfig
 from ..errors import InputError
 from ..gripper import GripperGeometry
 from ..parallel import map_in_threads
@@ -56,7 +56,7 @@ class SceneGeometry:
 
     @property
     def obstacles(self) -> np.ndarray:
-        """(M,3) the scene points more than cfg.table_distance above the table."""
+        """(M,3) the scene points more than the table's band above it (all of them without a table)."""
         return self.collider.points
 
     @property
@@ -64,21 +64,21 @@ class SceneGeometry:
         return self.collider.tree
 
 
-def scene_geometry(scene_points: np.ndarray, cfg: CandidatesConfig, rng: np.random.Generator,
-                   viewpoint: np.ndarray | None = None, workers: int = 1, support: SupportPlane | None = None,
-                   up: np.ndarray | None = None) -> SceneGeometry:
-    """Find the table (cfg.table_remove; RANSAC seeded from `rng`, unless the caller's `support`
-    finding is given) and build the obstacle tree and the collider of `scene_points` (K,3).
-    viewpoint: (3,) camera position in that frame, or None; up: (3,) the up axis, or None.
-    Raises InputError for NaN points."""
+def scene_geometry(scene_points: np.ndarray, cfg: CandidatesConfig, perception: PerceptionConfig,
+                   rng: np.random.Generator, viewpoint: np.ndarray | None = None, workers: int = 1,
+                   support: SupportPlane | None = None, up: np.ndarray | None = None) -> SceneGeometry:
+    """Find the table (cfg.table_remove; the support plane of perception's table settings,
+    RANSAC seeded from `rng`, unless the caller's `support` finding is given) and build the
+    obstacle tree and the collider of `scene_points` (K,3). viewpoint: (3,) camera position in
+    that frame, or None; up: (3,) the up axis, or None. Raises InputError for NaN points."""
     scene = check_points(scene_points, "scene_points")
     vp = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
     if support is None and cfg.table_remove:
-        support = find_table_plane(scene, cfg, rng, vp, up)
+        support = find_table_plane(scene, perception, rng, vp, up)
     if not cfg.table_remove:
         support = None
     plane = None if support is None else support.floor
-    band = cfg.table_distance if support is None else support.band
+    band = perception.table_distance if support is None else support.band  # without a plane, unused
     # The collider keeps the points above the table, with their KD-tree: the obstacles too.
     return SceneGeometry(scene, support, SceneCollider(scene, plane, cfg.point_radius, band, workers))
 
@@ -101,14 +101,14 @@ class CandidateInput:
     instance_id: int
 
 
-def prepare_candidates(cloud: ObjectCloud, scene: SceneGeometry | None, cfg: CandidatesConfig,
+def prepare_candidates(cloud: ObjectCloud, scene: SceneGeometry, cfg: CandidatesConfig,
                        rng: np.random.Generator, viewpoint: np.ndarray | None = None) -> CandidateInput:
     """Validate, drop the table's points, draw cfg.num_samples samples from `rng`.
 
     cloud: the cloud to sample on (one object, or a whole scene with instance_id 0), with
     normals facing the camera. scene: `scene_geometry` of the whole observed scene in the
-    same frame (None: of the cloud itself, its table found from `rng`). viewpoint: (3,)
-    camera position in that frame, if known. Raises InputError for NaN points or missing normals.
+    same frame (of the cloud itself where there is no other). viewpoint: (3,) camera position
+    in that frame, if known. Raises InputError for NaN points or missing normals.
     """
     points = check_points(cloud.points, "cloud.points")
     if cloud.normals is None:
@@ -116,9 +116,7 @@ def prepare_candidates(cloud: ObjectCloud, scene: SceneGeometry | None, cfg: Can
     normals = np.asarray(cloud.normals, dtype=np.float64)
     if normals.shape != points.shape or not np.all(np.isfinite(normals)):
         raise InputError(f"cloud.normals: expected {points.shape} finite values, got shape {normals.shape}")
-    if scene is None:
-        scene = scene_geometry(points, cfg, rng, viewpoint)
-    keep = above_plane(points, scene.table_plane, scene.table_band or cfg.table_distance)
+    keep = above_plane(points, scene.table_plane, scene.table_band)
     points, normals = points[keep], normals[keep]
     idx = sample_indices(len(points), cfg.num_samples, rng)
     vp = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3)
@@ -153,12 +151,13 @@ def search_candidates(inp: CandidateInput, gripper: GripperGeometry, cfg: Candid
 
 
 def generate_candidates(cloud: ObjectCloud, scene_points: np.ndarray | None, gripper: GripperGeometry,
-                        cfg: CandidatesConfig, rng: np.random.Generator, viewpoint: np.ndarray | None = None,
-                        workers: int = 1) -> GraspSet:
+                        cfg: CandidatesConfig, perception: PerceptionConfig, rng: np.random.Generator,
+                        viewpoint: np.ndarray | None = None, workers: int = 1) -> GraspSet:
     """Collision-free grasp candidates on one `cloud` against `scene_points` (K,3) (None: the
     cloud itself), poses `T_frame_grasp` in the cloud's frame, instance_ids = cloud.instance_id,
-    scores 0. The table is found from `rng`, then the samples drawn from it."""
-    scene = scene_geometry(cloud.points if scene_points is None else scene_points, cfg, rng, viewpoint, workers)
+    scores 0. The table (perception's settings) is found from `rng`, then the samples drawn from it."""
+    scene = scene_geometry(cloud.points if scene_points is None else scene_points, cfg, perception, rng, viewpoint,
+                           workers)
     return search_candidates(prepare_candidates(cloud, scene, cfg, rng, viewpoint), gripper, cfg, workers)
 
 
@@ -167,28 +166,28 @@ def support_rng(seed: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(int(seed)).spawn(1)[0])
 
 
-def seeded_scene_geometry(scene_points: np.ndarray, cfg: CandidatesConfig, seed: int,
+def seeded_scene_geometry(scene_points: np.ndarray, cfg: CandidatesConfig, perception: PerceptionConfig, seed: int,
                           viewpoint: np.ndarray | None = None, support: SupportPlane | None = None,
                           up: np.ndarray | None = None) -> SceneGeometry:
     """`scene_geometry` of (K,3) points with the table found from the first stream of `seed`
     (`support_rng`): the one `scene_candidates` uses for that seed. `support`: the scene's
     support plane when the caller found it already (the pipeline, which every stage shares)."""
-    return scene_geometry(scene_points, cfg, support_rng(seed), viewpoint, support=support, up=up)
+    return scene_geometry(scene_points, cfg, perception, support_rng(seed), viewpoint, support=support, up=up)
 
 
 def scene_candidates(objects: list[ObjectCloud], scene_points: np.ndarray, gripper: GripperGeometry,
-                     cfg: CandidatesConfig, seed: int, viewpoint: np.ndarray | None = None,
-                     threads: int = 1, frame: str = "world", scene: SceneGeometry | None = None,
-                     counts: dict | None = None) -> GraspSet:
+                     cfg: CandidatesConfig, perception: PerceptionConfig, seed: int,
+                     viewpoint: np.ndarray | None = None, threads: int = 1, frame: str = "world",
+                     scene: SceneGeometry | None = None, counts: dict | None = None) -> GraspSet:
     """Candidates on every object of one scene, against the whole scene (K,3), in `frame`.
 
     The sample budget cfg.num_samples is the scene's (as GPD's), shared among the objects, at
     least cfg.min_samples_per_object each. The table is found once; each object draws its
     samples from its own stream of `seed` (SeedSequence children), so the result does not
     depend on `threads`, the number of objects searched at once (numpy and the KD-tree
-    release the GIL). scene: `seeded_scene_geometry` of these points and seed, when the caller
-    needs it too (None: built here). counts: a dict that gets "samples", the samples drawn over
-    all objects (None: not reported).
+    release the GIL). perception: the table's settings. scene: `seeded_scene_geometry` of these
+    points and seed, when the caller needs it too (None: built here). counts: a dict that gets
+    "samples", the samples drawn over all objects (None: not reported).
     """
     if counts is not None:
         counts["samples"] = 0
@@ -197,7 +196,7 @@ def scene_candidates(objects: list[ObjectCloud], scene_points: np.ndarray, gripp
     # Stream 0 finds the table (seeded_scene_geometry), stream k + 1 samples object k.
     streams = [np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(len(objects) + 1)]
     if scene is None:
-        scene = seeded_scene_geometry(scene_points, cfg, seed, viewpoint)
+        scene = seeded_scene_geometry(scene_points, cfg, perception, seed, viewpoint)
     per_cfg = dataclasses.replace(cfg, num_samples=max(cfg.min_samples_per_object,
                                                        cfg.num_samples // len(objects)))
 

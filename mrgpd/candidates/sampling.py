@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..config import CandidatesConfig
+from ..config import PerceptionConfig
 from ..errors import InputError
 from ..support_plane import SupportPlane, find_support_plane
 
@@ -23,18 +23,18 @@ def check_points(points: np.ndarray, name: str) -> np.ndarray:
     return points
 
 
-def find_table_plane(points: np.ndarray, cfg: CandidatesConfig, rng: np.random.Generator,
+def find_table_plane(points: np.ndarray, perception: PerceptionConfig, rng: np.random.Generator,
                      viewpoint: np.ndarray | None = None, up: np.ndarray | None = None) -> SupportPlane:
     """The support plane of a scene cloud (mrgpd.support_plane.find_support_plane with
-    cfg.table_distance as the smallest band and cfg.table_min_fraction), or its refusal.
+    perception.table_distance as the smallest band and perception.table_min_fraction), or its refusal.
 
     points: (N,3) metres, any frame.  viewpoint: (3,) camera position in that frame, or None.
     up: (3,) the set-up's up axis in that frame, or None. RANSAC draws from `rng`.
     """
-    return find_support_plane(points, rng, cfg.table_distance, cfg.table_min_fraction, viewpoint, up)
+    return find_support_plane(points, rng, perception.table_distance, perception.table_min_fraction, viewpoint, up)
 
 
-def above_plane(points: np.ndarray, plane: np.ndarray | None, margin: float) -> np.ndarray:
+def above_plane(points: np.ndarray, plane: np.ndarray | None, margin: float | None) -> np.ndarray:
     """Boolean mask (N,) of points more than `margin` metres above `plane` (all True without one)."""
     if plane is None:
         return np.ones(len(points), bool)

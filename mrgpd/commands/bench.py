@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import with_values
 from ..errors import InputError
 from .common import check_output_path, config_dict, sidecar_path, write_json
 
@@ -45,8 +46,9 @@ def _peak_mib() -> float:
 
 
 def _scorer(cfg):
-    """The configured scorer; the antipodal heuristic (and a note saying so) when the CNN's
-    weights are not there yet."""
+    """(scorer, its name, the config it runs under): the configured scorer; the antipodal
+    heuristic (and a note saying so, and scoring.kind antipodal) when the CNN's weights are not
+    there yet."""
     from ..scoring import load_scorer
 
     if cfg.scoring.kind == "cnn" and not cfg.scoring.weights:
@@ -54,9 +56,9 @@ def _scorer(cfg):
 
         path = default_weights_path(cfg.descriptors.channels)
         if not Path(path).exists():
-            cfg.scoring.kind = "antipodal"
-            return load_scorer(cfg), f"antipodal heuristic on the observed cloud (no CNN weights at {path})"
-    return load_scorer(cfg), cfg.scoring.kind
+            cfg = with_values(cfg, {"scoring.kind": "antipodal"}, "bench")
+            return load_scorer(cfg), f"antipodal heuristic on the observed cloud (no CNN weights at {path})", cfg
+    return load_scorer(cfg), cfg.scoring.kind, cfg
 
 
 def parse_viewpoint(text: str) -> np.ndarray:
@@ -85,7 +87,7 @@ def run(args, cfg) -> int:
     if args.samples is not None:
         if args.samples < 1:
             raise InputError(f"--samples: expected a positive integer, got {args.samples}")
-        cfg.candidates.num_samples = args.samples
+        cfg = with_values(cfg, {"candidates.num_samples": args.samples}, "--samples")
     if args.repeats < 1:
         raise InputError(f"--repeats: expected a positive integer, got {args.repeats}")
     threads = cfg.runtime.threads if args.threads is None else args.threads
@@ -94,7 +96,7 @@ def run(args, cfg) -> int:
     viewpoint = parse_viewpoint(args.viewpoint)
     check_output_path(args.json, "--json")
     _set_threads(threads)
-    cfg.runtime.threads = threads
+    cfg = with_values(cfg, {"runtime.threads": threads}, "--threads")
     gt = None
     if args.gt:  # read before any work: a bad file fails fast
         gt_points, _, gt_normals = io.read_cloud(args.gt)
@@ -102,7 +104,7 @@ def run(args, cfg) -> int:
             raise InputError(f"{args.gt}: --gt needs a cloud with normals (normal_x normal_y normal_z)")
         gt = (gt_points, gt_normals)
     points, _, _ = io.read_cloud(args.cloud)
-    scorer, scorer_name = _scorer(cfg)
+    scorer, scorer_name, cfg = _scorer(cfg)
     pipeline = GraspPipeline(cfg, scorer=scorer)
     peak_before = _peak_mib()
 

@@ -6,7 +6,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from ..config import Config, parse_workspace
+from ..config import Config, parse_workspace, with_values
 from ..errors import InputError
 from ..types import GraspSet
 
@@ -24,27 +24,31 @@ def add_pipeline_arguments(p) -> None:
 
 def add_gripper_argument(p) -> None:
     p.add_argument("--gripper", default=None, metavar="NAME|FILE.yaml",
-                   help="the hand (sim.gripper): a preset of configs/gripper (panda, robotiq_2f85, "
+                   help="the hand (the config's gripper): a preset of configs/gripper (panda, robotiq_2f85, "
                         "robotiq_2f140, generic) or a gripper YAML file")
 
 
-def apply_gripper_argument(args, cfg: Config) -> None:
-    """--gripper into sim.gripper, checked now (a bad file is a one-line error before any work)."""
-    if getattr(args, "gripper", None):
-        from ..gripper import GripperGeometry
+def apply_gripper_argument(args, cfg: Config) -> Config:
+    """`cfg` with --gripper as its gripper, checked now (a bad file is a one-line error before any work)."""
+    if not getattr(args, "gripper", None):
+        return cfg
+    from ..gripper import GripperGeometry
 
-        GripperGeometry.load(args.gripper)
-        cfg.sim.gripper = args.gripper
+    GripperGeometry.load(args.gripper)
+    return with_values(cfg, {"gripper": args.gripper}, "--gripper")
 
 
-def apply_pipeline_arguments(args, cfg: Config) -> None:
+def apply_pipeline_arguments(args, cfg: Config) -> Config:
+    """`cfg` with --segmenter, --no-screening, --gripper and --workspace applied."""
+    values: dict = {}
     if args.segmenter:
-        cfg.segmentation.kind = args.segmenter
+        values["segmentation.kind"] = args.segmenter
     if args.no_screening:
-        cfg.screening.enabled = False
-    apply_gripper_argument(args, cfg)
+        values["screening.enabled"] = False
+    cfg = apply_gripper_argument(args, cfg)
     if getattr(args, "workspace", None):
-        cfg.perception.workspace = parse_workspace(args.workspace, "--workspace")
+        values["perception.workspace"] = parse_workspace(args.workspace, "--workspace")
+    return with_values(cfg, values, "the command line")
 
 
 def parse_targets(text: str | None):

@@ -28,7 +28,7 @@ def run(args, cfg) -> int:
     from ..pipeline import GraspPipeline
     from ..vis import draw_scene, save_rgb
 
-    apply_pipeline_arguments(args, cfg)
+    cfg = apply_pipeline_arguments(args, cfg)
     check_output_path(args.vis, "--vis")
     check_output_path(args.json, "--json")
     pipeline = GraspPipeline(cfg)

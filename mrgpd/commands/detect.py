@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import with_values
 from ..errors import InputError
 from ..formats import FORMATS
 from ..gripper import POSE_KINDS
@@ -57,7 +58,7 @@ def run(args, cfg) -> int:
     from .. import formats, io
     from ..pipeline import GraspPipeline
 
-    apply_pipeline_arguments(args, cfg)
+    cfg = apply_pipeline_arguments(args, cfg)
     files = [args.color, args.depth, args.intrinsics]
     if args.input is None and not all(files):
         raise InputError("detect: give a scene folder or cloud, or all of --color, --depth and --intrinsics")
@@ -83,7 +84,7 @@ def run(args, cfg) -> int:
             raise InputError(f"--vis: {path} is a point cloud; the picture needs an RGB-D scene")
         points, _, _ = io.read_cloud(path)
         io.check_cloud_scale(points, str(path))
-        cfg.segmentation.kind = "geometric"
+        cfg = with_values(cfg, {"segmentation.kind": "geometric"}, str(path))  # a cloud: no Mask R-CNN
         pipeline = GraspPipeline(cfg)
         result = pipeline.run_cloud(points, target=target)
         T_world_camera = np.eye(4)

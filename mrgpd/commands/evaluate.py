@@ -57,7 +57,7 @@ def run(args, cfg) -> int:
     from ..eval.offline import evaluate_scenes
     from ..pipeline import GraspPipeline
 
-    apply_pipeline_arguments(args, cfg)
+    cfg = apply_pipeline_arguments(args, cfg)
     check_output_path(args.json, "--json")
     check_output_path(args.vis, "--vis", folder=True)
     check_output_path(args.report, "--report")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from ..config import with_values
 from ..errors import InputError
 
 
@@ -61,9 +62,9 @@ def run(args, cfg) -> int:
     check_output_path(args.json, "--json")
     if out.exists() and any(out.glob("shard_*.npz")):
         raise InputError(f"{out}: already holds shards; choose a new --out folder")
-    cfg.candidates.num_samples = args.samples
-    cfg.camera.randomize_view = True      # varied viewpoints: the scorer must not learn one camera
-    cfg.sim.split = "train"
+    # Varied viewpoints: the scorer must not learn one camera.
+    cfg = with_values(cfg, {"candidates.num_samples": args.samples, "camera.randomize_view": True,
+                            "sim.split": "train"}, "gen-grasp-data")
     writer = ShardWriter(out, args.shard_size)
     jobs = [(cfg, args.seed, i, args.per_class, args.max_candidates, args.execute) for i in range(args.scenes)]
     physical: list = []

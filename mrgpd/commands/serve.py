@@ -14,7 +14,7 @@ def run(args, cfg) -> int:
     from ..service import GraspService, make_server
     from .common import apply_gripper_argument
 
-    apply_gripper_argument(args, cfg)
+    cfg = apply_gripper_argument(args, cfg)
     service = GraspService(cfg)
     server = make_server(service, args.host, args.port)
     print(f"mrgpd serve: listening on http://{args.host}:{server.server_address[1]} "

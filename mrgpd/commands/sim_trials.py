@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..config import load_config, with_values
 from ..errors import InputError
 from ..progress import progress_bar
 from .common import (OutputLock, add_pipeline_arguments, apply_pipeline_arguments, check_output_path,
@@ -61,8 +62,12 @@ def _check_resume(params_path: Path, params: dict, log, rounds: int, seeds: list
         except ValueError:
             raise InputError(f"{params_path}: unreadable; cannot tell which run --resume continues") from None
         diff = sorted(k for k in params if k != "config" and old.get(k) != params[k])
+        old_config = old.get("config", {})
         diff += sorted(f"config.{s}.{k}" for s, v in params["config"].items() if isinstance(v, dict)
-                       for k in v if old.get("config", {}).get(s, {}).get(k) != v[k])
+                       for k in v if old_config.get(s, {}).get(k) != v[k])
+        # and the top-level values (the gripper)
+        diff += sorted(f"config.{s}" for s, v in params["config"].items()
+                       if not isinstance(v, dict) and old_config.get(s) != v)
         if diff:
             raise InputError(f"--resume: {log.path} was written by a run with other settings "
                              f"({', '.join(diff[:6])}{' ...' if len(diff) > 6 else ''} differ)")
@@ -90,7 +95,6 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def run(args, cfg) -> int:
-    from ..config import load_config
     from ..eval.trials import AttemptsLog, TrialSpec, across_seeds, run_trials, summarize
 
     if args.rounds < 1 or args.objects < 1 or args.workers < 1:
@@ -103,9 +107,10 @@ def run(args, cfg) -> int:
     if args.protocol:  # the preset goes under the config file and --set, as sim.protocol in them would
         cfg = load_config(args.config, [f"sim.protocol={args.protocol}"] + list(args.overrides))
     seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
-    apply_pipeline_arguments(args, cfg)
+    cfg = apply_pipeline_arguments(args, cfg)
     # The config written with the results must be the one that ran.
-    cfg.sim.scene_type, cfg.sim.objects, cfg.sim.split = args.scene_type, args.objects, args.split
+    cfg = with_values(cfg, {"sim.scene_type": args.scene_type, "sim.objects": args.objects, "sim.split": args.split},
+                      "--scene-type/--objects/--split")
     spec = TrialSpec(args.scene_type, args.objects, args.split, target=parse_targets(args.target),
                      vis3d_dir=args.vis3d_dir)
     attempts_path = sidecar_path(out, ".attempts.jsonl")

@@ -19,10 +19,9 @@ that apply its per-scene function (`ray_map_unordered`), unordered as its proces
 from __future__ import annotations
 
 import contextlib
-import copy
 from typing import Iterator
 
-from ..config import Config
+from ..config import Config, with_values
 from ..errors import InputError
 
 
@@ -30,8 +29,8 @@ class RoundWorker:
     """One Ray actor's state: the planner, built once, and the round loop."""
 
     def __init__(self, cfg: Config, spec, threads: int, make_plan) -> None:
-        self.cfg = copy.deepcopy(cfg)
-        self.cfg.runtime.threads = max(1, int(threads))  # this actor's share; the pipeline applies it
+        # This actor's share of the threads; the pipeline applies it.
+        self.cfg = with_values(cfg, {"runtime.threads": max(1, int(threads))}, "round worker")
         self.spec = spec
         self.planner = make_plan(self.cfg, spec.target)
 

@@ -84,8 +84,8 @@ class ObservedJudge:
         points, _, kept = voxel_downsample(points, OBSERVED_VOXEL)
         self.points, pixel_index = points, pixel_index[kept]
         camera = np.asarray(frame.T_world_camera)[:3, 3]
-        c = cfg.candidates
-        self.support = find_support_plane(points, np.random.default_rng(0), c.table_distance, c.table_min_fraction,
+        c, p = cfg.candidates, cfg.perception
+        self.support = find_support_plane(points, np.random.default_rng(0), p.table_distance, p.table_min_fraction,
                                           camera, np.array([0.0, 0.0, 1.0]))
         self.plane = self.support.floor
         self.normals = estimate_normals(points, camera, cfg.perception.normal_radius, cfg.perception.normal_max_nn,
@@ -95,8 +95,8 @@ class ObservedJudge:
             self.ids = frame.instances.reshape(-1)[pixel_index].astype(np.int64)
         else:
             self.ids_from = "cluster"
-            self.ids = cluster_cloud(points, cfg.segmentation, up=np.array([0.0, 0.0, 1.0]), viewpoint=camera,
-                                     support=self.support) + 1  # 0 = no cluster
+            self.ids = cluster_cloud(points, cfg.segmentation, p.table_distance, up=np.array([0.0, 0.0, 1.0]),
+                                     viewpoint=camera, support=self.support) + 1  # 0 = no cluster
         above = np.ones(len(points), bool) if self.plane is None else \
             points @ self.plane[:3] + self.plane[3] > self.support.band
         self.object_points = above

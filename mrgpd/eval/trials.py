@@ -16,7 +16,6 @@ segmenter and future planners all run through the same loop.
 """
 from __future__ import annotations
 
-import copy
 import json
 import multiprocessing as mp
 import os
@@ -26,7 +25,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..config import Config
+from ..config import Config, with_values
 from ..errors import InputError
 from ..geometry import matrix_to_quat_xyzw
 from ..sim.world import World
@@ -318,8 +317,8 @@ def _init_worker(cfg: Config, spec: TrialSpec, threads: int, make_plan: PlannerF
         _die_with_parent()
         # Ctrl-C reaches the whole process group: the driver stops the pool, workers stay quiet.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-    cfg = copy.deepcopy(cfg)
-    cfg.runtime.threads = max(1, threads)  # this worker's share; the planner applies it
+    # This worker's share of the threads; the planner applies it.
+    cfg = with_values(cfg, {"runtime.threads": max(1, int(threads))}, "trial worker")
     _WORKER["cfg"], _WORKER["spec"] = cfg, spec
     _WORKER["plan"] = make_plan(cfg, spec.target)
 

@@ -110,8 +110,8 @@ def scene_samples(cfg: Config, seed: int, index: int, per_class: int = 40, max_c
         # cfg.candidates.num_samples is per object here (gen-grasp-data --samples): the scene's
         # budget is that many times the objects.
         per_scene = dataclasses.replace(cfg.candidates, num_samples=cfg.candidates.num_samples * max(len(objects), 1))
-        cands = scene_candidates(objects, scene.points, world.gripper, per_scene, int(rng.integers(2 ** 31)),
-                                 viewpoint, frame="world")
+        cands = scene_candidates(objects, scene.points, world.gripper, per_scene, cfg.perception,
+                                 int(rng.integers(2 ** 31)), viewpoint, frame="world")
         n_cands = len(cands)
         if n_cands == 0:
             return empty

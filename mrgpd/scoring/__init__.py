@@ -48,7 +48,7 @@ def load_scorer(cfg) -> Scorer:
         from .heuristic import AntipodalHeuristicScorer
 
         c = cfg.candidates
-        return AntipodalHeuristicScorer(GripperGeometry.load(cfg.sim.gripper), c.friction_deg,
+        return AntipodalHeuristicScorer(GripperGeometry.load(cfg.gripper), c.friction_deg,
                                         c.antipodal_min_contacts, c.contact_thresh)
     raise InputError(f"scoring.kind: expected cnn or antipodal, got {kind!r}")
 

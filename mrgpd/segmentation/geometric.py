@@ -28,14 +28,15 @@ from ..types import InstanceMasks, ObjectCloud, RGBDFrame
 UP_WORLD = np.array([0.0, 0.0, 1.0])
 
 
-def cluster_cloud(points: np.ndarray, cfg: SegmentationConfig, up: np.ndarray | None = None,
-                  seed: int = 0, viewpoint: np.ndarray | None = None,
+def cluster_cloud(points: np.ndarray, cfg: SegmentationConfig, table_distance: float,
+                  up: np.ndarray | None = None, seed: int = 0, viewpoint: np.ndarray | None = None,
                   support: SupportPlane | None = None) -> np.ndarray:
     """Cluster label (N,) int64 of each of the (N,3) `points` (metres): 0..K-1 by cluster size
     (largest first), -1 for the support plane, points below it, noise and small clusters.
 
+    `table_distance`: m, the table plane's smallest inlier band (perception.table_distance).
     `support`: the scene's support plane (mrgpd.support_plane) in the points' frame; None: found
-    here (`find_support_plane`, band from cfg.plane_distance, RANSAC seeded from `seed`) with
+    here (`find_support_plane`, band from table_distance, RANSAC seeded from `seed`) with
     `up` (3,), the world's up direction in the points' frame, and `viewpoint` (3,), the camera,
     where known; with neither, the cloud is taken to be in the camera frame (camera at the
     origin). Where the plane is refused, the points near the refusal's floor are dropped.
@@ -49,10 +50,10 @@ def cluster_cloud(points: np.ndarray, cfg: SegmentationConfig, up: np.ndarray | 
     pts = points[idx]
     if support is None:
         vp = np.zeros(3) if up is None and viewpoint is None else viewpoint
-        support = find_support_plane(pts, np.random.default_rng(seed), cfg.plane_distance, cfg.plane_min_fraction,
+        support = find_support_plane(pts, np.random.default_rng(seed), table_distance, cfg.plane_min_fraction,
                                      vp, up)
     if support.floor is not None:
-        above = pts @ support.floor[:3] + support.floor[3] > max(cfg.plane_distance, support.band)
+        above = pts @ support.floor[:3] + support.floor[3] > max(table_distance, support.band)
         idx, pts = idx[above], pts[above]
     if len(idx) < cfg.cluster_min_points:
         return labels
@@ -100,8 +101,8 @@ class GeometricSegmenter:
         points_camera, pixel_index = depth_to_points(frame)
         points_world = transform_points(frame.T_world_camera, points_camera)
         inside = crop_workspace(points_world, self.cfg.perception.workspace_min, self.cfg.perception.workspace_max)
-        labels = cluster_cloud(points_world[inside], self.cfg.segmentation, up=UP_WORLD, seed=self.seed,
-                               viewpoint=np.asarray(frame.T_world_camera)[:3, 3])
+        labels = cluster_cloud(points_world[inside], self.cfg.segmentation, self.cfg.perception.table_distance,
+                               up=UP_WORLD, seed=self.seed, viewpoint=np.asarray(frame.T_world_camera)[:3, 3])
         ids = np.zeros(H * W, np.uint16)
         on = labels >= 0
         ids[pixel_index[inside][on]] = labels[on] + 1
@@ -124,13 +125,13 @@ def _pixel_spacing(px: np.ndarray, W: int) -> int:
 
 
 def add_unexplained_clusters(masks: InstanceMasks, scene: ObjectCloud, cfg: SegmentationConfig,
-                             shape: tuple[int, int], seed: int = 0,
+                             table_distance: float, shape: tuple[int, int], seed: int = 0,
                              support: SupportPlane | None = None) -> InstanceMasks:
     """`masks` plus one mask (label "object", score 0) per cluster of the scene points that no
     mask holds and that lie more than cfg.unexplained_margin from every masked point (mask
     borders and a half-masked object's other side are not new objects). The table is the
-    scene's `support` plane (world frame; None: found as in `cluster_cloud`); clusters need
-    cfg.cluster_min_points points.
+    scene's `support` plane (world frame; None: found as in `cluster_cloud`, its smallest band
+    `table_distance`, perception.table_distance); clusters need cfg.cluster_min_points points.
 
     scene: the world-frame scene cloud (z up) with each point's pixel index in an image of
     `shape` (H,W). A new mask holds its points' pixels and their 8 neighbours that no other
@@ -151,15 +152,15 @@ def add_unexplained_clusters(masks: InstanceMasks, scene: ObjectCloud, cfg: Segm
     if masked.any():
         # The masked objects' points, away from the table: those lying on it are its points.
         if support is None:
-            support = find_support_plane(scene.points, np.random.default_rng(seed), cfg.plane_distance,
+            support = find_support_plane(scene.points, np.random.default_rng(seed), table_distance,
                                          cfg.plane_min_fraction, None, UP_WORLD)
         plane = support.floor
         obj = masked if plane is None else masked & (scene.points @ plane[:3] + plane[3] >
-                                                     max(cfg.plane_distance, support.band))
+                                                     max(table_distance, support.band))
         if obj.any():
             d, _ = cKDTree(scene.points[obj]).query(scene.points[free], distance_upper_bound=cfg.unexplained_margin)
             free = free[~np.isfinite(d)]
-    labels = cluster_cloud(scene.points[free], cfg, up=UP_WORLD, seed=seed, support=support)
+    labels = cluster_cloud(scene.points[free], cfg, table_distance, up=UP_WORLD, seed=seed, support=support)
     if labels.max(initial=-1) < 0:
         return masks
     next_id = int(masks.instance_ids.max(initial=0)) + 1

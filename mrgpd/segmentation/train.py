@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..config import Config
+from ..config import Config, with_values
 from ..errors import InputError
 from ..io import list_scenes, read_scene
 from . import GENERIC_CLASS
@@ -98,9 +98,7 @@ def load_checkpoint(path: str | Path) -> dict:
 def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
     """Write the fp16 weights file of a training checkpoint (what ships in mrgpd/weights/)."""
     ck = load_checkpoint(checkpoint)
-    cfg = Config()
-    for k, v in ck["arch"].items():
-        setattr(cfg.segmentation, k, v)
+    cfg = with_values(Config(), {f"segmentation.{k}": v for k, v in ck["arch"].items()}, str(checkpoint))
     model = build_maskrcnn(len(ck["class_names"]) + 1, cfg.segmentation, ck["arch"])
     model.load_state_dict(ck["model"])
     return _export_model(model, ck["class_names"], ck["arch"], int(ck["step"]), ck.get("last_val"), checkpoint, out)
@@ -259,8 +257,8 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
                                  if k in ("input", "depth_normals", "depth_range")})
     else:
         arch = full_arch(ck["arch"]) if ck else arch_from_config(cfg.segmentation)
-    for k, v in arch.items():  # the network trained is the one the checkpoint describes
-        setattr(cfg.segmentation, k, v)
+    # The network trained is the one the checkpoint describes.
+    cfg = with_values(cfg, {f"segmentation.{k}": v for k, v in arch.items()}, "train-seg: the network's architecture")
     cfg.save(out / "config.yaml")
     with open(out / "options.json", "w") as f:
         json.dump(asdict(opts), f, indent=1)

@@ -2,9 +2,10 @@
 and ground-truth top-down grasps computed from an object's mesh.
 
 A trial (`execute_grasp`):
- 1. the hand appears at the pre-grasp pose, `sim.pregrasp_offset` back along the approach, its
-    fingers fully open (`sim.pregrasp_opening` "full", as VGN/GIGA) or at the grasp width plus
-    `sim.open_margin` ("width"): any contact there -> collision_pregrasp;
+ 1. the hand appears at the pre-grasp pose, `candidates.approach_distance` back along the
+    approach (the corridor the planner checked free), its fingers fully open
+    (`sim.pregrasp_opening` "full", as VGN/GIGA) or at the grasp width plus `sim.open_margin`
+    ("width"): any contact there -> collision_pregrasp;
  2. it moves along the approach to the grasp pose. `sim.approach_contact` says what a contact on
     the way does: "stop" (default; the benchmark's rule, VGN/GIGA clutter removal executes with
     `allow_contact=True`) halts the hand at its first contact, backs it off
@@ -106,7 +107,7 @@ def execute_grasp(world, T_world_grasp: np.ndarray, width: float) -> Outcome:
     opening = g.max_width if s.pregrasp_opening == "full" else float(
         np.clip(width + s.open_margin, g.min_width, g.max_width))
     T_pre = T_world_grasp.copy()
-    T_pre[:3, 3] -= s.pregrasp_offset * T_world_grasp[:3, 2]
+    T_pre[:3, 3] -= world.cfg.candidates.approach_distance * T_world_grasp[:3, 2]
     world.hand.spawn(T_pre, opening)
     try:
         outcome = (_trial_giga if giga else _trial)(world, T_pre, T_world_grasp)

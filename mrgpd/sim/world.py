@@ -64,7 +64,7 @@ class World:
     def __init__(self, cfg: Config, seed: int | np.random.Generator = 0) -> None:
         self.cfg = cfg
         self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-        self.gripper = GripperGeometry.load(cfg.sim.gripper)
+        self.gripper = GripperGeometry.load(cfg.gripper)
         self.object_set = load_object_set(cfg.sim.object_set)
         self.camera = Camera(cfg.camera)
         self.last_depth_scale = 1.0  # the last view's whole-image depth noise factor (trial records only)
