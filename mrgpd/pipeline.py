@@ -7,6 +7,7 @@ screening off). `GraspPlanner` is the small public API a motion planner uses.
 """
 from __future__ import annotations
 
+import functools
 import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -20,7 +21,9 @@ from .geometry import invert, rigid_transform
 from .io import check_cloud_scale, finite_points
 from .gripper import GripperGeometry
 from .perception import crop_workspace, object_clouds, points_to_cloud, scene_cloud
-from .screening import assign_nearest_object, label_points, screen_candidates, select_best_per_target
+from .candidates import CandidateSampler
+from .descriptors import GraspImageDescriber
+from .screening import GraspSelector
 from .segmentation.geometric import add_unexplained_clusters, cluster_cloud
 from .support_plane import SupportPlane, frame_in_world
 from .types import GraspSet, InstanceMasks, ObjectCloud, RGBDFrame
@@ -103,28 +106,37 @@ def _targets_filter(objects: list[ObjectCloud], target) -> list[ObjectCloud]:
     return [o for o in objects if o.label in wanted]
 
 
+def _in_torch_threads(method):
+    """`method` run with torch's threads at self.cfg.runtime.threads, put back after."""
+    @functools.wraps(method)
+    def run_in_threads(self, *args, **kwargs):
+        from .torch_utils import torch_threads  # torch is heavy: loaded with the first run, not the import
+
+        with torch_threads(self.cfg.runtime.threads):
+            return method(self, *args, **kwargs)
+    return run_in_threads
+
+
 class GraspPipeline:
     """Composes the stages; `run(frame)` for RGB-D input, `run_cloud(points)` for a point cloud."""
 
-    def __init__(self, cfg: Config, segmenter=None, scorer=None, gripper: GripperGeometry | None = None) -> None:
-        from .candidates import scene_candidates, seeded_scene_geometry, tolerant_among_best
-        from .descriptors.grasp_images import grasp_images_for
-
-        import torch
-
+    def __init__(self, cfg: Config, segmenter=None, sampler=None, describer=None, scorer=None, selector=None,
+                 gripper: GripperGeometry | None = None) -> None:
+        """Each stage is the one passed, else built from `cfg` (the segmenter on first RGB-D input:
+        point clouds do not need it). Stages work with `cfg.runtime.threads` threads; torch's
+        thread count is set to it for the length of each run only."""
         self.cfg = cfg
         parse_workspace(cfg.perception.workspace, "perception.workspace")  # a bad box fails before any work
-        torch.set_num_threads(max(1, cfg.runtime.threads))  # runtime.threads, for every user of the pipeline
         self.gripper = gripper or GripperGeometry.load(cfg.gripper)
+        threads = cfg.runtime.threads
+        self._segmenter = segmenter
+        self.sampler = sampler or CandidateSampler(cfg.candidates, cfg.perception, self.gripper, threads)
+        self.describer = describer or GraspImageDescriber(cfg.descriptors, self.gripper, threads)
         if scorer is None:
-            from .scoring import load_scorer
+            from .scoring import load_scorer  # torch and the weights: loaded only when not passed
             scorer = load_scorer(cfg)
-        self._segmenter = segmenter  # built on first RGB-D input: point clouds do not need it
         self.scorer = scorer
-        self._candidates = scene_candidates
-        self._scene_geometry = seeded_scene_geometry
-        self._tolerant = tolerant_among_best
-        self._images = grasp_images_for
+        self.selector = selector or GraspSelector(cfg.screening, cfg.candidates, self.gripper, threads)
 
     @property
     def segmenter(self):
@@ -166,47 +178,35 @@ class GraspPipeline:
         scene's support plane (None: found here, with `up`). Grasps centred outside the `workspace`
         box (world frame) are dropped. Returns (best, its depth-tolerant flags, candidates,
         {"table_plane", "num_samples", "support"})."""
-        cfg = self.cfg
         counts: dict = {}
         with timer("candidates"):
-            geometry = self._scene_geometry(scene.points, cfg.candidates, cfg.perception, seed, approach_viewpoint,
-                                            support=support, up=up)
-            cands = self._candidates(objects, scene.points, self.gripper, cfg.candidates, cfg.perception, seed,
-                                     approach_viewpoint, threads=cfg.runtime.threads, frame=scene.frame,
-                                     scene=geometry, counts=counts)
+            geometry = self.sampler.scene_geometry(scene.points, seed, approach_viewpoint, support=support, up=up)
+            cands = self.sampler.sample(objects, geometry, scene.points, seed, approach_viewpoint, scene.frame,
+                                        counts)
             if workspace is not None and scene.frame == "world":
                 box = np.asarray(workspace, dtype=np.float64)
                 cands = cands[crop_workspace(cands.poses[:, :3, 3], box[:3], box[3:])]
 
         # Screening first: it needs no scores, and the candidates it drops need no images.
         with timer("screening"):
-            if cfg.screening.enabled and masks is not None:
-                ids = label_points(scene.pixel_index, masks)
-                res = screen_candidates(cands, scene.points, ids, self.gripper, cfg.screening,
-                                        cfg.candidates.approach_distance, threads=cfg.runtime.threads)
-                cands = cands[res.keep]
-            else:
-                # The ablation (and point clouds without masks): nearest-object assignment.
-                cands = assign_nearest_object(cands, objects)
+            cands = self.selector.screen(cands, scene, masks, objects)
 
         with timer("descriptors"):
             images = None
             if getattr(self.scorer, "needs_images", True):
-                images = self._images(scene, cands, self.gripper, cfg.descriptors, camera_world,
-                                      threads=cfg.runtime.threads)
+                images = self.describer.describe(scene, cands, camera_world)
 
         with timer("scoring"):
             scores = self.scorer.score(images, cands, scene) if len(cands) else np.zeros(0)
             cands = cands.with_scores(scores)
 
         with timer("screening"):
-            tolerant = self._tolerant(cands, objects, geometry.collider, approach_viewpoint, self.gripper,
-                                      cfg.candidates, threads=cfg.runtime.threads)
-            best, best_tolerant = select_best_per_target(cands, prefer=tolerant)  # the best survivor per target
+            best, best_tolerant = self.selector.select(cands, objects, geometry.collider, approach_viewpoint)
         found = {"table_plane": geometry.table_plane, "num_samples": counts.get("samples", 0),
                  "support": geometry.support}
         return best, best_tolerant, cands.sorted_by_score(), found
 
+    @_in_torch_threads
     def run(self, frame: RGBDFrame, target=None, seed: int | None = None, masks: InstanceMasks | None = None,
             exclude: np.ndarray | None = None, workspace=None) -> PipelineResult:
         """Grasps for an RGB-D frame (world frame). `target`: a class name or an ordered list of them.
@@ -256,6 +256,7 @@ class GraspPipeline:
         return PipelineResult(best, cands, objects, masks, scene, timer.wall, tolerant, len(masks) - num_found,
                               timer.cpu, **found)
 
+    @_in_torch_threads
     def run_cloud(self, points: np.ndarray, T_world_camera: np.ndarray | None = None, target=None,
                   seed: int | None = None, workspace=None) -> PipelineResult:
         """Grasps for a point cloud in the camera frame (camera at the origin), without Mask R-CNN:

@@ -18,6 +18,7 @@ import sys
 import threading
 import traceback
 import uuid
+from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
@@ -106,8 +107,94 @@ def _b64(body: dict, key: str) -> bytes:
         raise RequestError(422, f"field '{key}': not valid base64") from None
 
 
+@dataclass(frozen=True)
+class GraspRequest:
+    """A checked POST /v1/grasps body: the answer's form, and either a point cloud or the RGB-D
+    scene, its images still PNG bytes (decoded under the service's lock)."""
+
+    frame_out: str                       # world | camera
+    fmt: str                             # one of FORMATS
+    pose: str                            # one of POSE_KINDS
+    all_grasps: bool
+    target: str | list[str] | None
+    workspace: list[float] | None        # [xmin, ymin, zmin, xmax, ymax, zmax], world frame, m
+    points_camera: np.ndarray | None = None   # (N,3) m, with T_world_camera
+    T_world_camera: np.ndarray | None = None
+    color_png: bytes | None = None
+    depth_png: bytes | None = None
+    camera: dict | None = None           # the camera.json object
+    instances_png: bytes | None = None
+    labels: dict | None = None           # {instance id: class} of instances_png
+
+
+def parse_request(body, max_pixels: int) -> GraspRequest:
+    """The request of a decoded JSON `body`, every field checked (images by their PNG headers,
+    against `max_pixels`); a bad field is a RequestError(422) naming it."""
+    from . import formats
+
+    if not isinstance(body, dict):
+        raise RequestError(422, "body: expected a JSON object")
+    frame_out = body.get("frame")
+    if frame_out is not None and frame_out not in ("world", "camera"):
+        raise RequestError(422, f"field 'frame': expected 'world' or 'camera', got {frame_out!r}")
+    fmt, pose = body.get("format", "mrgpd"), body.get("pose")
+    if fmt not in FORMATS:
+        raise RequestError(422, f"field 'format': expected one of {', '.join(FORMATS)}, got {fmt!r}")
+    if pose is not None and pose not in POSE_KINDS:
+        raise RequestError(422, f"field 'pose': expected one of {', '.join(POSE_KINDS)}, got {pose!r}")
+    try:
+        pose, frame_out = formats.resolve_output(fmt, pose, frame_out)
+    except InputError as e:
+        raise RequestError(422, f"field 'pose': {e}") from None
+    if "labels" in body and "instances" not in body:
+        raise RequestError(422, "field 'labels': gives the classes of 'instances'; send that too")
+    target = body.get("target")
+    if target is not None and not (isinstance(target, str) and target.strip() or
+                                   (isinstance(target, list) and target and
+                                    all(isinstance(t, str) and t.strip() for t in target))):
+        raise RequestError(422, "field 'target': expected a class name or a non-empty list of class names")
+    all_grasps = body.get("all", False)
+    if not isinstance(all_grasps, bool):
+        raise RequestError(422, "field 'all': expected true or false")
+    try:
+        form = dict(frame_out=frame_out, fmt=fmt, pose=pose, all_grasps=all_grasps, target=target,
+                    workspace=parse_workspace(body.get("workspace"), "field 'workspace'"))
+        if "points" in body:
+            # The checks the CLI and GraspPipeline.run_cloud make, named after the request's fields.
+            points = io.finite_points(body["points"], "field 'points'", MAX_POINTS)
+            io.check_cloud_scale(points, "field 'points'")
+            T = rigid_transform(body.get("T_world_camera", np.eye(4)), "field 'T_world_camera'")
+            if "instances" in body:
+                raise RequestError(422, "field 'instances': instance masks need an RGB-D scene, not 'points'")
+            return GraspRequest(**form, points_camera=points, T_world_camera=T)
+        for key in ("color_png", "depth_png", "camera"):
+            if key not in body:
+                raise RequestError(422, f"field '{key}' is missing (or send 'points')")
+        if not isinstance(body["camera"], dict):
+            raise RequestError(422, "field 'camera': expected the camera.json object")
+        color, depth = _b64(body, "color_png"), _b64(body, "depth_png")
+        # Pixel budget from the PNG headers before anything is decoded.
+        io.check_image_budget(color, "field 'color_png'", max_pixels)
+        io.check_image_budget(depth, "field 'depth_png'", max_pixels)
+        io.parse_camera(body["camera"], "field 'camera'")  # a bad camera need not wait for the lock
+        instances = labels = None
+        if "instances" in body:
+            instances = _b64(body, "instances")
+            io.check_image_budget(instances, "field 'instances'", max_pixels)
+            labels = io.parse_labels(body["labels"], "field 'labels'") if "labels" in body else None
+        return GraspRequest(**form, color_png=color, depth_png=depth, camera=body["camera"],
+                            instances_png=instances, labels=labels)
+    except InputError as e:
+        raise RequestError(422, str(e)) from None
+
+
+_FIELD_NAMES = {"color": "field 'color_png'", "depth": "field 'depth_png'", "camera": "field 'camera'",
+                "instances": "field 'instances'", "scene": "request"}
+
+
 class GraspService:
-    """Holds the pipeline (models loaded once) and answers parsed requests."""
+    """Holds the pipeline (models loaded once) and answers requests: `handle(body)` checks the
+    body (`parse_request`), then `answer` runs the pipeline on it under the lock."""
 
     def __init__(self, cfg: Config, pipeline=None) -> None:
         self.cfg = cfg
@@ -115,87 +202,40 @@ class GraspService:
         self.lock = threading.Lock()
 
     def handle(self, body) -> dict:
-        if not isinstance(body, dict):
-            raise RequestError(422, "body: expected a JSON object")
-        from . import formats
+        return self.answer(parse_request(body, self.cfg.runtime.max_image_pixels))
 
-        frame_out = body.get("frame")
-        if frame_out is not None and frame_out not in ("world", "camera"):
-            raise RequestError(422, f"field 'frame': expected 'world' or 'camera', got {frame_out!r}")
-        fmt, pose = body.get("format", "mrgpd"), body.get("pose")
-        if fmt not in FORMATS:
-            raise RequestError(422, f"field 'format': expected one of {', '.join(FORMATS)}, got {fmt!r}")
-        if pose is not None and pose not in POSE_KINDS:
-            raise RequestError(422, f"field 'pose': expected one of {', '.join(POSE_KINDS)}, got {pose!r}")
+    def answer(self, req: GraspRequest) -> dict:
+        """The response document of a checked request; a scene the pipeline refuses is a 422."""
         try:
-            pose, frame_out = formats.resolve_output(fmt, pose, frame_out)
-        except InputError as e:
-            raise RequestError(422, f"field 'pose': {e}") from None
-        if "labels" in body and "instances" not in body:
-            raise RequestError(422, "field 'labels': gives the classes of 'instances'; send that too")
-        target = body.get("target")
-        if target is not None and not (isinstance(target, str) and target.strip() or
-                                       (isinstance(target, list) and target and
-                                        all(isinstance(t, str) and t.strip() for t in target))):
-            raise RequestError(422, "field 'target': expected a class name or a non-empty list of class names")
-        all_grasps = body.get("all", False)
-        if not isinstance(all_grasps, bool):
-            raise RequestError(422, "field 'all': expected true or false")
-        try:
-            workspace = parse_workspace(body.get("workspace"), "field 'workspace'")  # world box, m
-        except InputError as e:
-            raise RequestError(422, str(e)) from None
-        try:
-            if "points" in body:
-                # The checks the CLI and GraspPipeline.run_cloud make, named after the request's fields.
-                points = io.finite_points(body["points"], "field 'points'", MAX_POINTS)
-                io.check_cloud_scale(points, "field 'points'")
-                T = rigid_transform(body.get("T_world_camera", np.eye(4)), "field 'T_world_camera'")
-                if "instances" in body:
-                    raise RequestError(422, "field 'instances': instance masks need an RGB-D scene, not 'points'")
+            if req.points_camera is not None:
                 with self.lock:
-                    result = self.pipeline.run_cloud(points, T, target=target, workspace=workspace)
-                return self._document(result, T, frame_out, all_grasps, fmt, pose)
-            for key in ("color_png", "depth_png", "camera"):
-                if key not in body:
-                    raise RequestError(422, f"field '{key}' is missing (or send 'points')")
-            if not isinstance(body["camera"], dict):
-                raise RequestError(422, "field 'camera': expected the camera.json object")
-            color_data, depth_data = _b64(body, "color_png"), _b64(body, "depth_png")
+                    result = self.pipeline.run_cloud(req.points_camera, req.T_world_camera, target=req.target,
+                                                     workspace=req.workspace)
+                return self._document(result, req.T_world_camera, req)
             max_pixels = self.cfg.runtime.max_image_pixels
-            # Pixel budget from the PNG headers before anything is decoded; decoding under the lock,
-            # so concurrent requests never hold more than one request's images at a time.
-            io.check_image_budget(color_data, "field 'color_png'", max_pixels)
-            io.check_image_budget(depth_data, "field 'depth_png'", max_pixels)
-            io.parse_camera(body["camera"], "field 'camera'")  # a bad camera need not wait for the lock
-            names = {"color": "field 'color_png'", "depth": "field 'depth_png'", "camera": "field 'camera'",
-                     "instances": "field 'instances'", "scene": "request"}
-            instances_data = labels = None
-            if "instances" in body:
-                instances_data = _b64(body, "instances")
-                io.check_image_budget(instances_data, "field 'instances'", max_pixels)
-                labels = io.parse_labels(body["labels"], "field 'labels'") if "labels" in body else None
+            # Decoding under the lock: concurrent requests never hold more than one request's images.
             with self.lock:
-                bgr = io.decode_png(color_data, "field 'color_png'", max_pixels)
-                depth_raw = io.decode_png(depth_data, "field 'depth_png'", max_pixels)
-                frame = frame_in_world(io.build_frame(bgr, depth_raw, body["camera"], names))
+                bgr = io.decode_png(req.color_png, "field 'color_png'", max_pixels)
+                depth_raw = io.decode_png(req.depth_png, "field 'depth_png'", max_pixels)
+                frame = frame_in_world(io.build_frame(bgr, depth_raw, req.camera, _FIELD_NAMES))
                 del bgr, depth_raw
                 masks = None
-                if instances_data is not None:
-                    masks = io.instance_masks_from_png(io.decode_png(instances_data, "field 'instances'", max_pixels),
-                                                       labels, frame.shape, "field 'instances'")
-                result = self.pipeline.run(frame, target, masks=masks, workspace=workspace)
-            return self._document(result, frame.T_world_camera, frame_out, all_grasps, fmt, pose)
+                if req.instances_png is not None:
+                    masks = io.instance_masks_from_png(io.decode_png(req.instances_png, "field 'instances'",
+                                                                     max_pixels),
+                                                       req.labels, frame.shape, "field 'instances'")
+                result = self.pipeline.run(frame, req.target, masks=masks, workspace=req.workspace)
+            return self._document(result, frame.T_world_camera, req)
         except InputError as e:
             raise RequestError(422, str(e)) from None
 
-    def _document(self, result, T_world_camera, frame_out: str, all_grasps: bool, fmt: str, pose: str) -> dict:
+    def _document(self, result, T_world_camera, req: GraspRequest) -> dict:
         from .results import output_document
 
-        doc = output_document(result, T_world_camera, frame_out, all_grasps, fmt, pose, self.pipeline.gripper,
-                              self.cfg)
-        if fmt == "graspnet":  # the .npy's rows as JSON
-            doc = {"format": "graspnet", "frame": frame_out, "pose": pose,
+        doc = output_document(result, T_world_camera, req.frame_out, req.all_grasps, req.fmt, req.pose,
+                              self.pipeline.gripper, self.cfg)
+        if req.fmt == "graspnet":  # the .npy's rows as JSON
+            doc = {"format": "graspnet", "frame": req.frame_out, "pose": req.pose,
                    "columns": ["score", "width", "height", "depth"] + [f"rotation_{i}{j}" for i in range(3)
                                                                        for j in range(3)]
                    + ["x", "y", "z", "object_id"], "grasps": np.asarray(doc, dtype=np.float64).tolist()}

@@ -39,6 +39,21 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     return precision
 
 
+@contextlib.contextmanager
+def torch_threads(threads: int):
+    """torch's intra-op threads set to `threads` (at least 1) inside the block and put back after:
+    runtime.threads for one pipeline run, without changing the process for anyone else."""
+    before = torch.get_num_threads()
+    threads = max(1, int(threads))
+    if threads != before:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
+
+
 def autocast(device: torch.device, precision: str):
     """runtime.precision: 'bf16' = bf16 autocast (CPU or CUDA), 'fp32' = none, 'auto' = bf16 where
     the hardware has it (resolve_precision)."""

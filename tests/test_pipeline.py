@@ -7,8 +7,11 @@ import pytest
 
 from mrgpd import io
 from mrgpd.cli import main
-from mrgpd.config import load_config
+from mrgpd.candidates import CandidateSampler
+from mrgpd.config import load_config, with_values
+from mrgpd.gripper import GripperGeometry
 from mrgpd.pipeline import GraspPipeline, GraspPlanner
+from mrgpd.screening import GraspSelector
 
 FIXTURE = Path(__file__).parent / "fixtures" / "scene_packed"
 FAST = ["segmentation.kind=oracle", "scoring.kind=antipodal", "candidates.num_samples=200"]
@@ -52,6 +55,38 @@ def test_threads_change_the_speed_not_the_grasps():
     for a, b in ((one.candidates, two.candidates), (one.grasps, two.grasps)):
         assert np.array_equal(a.poses, b.poses) and np.array_equal(a.instance_ids, b.instance_ids)
         assert np.allclose(a.scores, b.scores, atol=1e-6)
+
+
+def test_stages_passed_in_are_the_ones_run_and_torch_threads_are_put_back():
+    """GraspPipeline(cfg, sampler=..., selector=...) runs the stages it is given: a selector made
+    with screening off chooses what a pipeline configured with screening off chooses, and the
+    sampler given is the one that made the candidates. torch's threads are the run's only."""
+    import torch
+
+    frame = io.read_scene(FIXTURE)
+    cfg = load_config(None, FAST + ["runtime.threads=1"])
+    off = with_values(cfg, {"screening.enabled": False})
+    gripper = GripperGeometry.load(cfg.gripper)
+    made = []
+
+    class RecordingSampler(CandidateSampler):
+        def sample(self, *args, **kwargs):
+            made.append(super().sample(*args, **kwargs))
+            return made[-1]
+
+    class RecordingSelector(GraspSelector):
+        def screen(self, grasps, *args):
+            screened.append(self.cfg.enabled)
+            return super().screen(grasps, *args)
+
+    screened = []
+    before = torch.get_num_threads()
+    given = GraspPipeline(cfg, sampler=RecordingSampler(cfg.candidates, cfg.perception, gripper),
+                          selector=RecordingSelector(off.screening, cfg.candidates, gripper)).run(frame)
+    assert torch.get_num_threads() == before
+    configured = GraspPipeline(off).run(frame)
+    assert screened == [False] and len(made) == 1 and len(made[0]) == len(given.candidates) > 0
+    assert np.array_equal(given.grasps.poses, configured.grasps.poses)
 
 
 def test_target_and_order(pipeline):

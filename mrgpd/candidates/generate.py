@@ -213,3 +213,24 @@ def scene_candidates(objects: list[ObjectCloud], scene_points: np.ndarray, gripp
         counts["samples"] = sum(n for _, n in parts)
     by_object = [parts[j][0] for j in np.argsort(order)]
     return GraspSet.concatenate(by_object, frame=frame)
+
+
+class CandidateSampler:
+    """The pipeline's candidate stage (GPD's `candidate/`): the scene's geometry (support plane and
+    FCL collider, `seeded_scene_geometry`) and the collision-checked candidates on each object
+    (`scene_candidates`), with the settings of cfg.candidates and cfg.perception."""
+
+    def __init__(self, cfg: CandidatesConfig, perception: PerceptionConfig, gripper: GripperGeometry,
+                 threads: int = 1) -> None:
+        self.cfg, self.perception, self.gripper, self.threads = cfg, perception, gripper, max(1, threads)
+
+    def scene_geometry(self, scene_points: np.ndarray, seed: int, viewpoint: np.ndarray | None,
+                       support: SupportPlane | None = None, up: np.ndarray | None = None) -> SceneGeometry:
+        """(K,3) scene points -> their `SceneGeometry` (table from `support` when given)."""
+        return seeded_scene_geometry(scene_points, self.cfg, self.perception, seed, viewpoint, support=support, up=up)
+
+    def sample(self, objects: list[ObjectCloud], scene: SceneGeometry, scene_points: np.ndarray, seed: int,
+               viewpoint: np.ndarray | None, frame: str, counts: dict | None = None) -> GraspSet:
+        """Candidates on every object of `objects`, checked against `scene`, in `frame`."""
+        return scene_candidates(objects, scene_points, self.gripper, self.cfg, self.perception, seed, viewpoint,
+                                threads=self.threads, frame=frame, scene=scene, counts=counts)

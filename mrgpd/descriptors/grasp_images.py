@@ -318,3 +318,15 @@ def grasp_images_for(cloud, grasps: GraspSet, gripper: GripperGeometry, cfg, vie
 
     images = map_in_threads(part, len(parts), threads)
     return images[0] if len(images) == 1 else np.concatenate(images)
+
+
+class GraspImageDescriber:
+    """The pipeline's descriptor stage: GPD's grasp images of each candidate (`grasp_images_for`
+    with cfg's settings), `threads` parts imaged side by side."""
+
+    def __init__(self, cfg, gripper: GripperGeometry, threads: int = 1) -> None:
+        self.cfg, self.gripper, self.threads = cfg, gripper, max(1, threads)
+
+    def describe(self, scene, grasps: GraspSet, camera_world: np.ndarray | None) -> np.ndarray:
+        """(N, channels, size, size) images of `grasps` on the observed `scene` cloud."""
+        return grasp_images_for(scene, grasps, self.gripper, self.cfg, camera_world, threads=self.threads)

@@ -1,0 +1,41 @@
+"""The pipeline's last step: segmentation-based screening of the candidates, then the best one
+per target, depth-tolerant ones first (MR-GPD's screening; the depth-tolerance check of
+mrgpd.candidates.depth_tolerance decides which are preferred)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..candidates.collision import SceneCollider
+from ..candidates.depth_tolerance import tolerant_among_best
+from ..config import CandidatesConfig, ScreeningConfig
+from ..gripper import GripperGeometry
+from ..types import GraspSet, InstanceMasks, ObjectCloud
+from .screen import assign_nearest_object, label_points, screen_candidates, select_best_per_target
+
+
+class GraspSelector:
+    """Screens candidates against the instance masks (cfg.enabled; else, and for point clouds
+    without masks, each candidate goes to its nearest object) and picks each target's best.
+    `candidates`: the approach corridor swept by the fingers and the depth-tolerance settings."""
+
+    def __init__(self, cfg: ScreeningConfig, candidates: CandidatesConfig, gripper: GripperGeometry,
+                 threads: int = 1) -> None:
+        self.cfg, self.candidates, self.gripper, self.threads = cfg, candidates, gripper, max(1, threads)
+
+    def screen(self, grasps: GraspSet, scene: ObjectCloud, masks: InstanceMasks | None,
+               objects: list[ObjectCloud]) -> GraspSet:
+        """The candidates that pass screening, each with its target's instance id."""
+        if self.cfg.enabled and masks is not None:
+            ids = label_points(scene.pixel_index, masks)
+            res = screen_candidates(grasps, scene.points, ids, self.gripper, self.cfg,
+                                    self.candidates.approach_distance, threads=self.threads)
+            return grasps[res.keep]
+        return assign_nearest_object(grasps, objects)  # the ablation, and clouds without masks
+
+    def select(self, scored: GraspSet, objects: list[ObjectCloud], collider: SceneCollider,
+               viewpoint: np.ndarray | None) -> tuple[GraspSet, np.ndarray]:
+        """(best grasp per target, best first; (T,) bool: depth-tolerant) from scored candidates.
+        `viewpoint`: where range errors run along (None: no depth-tolerance check)."""
+        tolerant = tolerant_among_best(scored, objects, collider, viewpoint, self.gripper, self.candidates,
+                                       threads=self.threads)
+        return select_best_per_target(scored, prefer=tolerant)
