@@ -228,6 +228,67 @@ class _StopFlag:
             signal.signal(signal.SIGTERM, self._old)
 
 
+def _network_to_train(opts: TrainOptions, cfg: Config, ck: dict | None, adapting: bool) -> tuple[list[str], dict]:
+    """(class names, architecture) of the network this run trains: a resumed checkpoint's own; an
+    adapted one's with the config's input mode and the training classes; else the config's."""
+    class_names = list(ck["class_names"]) if ck and not adapting else list(opts.class_names or [])
+    if not class_names:
+        raise InputError("train-seg: no class names (give --classes, or data whose objects.json name classes)")
+    if ck and not adapting:
+        check_input_mode(ck["arch"], cfg.segmentation, f"--resume {opts.resume}")
+    if not adapting:
+        return class_names, (full_arch(ck["arch"]) if ck else arch_from_config(cfg.segmentation))
+    old_arch = full_arch(ck["arch"])
+    if old_arch["weight_std"] != cfg.segmentation.weight_std:
+        raise InputError(f"--adapt: --resume {opts.resume} has weight_std={old_arch['weight_std']}; "
+                         "it cannot be switched on a trained network")
+    return class_names, dict(old_arch, **{k: v for k, v in full_arch(arch_from_config(cfg.segmentation)).items()
+                                          if k in ("input", "depth_normals", "depth_range")})
+
+
+def _model_and_optimizer(opts: TrainOptions, cfg: Config, ck: dict | None, adapting: bool, class_names: list[str],
+                         arch: dict, device) -> tuple:
+    """(model in train mode on `device`, AdamW, its parameters, first step): from the checkpoint
+    (weights, optimiser, torch RNG) when resuming; an adapted network is a new run from step 0."""
+    model = build_maskrcnn(len(class_names) + 1, cfg.segmentation, arch)
+    start = 0
+    if ck:
+        state = ck["model"]
+        if adapting:
+            state = adapt_state_dict(model.state_dict(), state, ck["arch"], arch, ck["class_names"], class_names)
+        model.load_state_dict(state)
+        # an adapted network is a new run: its steps, warm-up and schedule count from 0
+        start = 0 if adapting else int(ck["step"])
+    model.to(device).train()
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
+    if ck and ck.get("optimizer") and not adapting:
+        opt.load_state_dict(ck["optimizer"])
+    if ck and ck.get("torch_rng") is not None and not adapting:
+        torch.set_rng_state(ck["torch_rng"])
+    return model, opt, params, start
+
+
+def _training_data(opts: TrainOptions, cfg: Config, class_names: list[str], arch: dict, start: int) -> tuple:
+    """(loader of the batches of steps start..opts.steps, data summary for the log, validation
+    scenes). The item of
+    each step is fixed by the seed, so a resumed run sees what an uninterrupted one would."""
+    sources = build_sources(opts, class_names)
+    val_scenes = validation_scenes(opts.val, opts.val_scenes) if opts.val else []
+    data_info = {"train_images": ds_size(sources), "skipped_scenes": sum(getattr(s, "skipped", 0) for s in sources),
+                 "val_scenes": len(val_scenes), "start_step": start}
+    seg = cfg.segmentation
+    ds = SegmentationDataset(sources, seg.input_width, seg.input_height,
+                             augment=Augment(), seed=opts.seed, length=max(opts.steps, start) * opts.batch,
+                             input_mode=arch.get("input", "rgb"), depth_normals=arch.get("depth_normals", False),
+                             depth_range=arch.get("depth_range", seg.depth_range),
+                             cache_dir=seg.train_cache or None)
+    loader = torch.utils.data.DataLoader(ds, batch_size=opts.batch, collate_fn=collate,
+                                         sampler=range(start * opts.batch, opts.steps * opts.batch),
+                                         num_workers=opts.workers, persistent_workers=opts.workers > 0)
+    return loader, data_info, val_scenes
+
+
 def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -> dict:
     """Train; returns {'step', 'checkpoint', 'last_losses', 'val', 'seconds_per_step', ...}."""
     from ..progress import progress_bar
@@ -243,20 +304,7 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
         if opts.export:
             result["exported"] = str(export_weights(opts.resume, opts.export))
         return result
-    class_names = list(ck["class_names"]) if ck and not adapting else list(opts.class_names or [])
-    if not class_names:
-        raise InputError("train-seg: no class names (give --classes, or data whose objects.json name classes)")
-    if ck and not adapting:
-        check_input_mode(ck["arch"], cfg.segmentation, f"--resume {opts.resume}")
-    if adapting:
-        old_arch = full_arch(ck["arch"])
-        if old_arch["weight_std"] != cfg.segmentation.weight_std:
-            raise InputError(f"--adapt: --resume {opts.resume} has weight_std={old_arch['weight_std']}; "
-                             "it cannot be switched on a trained network")
-        arch = dict(old_arch, **{k: v for k, v in full_arch(arch_from_config(cfg.segmentation)).items()
-                                 if k in ("input", "depth_normals", "depth_range")})
-    else:
-        arch = full_arch(ck["arch"]) if ck else arch_from_config(cfg.segmentation)
+    class_names, arch = _network_to_train(opts, cfg, ck, adapting)
     # The network trained is the one the checkpoint describes.
     cfg = with_values(cfg, {f"segmentation.{k}": v for k, v in arch.items()}, "train-seg: the network's architecture")
     cfg.save(out / "config.yaml")
@@ -265,35 +313,8 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
 
     with torch.random.fork_rng(devices=[]):  # seeded here, global state untouched after
         torch.manual_seed(opts.seed)
-        model = build_maskrcnn(len(class_names) + 1, cfg.segmentation, arch)
-        start = 0
-        if ck:
-            state = ck["model"]
-            if adapting:
-                state = adapt_state_dict(model.state_dict(), state, ck["arch"], arch, ck["class_names"], class_names)
-            model.load_state_dict(state)
-            # an adapted network is a new run: its steps, warm-up and schedule count from 0
-            start = 0 if adapting else int(ck["step"])
-        model.to(device).train()
-        params = [p for p in model.parameters() if p.requires_grad]
-        opt = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
-        if ck and ck.get("optimizer") and not adapting:
-            opt.load_state_dict(ck["optimizer"])
-        if ck and ck.get("torch_rng") is not None and not adapting:
-            torch.set_rng_state(ck["torch_rng"])
-        sources = build_sources(opts, class_names)
-        val_scenes = validation_scenes(opts.val, opts.val_scenes) if opts.val else []
-        data_info = {"train_images": ds_size(sources), "skipped_scenes": sum(getattr(s, "skipped", 0) for s in sources),
-                     "val_scenes": len(val_scenes), "start_step": start}
-        seg = cfg.segmentation
-        ds = SegmentationDataset(sources, seg.input_width, seg.input_height,
-                                 augment=Augment(), seed=opts.seed, length=max(opts.steps, start) * opts.batch,
-                                 input_mode=arch.get("input", "rgb"), depth_normals=arch.get("depth_normals", False),
-                                 depth_range=arch.get("depth_range", seg.depth_range),
-                                 cache_dir=seg.train_cache or None)
-        loader = torch.utils.data.DataLoader(ds, batch_size=opts.batch, collate_fn=collate,
-                                             sampler=range(start * opts.batch, opts.steps * opts.batch),
-                                             num_workers=opts.workers, persistent_workers=opts.workers > 0)
+        model, opt, params, start = _model_and_optimizer(opts, cfg, ck, adapting, class_names, arch, device)
+        loader, data_info, val_scenes = _training_data(opts, cfg, class_names, arch, start)
 
         log_path = out / "log.jsonl"
         ckpt_path = out / "last.pt"
