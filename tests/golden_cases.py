@@ -23,10 +23,12 @@ GOLDEN_GRASPS = HERE / "golden" / "grasps.json"
 GOLDEN_TRIALS = HERE / "golden" / "sim_trials.json"
 GOLDEN_JUDGES = HERE / "golden" / "judges.json"
 
-# `mrgpd record` arguments of the golden scenes: 6 packed + 6 pile test-split scenes of 5 objects.
+# `mrgpd record` arguments of the golden scenes: 25 packed + 25 pile test-split scenes of 5 objects
+# (each scene from its own derived seed: the first 6, the goldens before the issue-15 moves, are
+# unchanged by the longer recording).
 RECORDINGS = {
-    "packed": ["--scenes", "6", "--scene-type", "packed", "--objects", "5", "--seed", "15", "--split", "test"],
-    "pile": ["--scenes", "6", "--scene-type", "pile", "--objects", "5", "--seed", "15", "--split", "test"],
+    "packed": ["--scenes", "25", "--scene-type", "packed", "--objects", "5", "--seed", "15", "--split", "test"],
+    "pile": ["--scenes", "25", "--scene-type", "pile", "--objects", "5", "--seed", "15", "--split", "test"],
 }
 # Planner configurations: the default one (Mask R-CNN), and the oracle segmenter, which runs every
 # later stage the same way in seconds rather than minutes on a CPU.
@@ -37,8 +39,8 @@ PLANNERS = {"default": ["runtime.precision=fp32"], "oracle": ["segmentation.kind
 # scene on the loaded CPU without native bf16 where the goldens were made, so only the shipped
 # scene holds it; the oracle runs every later stage the same way.
 RECORDED_PLANNERS = ["oracle"]
-# The seeded sim-trials run (oracle segmenter; 3 rounds, 10 attempts: 18 minutes on one worker on
-# the loaded CPU without native bf16 where the golden was made).
+# The seeded sim-trials run (oracle segmenter; 3 rounds, 10 attempts: 40 s on one worker of the
+# 2-core AVX2 machine with a training job on the other core).
 TRIALS_ARGS = ["sim-trials", "--scene-type", "packed", "--objects", "3", "--rounds", "3", "--seed", "7",
                "--split", "test", "--workers", "1", "--segmenter", "oracle", "--set", "runtime.precision=fp32"]
 # Attempt keys that hold wall-clock times: not compared.

@@ -64,7 +64,8 @@ def test_stages_passed_in_are_the_ones_run_and_torch_threads_are_put_back():
     import torch
 
     frame = io.read_scene(FIXTURE)
-    cfg = load_config(None, FAST + ["runtime.threads=1"])
+    before = torch.get_num_threads()
+    cfg = load_config(None, FAST + [f"runtime.threads={1 if before > 1 else 2}"])  # not the process's count
     off = with_values(cfg, {"screening.enabled": False})
     gripper = GripperGeometry.load(cfg.gripper)
     made = []
@@ -80,7 +81,6 @@ def test_stages_passed_in_are_the_ones_run_and_torch_threads_are_put_back():
             return super().screen(grasps, *args)
 
     screened = []
-    before = torch.get_num_threads()
     given = GraspPipeline(cfg, sampler=RecordingSampler(cfg.candidates, cfg.perception, gripper),
                           selector=RecordingSelector(off.screening, cfg.candidates, gripper)).run(frame)
     assert torch.get_num_threads() == before
