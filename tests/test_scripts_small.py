@@ -65,3 +65,20 @@ def test_plot_training_draws_the_logged_losses_and_points(tmp_path):
     assert res.returncode == 2 and "STEP:LABEL=VALUE" in res.stderr and not (tmp_path / "d.png").exists()
     res = run_script("plot_training.py", _write(tmp_path / "e.jsonl", log[:1]), "--out", tmp_path / "e.png")
     assert res.returncode == 2 and "no logged losses" in res.stderr
+
+
+def test_table_check_finds_the_table_and_no_hand_below_it_on_the_shipped_scene(tmp_path):
+    """The shipped packed scene (table top at z = 0): its support plane is found and no chosen
+    hand, at the grasp or where its approach starts, reaches below z = 0."""
+    import shutil
+
+    shutil.copytree(ROOT / "tests" / "fixtures" / "scene_packed", tmp_path / "ds" / "scene_00000")
+    out = tmp_path / "t.json"
+    res = run_script("table_check.py", tmp_path / "ds", "--set", "segmentation.kind=oracle",
+                     "--set", "scoring.kind=antipodal", "--set", "candidates.num_samples=200", "--json", out)
+    assert res.returncode == 0, res.stdout + res.stderr
+    (row,) = json.loads(out.read_text())
+    assert (row["scenes"], row["support_found"], row["below_table"]) == (1, 1, 0) and row["grasps"] >= 3
+    assert 0.0 <= row["lowest_hand_z_m"] < 0.05  # the hands come down near the table, not into it
+    res = run_script("table_check.py", tmp_path / "nothing")
+    assert res.returncode == 2 and "nothing" in res.stderr
