@@ -248,11 +248,15 @@ class MaskRCNNSegmenter:
             payload = load_weights(path)
             check_input_mode(payload["arch"], seg, str(path))
             self.class_names = list(payload["class_names"])
-            self.model = build_maskrcnn(len(self.class_names) + 1, seg, payload["arch"])
-            missing, unexpected = self.model.load_state_dict(payload["state_dict"], strict=False)
-            if missing or unexpected:
+            # Built without storage (the meta device) and given the file's tensors: the random
+            # initialisation of 44 M parameters, a second of every cold start, is skipped.
+            with torch.device("meta"):
+                self.model = build_maskrcnn(len(self.class_names) + 1, seg, payload["arch"])
+            missing, unexpected = self.model.load_state_dict(payload["state_dict"], strict=False, assign=True)
+            unset = [n for n, t in [*self.model.named_parameters(), *self.model.named_buffers()] if t.is_meta]
+            if missing or unexpected or unset:
                 raise InputError(f"{path}: weights do not fit the network "
-                                 f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+                                 f"(missing {(missing or unset)[:3]}, unexpected {unexpected[:3]})")
             if self.precision == "bf16":
                 store_matmul_weights_bf16(self.model)
         self.model.to(self.device).eval()
