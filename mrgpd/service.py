@@ -7,17 +7,22 @@ the camera.json object) or a point cloud (`points`, camera frame, metres), an op
 4xx with a one-line message; the service keeps serving. Bodies are bounded in size.
 
 Stdlib `http.server` keeps the dependency list short; one lock serialises pipeline
-runs (the models are shared, and two cores gain nothing from running two at once).
+runs (the models are shared, and two cores gain nothing from running two at once). Behind
+the running request at most MAX_WAITING wait; more are answered 503 with a Retry-After of the
+queue's expected wait, so a client's latency is bounded instead of growing with the load.
 """
 from __future__ import annotations
 
 import base64
 import binascii
 import json
+import math
 import sys
 import threading
+import time
 import traceback
 import uuid
+from contextlib import contextmanager
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
@@ -33,6 +38,7 @@ from .pipeline import GraspPipeline
 from .support_plane import frame_in_world
 
 MAX_BODY_BYTES = 32 * 1024 * 1024
+MAX_WAITING = 4            # requests waiting behind the running one; more get 503 with Retry-After
 MAX_POINTS = 2_000_000
 
 OPENAPI = {
@@ -57,7 +63,7 @@ OPENAPI = {
                           "413": {"description": "request too large"},
                           "415": {"description": "not application/json"},
                           "422": {"description": "well-formed but invalid content"},
-                          "503": {"description": "too many connections open"}}}},
+                          "503": {"description": "busy (queue full: see Retry-After) or too many connections open"}}}},
     },
     "components": {"schemas": {
         "GraspRequest": {"type": "object", "properties": {
@@ -92,9 +98,12 @@ OPENAPI = {
 
 
 class RequestError(Exception):
-    def __init__(self, status: int, message: str) -> None:
+    """An answer other than 200: its status, message and (for 503) seconds to wait (Retry-After)."""
+
+    def __init__(self, status: int, message: str, retry_after_s: int | None = None) -> None:
         super().__init__(message)
         self.status = status
+        self.retry_after_s = retry_after_s
 
 
 def _b64(body: dict, key: str) -> bytes:
@@ -196,16 +205,43 @@ class GraspService:
     """Holds the pipeline (models loaded once) and answers requests: `handle(body)` checks the
     body (`parse_request`), then `answer` runs the pipeline on it under the lock."""
 
-    def __init__(self, cfg: Config, pipeline=None) -> None:
+    def __init__(self, cfg: Config, pipeline=None, max_waiting: int = MAX_WAITING) -> None:
         self.cfg = cfg
         self.pipeline = pipeline or GraspPipeline(cfg)
-        self.lock = threading.Lock()
+        self.lock = threading.Lock()            # one pipeline run at a time
+        self.max_waiting = max_waiting
+        self._admitted = 0                      # requests running or waiting for the lock
+        self._admission = threading.Lock()
+        self._last_run_s = 1.0                  # how long the last answer took: the Retry-After estimate
 
     def handle(self, body) -> dict:
         return self.answer(parse_request(body, self.cfg.runtime.max_image_pixels))
 
+    @contextmanager
+    def _admitted_request(self):
+        """A place in the bounded queue: beyond one running and `max_waiting` waiting requests, a
+        503 with Retry-After (the queue's expected wait), so latency stays bounded."""
+        with self._admission:
+            if self._admitted > self.max_waiting:
+                wait = max(1, math.ceil(self._admitted * self._last_run_s))
+                raise RequestError(503, f"busy: {self._admitted} requests running or waiting; retry in {wait} s",
+                                   retry_after_s=wait)
+            self._admitted += 1
+            place = self._admitted  # 1: runs at once; k: waits for k - 1 runs
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            with self._admission:
+                self._admitted -= 1
+                self._last_run_s = (time.perf_counter() - t) / place
+
     def answer(self, req: GraspRequest) -> dict:
         """The response document of a checked request; a scene the pipeline refuses is a 422."""
+        with self._admitted_request():
+            return self._answer(req)
+
+    def _answer(self, req: GraspRequest) -> dict:
         try:
             if req.points_camera is not None:
                 with self.lock:
@@ -254,10 +290,12 @@ def make_handler(service: GraspService, read_timeout: float = READ_TIMEOUT_S):
         def log_message(self, fmt, *args):  # quiet by default; errors still reach the client
             pass
 
-        def _send(self, status: int, doc: dict, body: bool = True) -> None:
+        def _send(self, status: int, doc: dict, body: bool = True, retry_after_s: int | None = None) -> None:
             data = json.dumps(doc).encode()
             self.send_response(status)
             self.send_header("Content-Type", "application/json")
+            if retry_after_s is not None:
+                self.send_header("Retry-After", str(retry_after_s))
             self.send_header("Content-Length", str(len(data)))
             self.end_headers()
             if body:
@@ -306,7 +344,7 @@ def make_handler(service: GraspService, read_timeout: float = READ_TIMEOUT_S):
                     raise RequestError(400, "body is JSON nested too deeply") from None
                 self._send(200, service.handle(body))
             except RequestError as e:
-                self._send(e.status, {"error": str(e)})
+                self._send(e.status, {"error": str(e)}, retry_after_s=e.retry_after_s)
             except (ConnectionError, TimeoutError):  # the client went away or stalled: nothing to answer
                 self.close_connection = True
             except Exception:  # keep serving; the details go to the server's log, not to the client

@@ -194,3 +194,39 @@ def test_valid_points_request_in_world_and_camera_frames_and_all(url):
     assert status == 422 and "target" in error_of(doc)
     status, doc = request(url, "/v1/grasps", {"points": points[:100].tolist(), "T_world_camera": [[1, 0], [0, 1]]})
     assert status == 422 and "T_world_camera" in error_of(doc)
+
+
+def test_a_full_queue_is_answered_503_with_retry_after_then_serves_again():
+    """One request running (here: held at the pipeline lock) and max_waiting=0: the next is a
+    503 with a Retry-After in seconds, answered at once; once the first is done, requests are
+    served again."""
+    import time
+
+    cfg = load_config(None, ["segmentation.kind=geometric", "scoring.kind=antipodal", "candidates.num_samples=60"])
+    service = GraspService(cfg, max_waiting=0)
+    server = make_server(service, "127.0.0.1", 0)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    base = f"http://127.0.0.1:{server.server_address[1]}"
+    body = {"points": (np.random.default_rng(0).uniform(-0.1, 0.1, (300, 3)) + [0, 0, 0.6]).tolist()}
+    first: dict = {}
+    try:
+        with service.lock:  # as if a run were in progress
+            worker = threading.Thread(target=lambda: first.update(answer=request(base, "/v1/grasps", body)))
+            worker.start()
+            for _ in range(600):  # until the first request holds its place in the queue
+                if service._admitted == 1:
+                    break
+                time.sleep(0.01)
+            assert service._admitted == 1
+            conn = http.client.HTTPConnection("127.0.0.1", server.server_address[1], timeout=30)
+            conn.request("POST", "/v1/grasps", json.dumps(body), {"Content-Type": "application/json"})
+            busy = conn.getresponse()
+            assert busy.status == 503 and int(busy.getheader("Retry-After")) >= 1
+            assert "busy: 1 requests running or waiting" in json.loads(busy.read())["error"]
+            conn.close()
+        worker.join(60)
+        assert first["answer"][0] == 200
+        assert request(base, "/v1/grasps", body)[0] == 200 and service._admitted == 0
+    finally:
+        server.shutdown()
+        server.server_close()
