@@ -89,9 +89,10 @@ class RenderConfig:
 class SimConfig:
     """The PyBullet world, scenes and grasp execution."""
 
-    # mrgpd | giga. "giga" is a preset (configs/protocols/giga.yaml, applied under the config
-    # file and --set) plus GIGA's own scene generation, executor and round rules where they are
-    # not values (mrgpd.sim.world, mrgpd.sim.execution, mrgpd.eval.trials).
+    # mrgpd | giga | strict. "giga" is a preset (configs/protocols/giga.yaml, applied under the
+    # config file and --set) plus GIGA's own scene generation, executor and round rules where they
+    # are not values (mrgpd.sim.world, mrgpd.sim.execution, mrgpd.eval.trials); "strict" only a
+    # preset of the executor keys below (configs/protocols/strict.yaml).
     protocol: str = "mrgpd"
     scene_type: str = "pile"          # pile | packed
     objects: int = 5
@@ -492,7 +493,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 
 
 MAX_CONFIG_BYTES = 1 << 20
-PROTOCOLS = ("mrgpd", "giga")
+PROTOCOLS = ("mrgpd", "giga", "strict")  # each but mrgpd a preset: configs/protocols/NAME.yaml
 PROTOCOLS_DIR = Path(__file__).resolve().parent.parent / "configs" / "protocols"
 
 

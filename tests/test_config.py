@@ -130,3 +130,12 @@ def test_precision_auto_is_bf16_only_where_the_cpu_has_it():
     assert y.dtype == (torch.bfloat16 if native else torch.float32)
     with pytest.raises(InputError, match="runtime.precision"):
         resolve_precision("fp16", cpu)
+
+
+def test_the_strict_protocol_is_a_preset_of_the_executor_keys_and_a_set_still_wins():
+    cfg = load_config(None, ["sim.protocol=strict"])
+    assert (cfg.sim.protocol, cfg.sim.approach_contact, cfg.sim.pregrasp_opening) == ("strict", "strict", "width")
+    assert load_config(None, ["sim.protocol=strict", "sim.pregrasp_opening=full"]).sim.pregrasp_opening == "full"
+    assert (Config().sim.approach_contact, Config().sim.pregrasp_opening) == ("stop", "full")
+    with pytest.raises(InputError, match="expected one of mrgpd, giga, strict"):
+        load_config(None, ["sim.protocol=lenient"])

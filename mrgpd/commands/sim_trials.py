@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..config import load_config, with_values
+from ..config import PROTOCOLS, load_config, with_values
 from ..errors import InputError
 from ..progress import progress_bar
 from .common import (OutputLock, add_pipeline_arguments, apply_pipeline_arguments, check_output_path,
@@ -25,8 +25,9 @@ def add_arguments(p) -> None:
     p.add_argument("--seeds", default=None, metavar="A-B|A,B,..",
                    help="run --rounds rounds for each of these base seeds (e.g. 0-4, as GIGA) and report "
                         "each seed's rates with a 95%% binomial interval, and their mean and standard deviation")
-    p.add_argument("--protocol", choices=("mrgpd", "giga"), default=None,
-                   help="sim.protocol: giga runs GIGA's clutter-removal protocol (configs/protocols/giga.yaml)")
+    p.add_argument("--protocol", choices=PROTOCOLS, default=None,
+                   help="sim.protocol: giga runs GIGA's clutter-removal protocol (configs/protocols/giga.yaml), "
+                        "strict the executor that fails on any contact on the way in (configs/protocols/strict.yaml)")
     p.add_argument("--json", required=True)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--backend", choices=("local", "ray"), default="local",

@@ -19,7 +19,7 @@ import numpy as np
 import pybullet
 import trimesh
 
-from ..config import Config
+from ..config import PROTOCOLS, Config
 from ..errors import InputError
 from ..geometry import make_transform, matrix_to_quat_xyzw, quat_xyzw_to_matrix, rotation_about_z
 from ..gripper import GripperGeometry
@@ -189,8 +189,8 @@ class World:
             raise InputError(f"scene_type '{scene_type}': expected pile or packed")
         if num_objects < 0:
             raise InputError(f"num_objects {num_objects}: must be >= 0")
-        if s.protocol not in ("mrgpd", "giga"):
-            raise InputError(f"sim.protocol: expected mrgpd or giga, got {s.protocol!r}")
+        if s.protocol not in PROTOCOLS:
+            raise InputError(f"sim.protocol: expected one of {', '.join(PROTOCOLS)}, got {s.protocol!r}")
         self._reset_physics()
         if scene_type == "packed" and s.protocol == "giga":
             self._make_packed_giga(num_objects, split, specs)
