@@ -89,7 +89,9 @@ def test_encode_input_channels_and_errors():
 
 # ---- every input mode: build, one training step, inference -------------------------------------
 
-MODES = [dict(input="rgb"), dict(input="depth"), dict(input="depth", depth_normals=False), dict(input="rgbd"),
+# depth without its normal channels is the one variant only `make test-slow` trains (make test's time).
+MODES = [dict(input="rgb"), dict(input="depth"),
+         pytest.param(dict(input="depth", depth_normals=False), marks=pytest.mark.slow), dict(input="rgbd"),
          dict(input="rgbd", weight_std=True, channels_last=True, rpn_pre_nms_top_n_train=100,
               rpn_post_nms_top_n_train=50, rpn_batch_size_per_image=64, box_batch_size_per_image=32)]
 
