@@ -88,18 +88,22 @@ def test_train_seg_weights_drive_detect_and_resume_only_exports(recorded, tmp_pa
     assert (tmp_path / "w2.pt").exists()
 
 
-def test_serve_command_listens_answers_and_stops_on_interrupt():
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_serve_command_listens_answers_and_stops_on_interrupt(stop):
+    """Ctrl-C and SIGTERM stop the service with exit 0, also when it starts with SIGINT ignored
+    (as a background job of a script starts)."""
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.Popen([sys.executable, "-m", "mrgpd.cli", "serve", "--port", "0",
                              "--set", "segmentation.kind=geometric", "--set", "scoring.kind=antipodal"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:
         line = proc.stdout.readline()
         match = re.search(r"listening on (http://127\.0\.0\.1:\d+)", line)
         assert match, (line, proc.stderr.read() if proc.poll() is not None else "")
         with urllib.request.urlopen(match.group(1) + "/v1/health", timeout=60) as r:
             assert r.status == 200 and json.loads(r.read()) == {"status": "ok"}
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(stop)
         assert proc.wait(timeout=60) == 0
     finally:
         if proc.poll() is None:

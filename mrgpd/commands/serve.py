@@ -1,6 +1,8 @@
 """`mrgpd serve --host 127.0.0.1 --port 8080`: the planner service (docs/FORMATS.md)."""
 from __future__ import annotations
 
+import signal
+
 
 def add_arguments(p) -> None:
     p.add_argument("--host", default="127.0.0.1")
@@ -10,10 +12,18 @@ def add_arguments(p) -> None:
     add_gripper_argument(p)
 
 
+def _stop(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def run(args, cfg) -> int:
     from ..service import GraspService, make_server
     from .common import apply_gripper_argument
 
+    # Ctrl-C and SIGTERM (docker stop, systemd) end the service cleanly, also when it was started
+    # in the background of a script, where SIGINT arrives ignored and Python keeps it so.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _stop)
     cfg = apply_gripper_argument(args, cfg)
     service = GraspService(cfg)
     server = make_server(service, args.host, args.port)
