@@ -144,6 +144,22 @@ def object_scored_detections(heads, class_logits: torch.Tensor, box_regression: 
 
 # ---- weights files --------------------------------------------------------------------
 
+def maskrcnn_with_weights(num_classes: int, seg: SegmentationConfig, arch: dict, state_dict: dict,
+                          where: str) -> MaskRCNN:
+    """`build_maskrcnn` holding `state_dict`'s tensors. Built without storage (the meta device)
+    and given the tensors: the random initialisation of 44 M parameters, a second of every load,
+    is skipped. A state that does not fit (missing, unexpected or unset tensors) is an
+    InputError naming `where`."""
+    with torch.device("meta"):
+        model = build_maskrcnn(num_classes, seg, arch)
+    missing, unexpected = model.load_state_dict(state_dict, strict=False, assign=True)
+    unset = [n for n, t in [*model.named_parameters(), *model.named_buffers()] if t.is_meta]
+    if missing or unexpected or unset:
+        raise InputError(f"{where}: weights do not fit the network "
+                         f"(missing {(missing or unset)[:3]}, unexpected {unexpected[:3]})")
+    return model
+
+
 def save_weights(path: str | Path, model: nn.Module, class_names: list[str], arch: dict,
                  extra: dict | None = None) -> None:
     """Write an fp16 state dict with `class_names` (without background) and `arch` (atomically)."""
@@ -248,15 +264,8 @@ class MaskRCNNSegmenter:
             payload = load_weights(path)
             check_input_mode(payload["arch"], seg, str(path))
             self.class_names = list(payload["class_names"])
-            # Built without storage (the meta device) and given the file's tensors: the random
-            # initialisation of 44 M parameters, a second of every cold start, is skipped.
-            with torch.device("meta"):
-                self.model = build_maskrcnn(len(self.class_names) + 1, seg, payload["arch"])
-            missing, unexpected = self.model.load_state_dict(payload["state_dict"], strict=False, assign=True)
-            unset = [n for n, t in [*self.model.named_parameters(), *self.model.named_buffers()] if t.is_meta]
-            if missing or unexpected or unset:
-                raise InputError(f"{path}: weights do not fit the network "
-                                 f"(missing {(missing or unset)[:3]}, unexpected {unexpected[:3]})")
+            self.model = maskrcnn_with_weights(len(self.class_names) + 1, seg, payload["arch"],
+                                               payload["state_dict"], str(path))
             if self.precision == "bf16":
                 store_matmul_weights_bf16(self.model)
         self.model.to(self.device).eval()

@@ -43,7 +43,7 @@ from .datasets import (Augment, CocoSource, SceneFolderSource, SegmentationDatas
 from ..torch_utils import autocast, fp32_state, load_file, pick_device, save_atomic
 from .inputs import channel_names
 from .maskrcnn import (WEIGHTS_FORMAT, MaskRCNNSegmenter, arch_from_config, build_maskrcnn, check_input_mode,
-                       full_arch, save_weights)
+                       full_arch, maskrcnn_with_weights, save_weights)
 from .metrics import evaluate_segmentation
 from .oracle import OracleSegmenter
 
@@ -99,8 +99,8 @@ def export_weights(checkpoint: str | Path, out: str | Path) -> Path:
     """Write the fp16 weights file of a training checkpoint (what ships in mrgpd/weights/)."""
     ck = load_checkpoint(checkpoint)
     cfg = with_values(Config(), {f"segmentation.{k}": v for k, v in ck["arch"].items()}, str(checkpoint))
-    model = build_maskrcnn(len(ck["class_names"]) + 1, cfg.segmentation, ck["arch"])
-    model.load_state_dict(ck["model"])
+    model = maskrcnn_with_weights(len(ck["class_names"]) + 1, cfg.segmentation, ck["arch"], ck["model"],
+                                  str(checkpoint))
     return _export_model(model, ck["class_names"], ck["arch"], int(ck["step"]), ck.get("last_val"), checkpoint, out)
 
 
