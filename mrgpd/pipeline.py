@@ -145,6 +145,11 @@ class GraspPipeline:
             self._segmenter = load_segmenter(self.cfg)
         return self._segmenter
 
+    @_in_torch_threads
+    def segment(self, frame: RGBDFrame) -> InstanceMasks:
+        """The segmenter's masks of `frame` alone (no grasps), with the runs' torch threads."""
+        return self.segmenter.segment(frame)
+
     # ---- stages ---------------------------------------------------------------------
     def known_classes(self) -> list[str] | None:
         """Classes a target may name: the segmenter's (Mask R-CNN's from its weights file; the

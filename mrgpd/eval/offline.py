@@ -172,10 +172,7 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
             if frame.instances is None:
                 raise InputError(f"{path}: no instances.png, so no segmentation ground truth to evaluate against")
             t = time.perf_counter()
-            from ..torch_utils import torch_threads  # torch: only where a network segments
-
-            with torch_threads(cfg.runtime.threads):
-                masks = pipeline.segmenter.segment(frame)
+            masks = pipeline.segment(frame)
             timings.setdefault("segmentation", []).append(time.perf_counter() - t)
             labels = {o.instance_id: o.label for o in frame.objects}
             gts.append(InstanceMasks.from_id_image(frame.instances, labels))
