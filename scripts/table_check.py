@@ -22,9 +22,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mrgpd import io  # noqa: E402
-from mrgpd.candidates.collision import hand_boxes  # noqa: E402
+from mrgpd.candidates.collision import lowest_box_heights  # noqa: E402
 from mrgpd.config import load_config  # noqa: E402
 from mrgpd.errors import InputError  # noqa: E402
+from mrgpd.eval.ground_truth import TABLE_PLANE_WORLD  # noqa: E402
 from mrgpd.pipeline import GraspPipeline  # noqa: E402
 
 
@@ -33,9 +34,7 @@ def lowest_hand_z(poses: np.ndarray, gripper) -> np.ndarray:
     world-frame grasp poses (N,4,4)."""
     if len(poses) == 0:
         return np.zeros(0)
-    centres, half = hand_boxes(poses, gripper)
-    reach = np.abs(poses[:, 2, :3]) @ half.T  # each box's half extent along world z (N,B)
-    return np.min(centres[..., 2] - reach, axis=1)
+    return lowest_box_heights(poses, gripper, TABLE_PLANE_WORLD).min(axis=1)  # the table is z = 0
 
 
 def check_dataset(pipeline: GraspPipeline, dataset: str, limit: int | None) -> dict:

@@ -42,16 +42,22 @@ def hand_boxes_grasp_frame(gripper: GripperGeometry, width: float | None = None)
     return np.concatenate([fc, pc[None]], axis=0), np.concatenate([fh, ph[None]], axis=0)
 
 
+def lowest_box_heights(poses: np.ndarray, gripper: GripperGeometry, plane: np.ndarray,
+                       width: float | None = None) -> np.ndarray:
+    """(N,B) signed distance (m) above `plane` (4,) of the lowest point of each hand box of each
+    pose (N,4,4) in the plane's frame; negative: that box reaches below the plane."""
+    centres, half = hand_boxes(poses, gripper, width)
+    k = np.einsum("nij,i->nj", poses[:, :3, :3], plane[:3])  # plane normal in grasp axes (N,3)
+    # Lowest point of a box along the plane normal: centre distance minus the support.
+    return centres @ plane[:3] + plane[3] - np.abs(k) @ half.T
+
+
 def boxes_below_plane(poses: np.ndarray, gripper: GripperGeometry, plane: np.ndarray | None,
                       clearance: float = 0.0, width: float | None = None) -> np.ndarray:
     """(N,) True where any hand box comes within `clearance` of the plane's lower side."""
     if plane is None or len(poses) == 0:
         return np.zeros(len(poses), bool)
-    centres, half = hand_boxes(poses, gripper, width)
-    k = np.einsum("nij,i->nj", poses[:, :3, :3], plane[:3])  # plane normal in grasp axes (N,3)
-    # Lowest point of a box along the plane normal: centre distance minus the support.
-    lowest = centres @ plane[:3] + plane[3] - np.abs(k) @ half.T
-    return np.any(lowest < clearance, axis=1)
+    return np.any(lowest_box_heights(poses, gripper, plane, width) < clearance, axis=1)
 
 
 class SceneCollider:
