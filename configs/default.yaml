@@ -192,3 +192,21 @@ runtime:
   device: auto
   threads: 2
   max_image_pixels: 8388608   # per image, checked from the PNG header before decoding
+train_seg:
+  batch: 2
+  lr: 0.0002
+  weight_decay: 0.0001
+  warmup: 300
+  clip_grad: 5.0
+  seed: 0
+  val_scenes: 50
+  val_every: 500
+  checkpoint_every: 200
+  log_every: 10
+train_scorer:
+  batch_size: 128
+  lr: 0.001
+  weight_decay: 0.0001
+  holdout_every: 10
+  seed: 0
+  label: registered

@@ -85,6 +85,9 @@ class RenderConfig:
     shadow_prob: float = 0.8
 
 
+MAX_SCENE_OBJECTS = 30  # more do not fit the 30 cm workspace: placement would only try and drop them
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """The PyBullet world, scenes and grasp execution."""
@@ -319,6 +322,34 @@ class RuntimeConfig:
 
 
 @dataclass(frozen=True)
+class TrainSegConfig:
+    """How `mrgpd train-seg` optimises (mrgpd.segmentation.train); its flags give only paths and
+    the step count."""
+    batch: int = 2                    # images per step
+    lr: float = 2e-4                  # AdamW's peak learning rate
+    weight_decay: float = 1e-4
+    warmup: int = 300                 # steps of linear warm-up, then a cosine decay to 10 %
+    clip_grad: float = 5.0            # gradient norm clipped to this
+    seed: int = 0                     # data order and augmentation (with the step)
+    val_scenes: int = 50              # scenes of the --val folders each evaluation uses
+    val_every: int = 500              # steps between evaluations
+    checkpoint_every: int = 200       # steps between checkpoints (last.pt)
+    log_every: int = 10               # steps between log.jsonl lines
+
+
+@dataclass(frozen=True)
+class TrainScorerConfig:
+    """How `mrgpd train-scorer` optimises (mrgpd.scoring.train); its flags give only paths and
+    counts."""
+    batch_size: int = 128
+    lr: float = 1e-3                  # AdamW, cosine over the epochs
+    weight_decay: float = 1e-4
+    holdout_every: int = 10           # scenes with index % this == 0 validate, == this // 2 test
+    seed: int = 0
+    label: str = "registered"         # registered (true geometry at the view's depth scale) | as_placed
+
+
+@dataclass(frozen=True)
 class Config:
     gripper: str = "panda"            # a preset of configs/gripper or a gripper YAML file: planner and simulator
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -331,6 +362,8 @@ class Config:
     segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
     screening: ScreeningConfig = field(default_factory=ScreeningConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    train_seg: TrainSegConfig = field(default_factory=TrainSegConfig)
+    train_scorer: TrainScorerConfig = field(default_factory=TrainScorerConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -427,6 +460,7 @@ def with_values(cfg: Config, values: dict[str, Any], source: str = "with_values"
 
 # Value rules beyond the type: every number finite; these may be negative; these must be > 0;
 # these are fractions in [0, 1]. Anything else numeric must be >= 0.
+TRAINING_LABELS = ("registered", "as_placed")
 _SIGNED = {"azimuth_deg", "table_height"}
 _POSITIVE = {
     "camera": {"width", "height", "fx", "fy", "cx", "cy", "near", "far", "depth_scale", "distance", "gamma_shape",
@@ -442,6 +476,8 @@ _POSITIVE = {
                      "box_batch_size_per_image", "mask_head_channels", "mask_head_layers", "cluster_eps",
                      "cluster_voxel", "cluster_density"},
     "runtime": {"threads", "max_image_pixels"},
+    "train_seg": {"batch", "lr", "val_scenes", "val_every", "checkpoint_every", "log_every"},
+    "train_scorer": {"batch_size", "lr", "holdout_every"},
 }
 _FRACTIONS = {"gp_rate", "success_min_gap_frac", "table_min_fraction", "score_thresh", "mask_thresh", "nms_thresh",
               "min_exclusive_fraction", "iou_i", "iou_j", "depth_tolerance"}
@@ -473,6 +509,9 @@ def validate(cfg: "Config", source: str) -> None:
                 raise InputError(f"{where}: must be a fraction in [0, 1], got {value}")
     if cfg.camera.near >= cfg.camera.far:
         raise InputError(f"{source}: camera.near {cfg.camera.near} must be below camera.far {cfg.camera.far}")
+    if cfg.train_scorer.label not in TRAINING_LABELS:
+        raise InputError(f"{source}: train_scorer.label: expected one of {', '.join(TRAINING_LABELS)}, "
+                         f"got {cfg.train_scorer.label!r}")
     lo, hi = cfg.perception.workspace_min, cfg.perception.workspace_max
     if not all(a < b for a, b in zip(lo, hi)):
         raise InputError(f"{source}: perception.workspace_min {lo} must lie below workspace_max {hi} on every axis")

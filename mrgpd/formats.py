@@ -20,9 +20,10 @@ import io as _io
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .errors import InputError
-from .geometry import matrix_to_quat_xyzw, quat_xyzw_to_matrix, make_transform
+from .geometry import make_transform, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 from .gripper import POSE_KINDS, GripperGeometry
 from .types import GraspSet
 
@@ -194,8 +195,6 @@ def from_gpd(configs: list[dict], gripper: GripperGeometry, frame: str = "world"
 def nearest_object_points(grasps_world: GraspSet, objects) -> np.ndarray:
     """(N,3) world: per grasp, the point of its target object (ObjectCloud with that instance id)
     nearest the grasp centre; the grasp centre itself where the target has no cloud."""
-    from scipy.spatial import cKDTree
-
     out = grasps_world.positions.copy()
     for o in objects:
         sel = np.flatnonzero(grasps_world.instance_ids == o.instance_id)

@@ -1,4 +1,5 @@
-"""SE(3) helpers on (..., 4, 4) arrays, rotations, pinhole intrinsics, deprojection.
+"""SE(3) helpers on (..., 4, 4) arrays, rotations, pinhole intrinsics, deprojection, and point-set
+geometry (voxel thinning, RANSAC planes).
 
 Frame convention: `T_a_b` maps points expressed in frame b into frame a,
 `p_a = T_a_b @ p_b`. Units are metres and radians throughout.
@@ -254,3 +255,69 @@ def project(points_camera: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarr
     p = np.asarray(points_camera, dtype=np.float64)
     z = np.where(np.abs(p[:, 2]) < 1e-12, 1e-12, p[:, 2])
     return np.stack([intrinsics.fx * p[:, 0] / z + intrinsics.cx, intrinsics.fy * p[:, 1] / z + intrinsics.cy], axis=1)
+
+
+# ---- point sets ------------------------------------------------------------------------
+
+def voxel_downsample(points: np.ndarray, voxel_size: float,
+                     normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """One point per occupied voxel (the first one met), so each kept point is a real
+    measurement with its own pixel index. Returns (points, normals, kept_index)."""
+    if voxel_size <= 0 or len(points) == 0:
+        idx = np.arange(len(points))
+        return points, normals, idx
+    keys = np.floor(points / voxel_size).astype(np.int64)
+    _, kept = np.unique(keys, axis=0, return_index=True)
+    kept.sort()
+    return points[kept], (normals[kept] if normals is not None else None), kept
+
+
+def fit_plane_ransac(points: np.ndarray, distance: float, rng: np.random.Generator, iterations: int = 256,
+                     up: np.ndarray | None = None, max_tilt_deg: float = 90.0,
+                     eval_points: int | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """RANSAC plane with the most inliers among (N,3) `points` (metres, any frame).
+
+    `iterations` random point triplets (from `rng`) give one plane each; every plane's inliers
+    (points within `distance` m) are counted at once, in chunks of points, on all points or on
+    `eval_points` of them drawn at random; the best plane is refitted by least squares (SVD) to
+    its inliers. With `up` (3,) only planes whose normal is within `max_tilt_deg` of it count,
+    and the normal returned points along `up`.
+
+    Returns (plane (4,) [a, b, c, d] with unit normal (a, b, c), distance n.p + d;
+    inliers (N,) bool of the refitted plane), or None when no plane can be formed.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    n_pts = len(points)
+    if n_pts < 3 or iterations < 1:
+        return None
+    tri = points[rng.integers(0, n_pts, size=(iterations, 3))]                  # (M,3,3)
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])           # (M,3)
+    norm = np.linalg.norm(normals, axis=1)
+    ok = norm > 1e-12                                                          # drop collinear triplets
+    if up is not None:
+        up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+        ok &= np.abs(normals @ up) >= np.cos(np.radians(max_tilt_deg)) * norm
+    if not ok.any():
+        return None
+    normals = normals[ok] / norm[ok, None]
+    d = -np.einsum("ij,ij->i", normals, tri[ok, 0])
+    sample = points
+    if eval_points is not None and n_pts > eval_points:
+        sample = points[rng.choice(n_pts, size=eval_points, replace=False)]
+    counts = np.zeros(len(normals), np.int64)
+    chunk = max(1, (1 << 20) // len(normals))   # about a million distances (8 MiB) at a time
+    for s in range(0, len(sample), chunk):
+        counts += np.count_nonzero(np.abs(sample[s:s + chunk] @ normals.T + d) < distance, axis=0)
+    best = int(np.argmax(counts))
+    normal, d0 = normals[best], float(d[best])
+    inliers = np.abs(points @ normal + d0) < distance
+    if np.count_nonzero(inliers) >= 3:
+        p_in = points[inliers]
+        centre = p_in.mean(axis=0)
+        refit = np.linalg.svd(p_in - centre, full_matrices=False)[2][2]
+        normal = refit if refit @ normal >= 0 else -refit
+        d0 = -float(normal @ centre)
+        inliers = np.abs(points @ normal + d0) < distance
+    if up is not None and normal @ up < 0:
+        normal, d0 = -normal, -d0
+    return np.concatenate([normal, [d0]]), inliers

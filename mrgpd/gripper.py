@@ -6,10 +6,11 @@ y = closing direction, x = y cross z, origin = centre of the closing region
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
+import pybullet_data
 import yaml
 
 from .errors import InputError
@@ -58,8 +59,6 @@ def _mesh_path(ref: str, yaml_dir: Path) -> Path:
     """'pybullet_data:REL' (inside the installed pybullet_data), an absolute path, or one
     relative to the gripper file's folder."""
     if ref.startswith("pybullet_data:"):
-        import pybullet_data
-
         return Path(pybullet_data.getDataPath()) / ref.split(":", 1)[1]
     p = Path(ref)
     return p if p.is_absolute() else yaml_dir / p
@@ -208,8 +207,6 @@ def _xyz_rpy(xyz, rpy) -> np.ndarray:
 
 def _checked_frames(g: GripperGeometry, path: Path) -> GripperGeometry:
     """The tool-frame fields as tuples of 3 finite numbers, the joint names as a tuple of strings."""
-    import dataclasses
-
     fixed = {}
     for k in _FRAME_FIELDS:
         v = getattr(g, k)
@@ -224,4 +221,4 @@ def _checked_frames(g: GripperGeometry, path: Path) -> GripperGeometry:
             or not all(isinstance(n, str) and n for n in names)):
         raise InputError(f"{path}: field 'joint_names' must be a list of 1 or 2 joint names, got {names!r}")
     fixed["joint_names"] = tuple(names)
-    return dataclasses.replace(g, **fixed)
+    return replace(g, **fixed)

@@ -18,9 +18,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .config import RuntimeConfig
 from .errors import InputError
 from .geometry import CameraIntrinsics, finite_number, rigid_transform
-from .types import ObjectInfo, RGBDFrame
+from .types import InstanceMasks, ObjectInfo, RGBDFrame
 
 CLOUD_SUFFIXES = (".pcd", ".ply")
 
@@ -37,8 +38,6 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def _default_max_pixels() -> int:
-    from .config import RuntimeConfig
-
     return RuntimeConfig.max_image_pixels
 
 
@@ -530,8 +529,6 @@ def instance_masks_from_png(ids: np.ndarray, labels: dict[int, str] | None, shap
                             source: str):
     """An 8- or 16-bit single-channel instance-id image (0 = background) of an image of `shape`
     (H,W) to `InstanceMasks` (scores 1; ids without a label are 'object')."""
-    from .types import InstanceMasks
-
     if ids.ndim != 2 or ids.dtype not in (np.uint8, np.uint16):
         raise InputError(f"{source}: expected a single-channel 8- or 16-bit instance-id PNG, got "
                          f"{ids.dtype} {ids.shape}")

@@ -15,19 +15,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .candidates import CandidateSampler
+from .candidates.generate import support_rng
 from .config import Config, load_config, parse_workspace
+from .descriptors import GraspImageDescriber
 from .errors import InputError
 from .geometry import invert, rigid_transform
-from .io import check_cloud_scale, finite_points
 from .gripper import GripperGeometry
+from .io import check_cloud_scale, finite_points
 from .perception import crop_workspace, object_clouds, points_to_cloud, scene_cloud
-from .candidates import CandidateSampler
-from .descriptors import GraspImageDescriber
+from .scoring import load_scorer
 from .screening import GraspSelector
+from .segmentation import load_segmenter
 from .segmentation.geometric import add_unexplained_clusters, cluster_cloud
-from .support_plane import SupportPlane, frame_in_world
+from .support_plane import SupportPlane, find_support_plane, frame_in_world
 from .types import GraspSet, InstanceMasks, ObjectCloud, RGBDFrame
-
 
 
 class StageTimer:
@@ -110,7 +112,7 @@ def _in_torch_threads(method):
     """`method` run with torch's threads at self.cfg.runtime.threads, put back after."""
     @functools.wraps(method)
     def run_in_threads(self, *args, **kwargs):
-        from .torch_utils import torch_threads  # torch is heavy: loaded with the first run, not the import
+        from .torch_utils import torch_threads  # lazy: torch (4 s), loaded with the first run, not the import
 
         with torch_threads(self.cfg.runtime.threads):
             return method(self, *args, **kwargs)
@@ -133,7 +135,6 @@ class GraspPipeline:
         self.sampler = sampler or CandidateSampler(cfg.candidates, cfg.perception, self.gripper, threads)
         self.describer = describer or GraspImageDescriber(cfg.descriptors, self.gripper, threads)
         if scorer is None:
-            from .scoring import load_scorer  # torch and the weights: loaded only when not passed
             scorer = load_scorer(cfg)
         self.scorer = scorer
         self.selector = selector or GraspSelector(cfg.screening, cfg.candidates, self.gripper, threads)
@@ -141,7 +142,6 @@ class GraspPipeline:
     @property
     def segmenter(self):
         if self._segmenter is None:
-            from .segmentation import load_segmenter
             self._segmenter = load_segmenter(self.cfg)
         return self._segmenter
 
@@ -314,9 +314,6 @@ def scene_support(points_world: np.ndarray, cfg: Config, seed: int, camera_world
     every stage: up is world +z, cfg.perception's table settings (table_height used when set),
     RANSAC draws from the candidates' support stream of `seed`. None with
     cfg.candidates.table_remove off."""
-    from .candidates.generate import support_rng
-    from .support_plane import find_support_plane
-
     if not cfg.candidates.table_remove:
         return None
     p = cfg.perception

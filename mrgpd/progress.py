@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import sys
 
+from tqdm import tqdm
+
 
 def progress_bar(total: int | None, desc: str, unit: str, initial: int = 0, file=None, enabled: bool = True):
     """A tqdm bar over `total` units on `file` (default stderr); shown only when `enabled` and `file`
     is a terminal (a disabled bar takes updates and prints nothing)."""
-    from tqdm import tqdm
-
     file = sys.stderr if file is None else file
     try:
         on_terminal = bool(file.isatty())

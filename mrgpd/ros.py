@@ -20,14 +20,19 @@ import sys
 
 import numpy as np
 
+from .commands.common import parse_targets
+from .config import load_config
 from .errors import InputError
+from .formats import resolve_output
 from .geometry import CameraIntrinsics, make_transform, quat_xyzw_to_matrix
+from .pipeline import GraspPipeline
+from .results import output_document
 from .types import RGBDFrame
 
 
 def ros_available() -> bool:
     """True when rclpy and the message packages the node needs import."""
-    try:
+    try:  # lazy: ROS 2 is optional, and present only where its set-up was sourced
         import moveit_msgs.srv  # noqa: F401
         import rclpy  # noqa: F401
         import sensor_msgs.msg  # noqa: F401
@@ -93,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         print("mrgpd.ros: rclpy (with moveit_msgs and sensor_msgs) is not importable; source your ROS 2 "
               "set-up first, or call the HTTP service (mrgpd serve) instead", file=sys.stderr)
         return 2
+    # lazy: ROS 2 (checked above)
     import rclpy
     from moveit_msgs.msg import Grasp, MoveItErrorCodes
     from moveit_msgs.srv import GraspPlanning
@@ -100,12 +106,6 @@ def main(argv: list[str] | None = None) -> int:
     from rosidl_runtime_py.set_message import set_message_fields
     from sensor_msgs.msg import CameraInfo, Image
     from tf2_ros import Buffer, TransformListener
-
-    from .commands.common import parse_targets
-    from .results import output_document
-    from .config import load_config
-    from .formats import resolve_output
-    from .pipeline import GraspPipeline
 
     class GraspPlanningNode(Node):
         def __init__(self) -> None:

@@ -28,13 +28,14 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 
-from . import io
+from . import formats, io
 from .config import Config, parse_workspace
 from .errors import InputError
 from .formats import FORMATS
 from .geometry import rigid_transform
 from .gripper import POSE_KINDS
 from .pipeline import GraspPipeline
+from .results import output_document
 from .support_plane import frame_in_world
 
 MAX_BODY_BYTES = 32 * 1024 * 1024
@@ -139,8 +140,6 @@ class GraspRequest:
 def parse_request(body, max_pixels: int) -> GraspRequest:
     """The request of a decoded JSON `body`, every field checked (images by their PNG headers,
     against `max_pixels`); a bad field is a RequestError(422) naming it."""
-    from . import formats
-
     if not isinstance(body, dict):
         raise RequestError(422, "body: expected a JSON object")
     frame_out = body.get("frame")
@@ -266,8 +265,6 @@ class GraspService:
             raise RequestError(422, str(e)) from None
 
     def _document(self, result, T_world_camera, req: GraspRequest) -> dict:
-        from .results import output_document
-
         doc = output_document(result, T_world_camera, req.frame_out, req.all_grasps, req.fmt, req.pose,
                               self.pipeline.gripper, self.cfg)
         if req.fmt == "graspnet":  # the .npy's rows as JSON

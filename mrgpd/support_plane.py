@@ -23,11 +23,13 @@ point p is n . p + d, positive on the side the objects stand on (the camera's si
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from .perception import fit_plane_ransac
+from .errors import InputError
+from .geometry import deproject, fit_plane_ransac, invert, voxel_downsample
 
 RANSAC_ITERATIONS = 200        # random triplets; the table holds most points, so few suffice
 RANSAC_EVAL_POINTS = 5000      # hypotheses are scored on this many random points (the refit uses all)
@@ -184,7 +186,6 @@ def _judge(points, plane, band, s, ranges, viewpoint, up, min_fraction) -> tuple
         if viewpoint is not None and len(below):
             # A point below a solid support is seen past its edge, never through it: only points
             # whose ray from the camera crosses the plane among its inliers count against it.
-            from scipy.spatial import cKDTree
 
             rays = points[below] - viewpoint
             denom = rays @ normal
@@ -277,10 +278,6 @@ def world_frame_from_support(depth_m: np.ndarray, intrinsics, source: str = "cam
     centroid when nothing stands on it), and world x is the camera's x axis projected onto the
     plane. Raises InputError naming `source` when no support plane can be trusted.
     """
-    from .errors import InputError
-    from .geometry import deproject, invert
-    from .perception import voxel_downsample
-
     points, _ = deproject(depth_m, intrinsics)
     points, _, _ = voxel_downsample(points, WORLD_FRAME_VOXEL)
     support = find_support_plane(points, np.random.default_rng(WORLD_FRAME_SEED), 0.005, 0.2, np.zeros(3))
@@ -308,7 +305,5 @@ def frame_in_world(frame):
     gets the world frame of `world_frame_from_support` (InputError when no plane can be trusted)."""
     if frame.T_world_camera is not None:
         return frame
-    import dataclasses
-
     T = world_frame_from_support(frame.depth_m, frame.intrinsics, f"{frame.name or 'frame'}: camera.json")
-    return dataclasses.replace(frame, T_world_camera=T)
+    return replace(frame, T_world_camera=T)

@@ -19,6 +19,7 @@ import trimesh
 
 from .errors import InputError
 from .gripper import GripperGeometry
+from .io import atomic_write_bytes
 from .types import GraspSet
 from .vis import _colour
 
@@ -131,8 +132,6 @@ def glb_from_html(text: str) -> bytes:
 def write_vis3d(path: str | Path, result, grasps: GraspSet, gripper: GripperGeometry, frame=None, cfg=None,
                 title: str = "mrgpd") -> Path:
     """Write the view to `path`: .glb (binary glTF) or .html (self-contained page)."""
-    from .io import atomic_write_bytes
-
     p = Path(path)
     if p.suffix.lower() not in SUFFIXES:
         raise InputError(f"--vis3d {p}: expected a .html or .glb file name")

@@ -52,9 +52,10 @@ SMALL_SEG = ["--set", "runtime.precision=fp32"] + [x for k, v in TINY_SEG.items(
 
 def train_one_step(recorded, tmp_path):
     run, weights = tmp_path / "run", tmp_path / "seg.pt"
-    assert main(["train-seg", "--data", str(recorded / "ds"), "--out", str(run), "--steps", "1", "--batch", "1",
-                 "--val", str(recorded / "ds"), "--val-scenes", "1", "--val-every", "1", "--checkpoint-every", "1",
-                 "--warmup", "1", "--export", str(weights), "--json", str(tmp_path / "r.json")] + SMALL_SEG) == 0
+    assert main(["train-seg", "--data", str(recorded / "ds"), "--out", str(run), "--steps", "1",
+                 "--val", str(recorded / "ds"), "--export", str(weights), "--json", str(tmp_path / "r.json"),
+                 "--set", "train_seg.batch=1", "--set", "train_seg.val_scenes=1", "--set", "train_seg.val_every=1",
+                 "--set", "train_seg.checkpoint_every=1", "--set", "train_seg.warmup=1"] + SMALL_SEG) == 0
     return run, weights
 
 
@@ -132,3 +133,16 @@ def test_demo_command_as_make_demo_runs_it(tmp_path):
     assert main(["demo", "--vis", str(tmp_path / "demo.png"), "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert doc["objects_total"] == 5 and doc["attempts"] >= 1
+
+
+@pytest.mark.parametrize("argv, key", [
+    (["train-seg", "--data", "d", "--lr", "1e-4"], "train_seg.lr=1e-4"),
+    (["train-seg", "--data", "d", "--checkpoint-every", "50"], "train_seg.checkpoint_every=50"),
+    (["train-scorer", "--data", "d", "--batch-size", "64"], "train_scorer.batch_size=64"),
+    (["train-scorer", "--data", "d", "--threads", "2"], "runtime.threads=2"),
+])
+def test_training_flags_that_became_config_keys_name_their_key(argv, key, capsys):
+    """Training options live in the config's train_seg / train_scorer sections; an old flag says where."""
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2 and f"is now a config key: --set {key}" in capsys.readouterr().err

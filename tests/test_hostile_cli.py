@@ -93,7 +93,7 @@ def test_scorer_checkpoint_with_code_is_refused_and_never_runs(tmp_path, capsys)
     n = 40
     np.savez(data / "shard_00000.npz", images=rng.integers(0, 255, (n, 3, 60, 60), dtype=np.uint8),
              labels=rng.integers(0, 2, n).astype(np.uint8), scene=np.arange(n) % 10)
-    rc, err = cli(capsys, "train-scorer", "--data", data, "--resume", ckpt, "--channels", "3", "--epochs", 1,
+    rc, err = cli(capsys, "train-scorer", "--data", data, "--resume", ckpt, "--epochs", 1,
                   "--out", tmp_path / "run", "--weights-out", tmp_path / "w.pt", "--set", "descriptors.channels=3")
     assert_one_line_error(rc, err, "last.ckpt", "not an mrgpd scorer checkpoint")
     assert not marker.exists()

@@ -3,9 +3,8 @@ import open3d as o3d
 import pytest
 
 from mrgpd.config import PerceptionConfig
-from mrgpd.geometry import CameraIntrinsics, look_at
-from mrgpd.perception import (estimate_normals, fit_plane_ransac, object_clouds, scene_cloud,
-                               smallest_eigenvectors, voxel_downsample)
+from mrgpd.geometry import CameraIntrinsics, fit_plane_ransac, look_at, voxel_downsample
+from mrgpd.perception import estimate_normals, object_clouds, scene_cloud, smallest_eigenvectors
 from mrgpd.types import InstanceMasks, RGBDFrame
 
 

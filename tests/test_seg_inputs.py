@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from mrgpd import io
-from mrgpd.config import Config
+from mrgpd.config import Config, with_values
 from mrgpd.errors import InputError
 from mrgpd.geometry import CameraIntrinsics
 from mrgpd.segmentation import GENERIC_CLASS
@@ -193,10 +193,11 @@ def test_adapted_run_counts_its_steps_and_schedule_from_zero(tmp_path):
     io.write_scene(tmp_path / "d" / "s0", make_frame())
     rgb = build_maskrcnn(len(CLASSES) + 1, tiny_cfg().segmentation)
     save_weights(tmp_path / "rgb.pt", rgb, CLASSES, arch_from_config(tiny_cfg().segmentation), extra={"step": 2})
-    opts = dict(data=[str(tmp_path / "d")], batch=1, warmup=4, lr=1e-4, log_every=1, checkpoint_every=100,
-                class_names=CLASSES + [GENERIC_CLASS])
+    cfg = with_values(tiny_cfg(input="rgbd"), {"train_seg.batch": 1, "train_seg.warmup": 4, "train_seg.lr": 1e-4,
+                                               "train_seg.log_every": 1, "train_seg.checkpoint_every": 100})
     res = train_segmentation(TrainOptions(out=str(tmp_path / "rgbd"), steps=1, resume=str(tmp_path / "rgb.pt"),
-                                          adapt=True, **opts), tiny_cfg(input="rgbd"), progress=False)
+                                          adapt=True, data=[str(tmp_path / "d")], class_names=CLASSES + [GENERIC_CLASS]),
+                             cfg, progress=False)
     assert res["step"] == 1 and res["last_losses"]
     log = [json.loads(x) for x in (tmp_path / "rgbd" / "log.jsonl").read_text().splitlines()]
     assert log[0]["data"]["start_step"] == 0

@@ -186,9 +186,10 @@ def test_train_resume_export_load(tmp_path, precision):
     data = tmp_path / "data"
     io.write_scene(data / "s0", make_frame(96, 128))
     io.write_scene(data / "s1", make_frame(96, 128, objects=False))
-    cfg = with_values(tiny_cfg(), {"runtime.precision": precision})
-    opts = TrainOptions(data=[str(data)], out=str(tmp_path / "run"), steps=1, batch=1, val=[str(data)], val_scenes=1,
-                        val_every=100, checkpoint_every=100, log_every=1, warmup=1, class_names=CLASSES)
+    cfg = with_values(tiny_cfg(), {"runtime.precision": precision, "train_seg.batch": 1, "train_seg.val_scenes": 1,
+                                   "train_seg.val_every": 100, "train_seg.checkpoint_every": 100,
+                                   "train_seg.log_every": 1, "train_seg.warmup": 1})
+    opts = TrainOptions(data=[str(data)], out=str(tmp_path / "run"), steps=1, val=[str(data)], class_names=CLASSES)
     res = train_segmentation(opts, cfg, progress=False)
     assert res["step"] == 1 and (tmp_path / "run" / "last.pt").exists()
     val = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines() if '"val"' in x]

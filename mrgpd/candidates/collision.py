@@ -16,6 +16,7 @@ The half-space test is exact on the box corners, for every grasp.
 """
 from __future__ import annotations
 
+import fcl
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -158,8 +159,6 @@ class SceneCollider:
     def _fcl(self, poses, gripper, width, owner, point_index) -> np.ndarray:
         """FCL broad + narrow phase between the boxes of `poses` and the balls `point_index`
         that the prefilter found near them. Returns hit (N,)."""
-        import fcl
-
         centres, half = hand_boxes(poses, gripper, width)
         geoms = [fcl.Box(*(2 * h)) for h in half]
         boxes, key = [], {}

@@ -26,6 +26,7 @@ from scipy.spatial import cKDTree
 
 from ..config import CandidatesConfig
 from ..gripper import GripperGeometry
+from ..parallel import map_in_threads, split_ranges
 from ..types import GraspSet, ObjectCloud
 from .collision import SceneCollider
 from .local_frame import ball_pairs
@@ -116,8 +117,6 @@ def tolerant_among_best(grasps: GraspSet, objects: list[ObjectCloud], collider: 
     at the first block that holds a tolerant one: the grasp chosen is the one a check of all
     top_k would choose, at a fraction of its cost. Grasps left unchecked are False. `threads`
     parts of a block are checked side by side (each verdict depends on its grasp alone)."""
-    from ..parallel import map_in_threads, split_ranges
-
     n = len(grasps)
     out = np.zeros(n, bool)
     if n == 0 or cfg.depth_tolerance <= 0.0 or viewpoint is None:

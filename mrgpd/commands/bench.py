@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from ..config import with_values
 from ..errors import InputError
@@ -78,8 +79,6 @@ GPD_REFERENCE = {"preprocess": 0.40, "candidates": 0.27, "descriptors": 2.70, "s
 
 
 def run(args, cfg) -> int:
-    from tqdm import tqdm
-
     from .. import io
     from ..eval.grasp_stage import STAGES, judge_on_truth, run_grasp_stage
     from ..pipeline import GraspPipeline

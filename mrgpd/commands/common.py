@@ -1,6 +1,8 @@
 """Pieces the subcommands share: JSON output, side-file names, target parsing, stage flags."""
 from __future__ import annotations
 
+import argparse
+import fcntl
 import json
 import os
 import tempfile
@@ -8,7 +10,7 @@ from pathlib import Path
 
 from ..config import Config, parse_workspace, with_values
 from ..errors import InputError
-from ..types import GraspSet
+from ..gripper import GripperGeometry
 
 
 def add_pipeline_arguments(p) -> None:
@@ -22,6 +24,17 @@ def add_pipeline_arguments(p) -> None:
     add_gripper_argument(p)
 
 
+def add_moved_flags(p, moved: dict[str, str]) -> None:
+    """Flags that became config keys ({"--lr": "train_seg.lr"}): hidden, and using one is the one-line
+    error naming its key, not argparse's 'unrecognized arguments'."""
+    class Moved(argparse.Action):
+        def __call__(self, parser, namespace, values, option_string=None):
+            parser.error(f"{option_string} is now a config key: --set {moved[option_string]}={values}")
+
+    for flag in moved:
+        p.add_argument(flag, action=Moved, help=argparse.SUPPRESS)
+
+
 def add_gripper_argument(p) -> None:
     p.add_argument("--gripper", default=None, metavar="NAME|FILE.yaml",
                    help="the hand (the config's gripper): a preset of configs/gripper (panda, robotiq_2f85, "
@@ -32,8 +45,6 @@ def apply_gripper_argument(args, cfg: Config) -> Config:
     """`cfg` with --gripper as its gripper, checked now (a bad file is a one-line error before any work)."""
     if not getattr(args, "gripper", None):
         return cfg
-    from ..gripper import GripperGeometry
-
     GripperGeometry.load(args.gripper)
     return with_values(cfg, {"gripper": args.gripper}, "--gripper")
 
@@ -111,8 +122,6 @@ class OutputLock:
         self.fd: int | None = None
 
     def __enter__(self) -> "OutputLock":
-        import fcntl
-
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
         try:

@@ -14,8 +14,7 @@ from ..formats import FORMATS
 from ..gripper import POSE_KINDS
 from ..results import output_document
 from ..support_plane import frame_in_world
-from .common import (add_pipeline_arguments, apply_pipeline_arguments, check_output_path,
-                     parse_targets, write_json)
+from .common import add_pipeline_arguments, apply_pipeline_arguments, check_output_path, parse_targets, write_json
 
 
 def add_arguments(p) -> None:

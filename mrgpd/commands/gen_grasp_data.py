@@ -6,11 +6,13 @@ so an interrupted run leaves usable data.
 """
 from __future__ import annotations
 
+import multiprocessing as mp
 import time
-from pathlib import Path
 
 from ..config import with_values
 from ..errors import InputError
+from ..progress import progress_bar
+from .common import check_output_path, write_json
 
 
 def add_arguments(parser) -> None:
@@ -43,11 +45,7 @@ def _one(job):
 
 
 def run(args, cfg) -> int:
-    import multiprocessing as mp
-
     from ..graspdata import ShardWriter, agreement, write_summary
-    from ..progress import progress_bar
-    from .common import write_json
 
     for name in ("scenes", "per_class", "max_candidates", "samples", "workers", "shard_size"):
         if getattr(args, name) < 1:
@@ -56,7 +54,6 @@ def run(args, cfg) -> int:
         raise InputError("--address: only with --backend ray")
     if args.execute < 0:
         raise InputError(f"--execute: must be at least 0, got {args.execute}")
-    from .common import check_output_path
 
     out = check_output_path(args.out, "--out", folder=True)
     check_output_path(args.json, "--json")

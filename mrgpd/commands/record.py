@@ -4,17 +4,16 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from ..config import MAX_SCENE_OBJECTS
 from ..errors import InputError
 from .common import OutputLock, check_output_path, write_json
-
-MAX_OBJECTS = 30  # more do not fit the 30 cm workspace: placement would only try and drop them
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, help="output dataset folder (one scene folder per scene)")
     parser.add_argument("--scenes", type=int, default=20, help="number of scenes")
     parser.add_argument("--scene-type", choices=["pile", "packed"], default="pile")
-    parser.add_argument("--objects", type=int, default=5, help=f"objects per scene (1 to {MAX_OBJECTS})")
+    parser.add_argument("--objects", type=int, default=5, help=f"objects per scene (1 to {MAX_SCENE_OBJECTS})")
     parser.add_argument("--seed", type=int, default=0, help="base seed (scene i gets its own derived seed)")
     parser.add_argument("--split", default="train",
                         help="train | test | unseen | random_train, or several joined with '+'")
@@ -29,13 +28,12 @@ def add_arguments(parser) -> None:
 
 
 def run(args, cfg) -> int:
-    from ..errors import InputError
     from ..sim.record import record_scenes
 
     if args.backend != "ray" and (args.address or args.workers != 1):
         raise InputError("--address and --workers: only with --backend ray")
-    if not 1 <= args.objects <= MAX_OBJECTS:
-        raise InputError(f"--objects {args.objects}: must be between 1 and {MAX_OBJECTS} (the workspace holds no more)")
+    if not 1 <= args.objects <= MAX_SCENE_OBJECTS:
+        raise InputError(f"--objects {args.objects}: must be between 1 and {MAX_SCENE_OBJECTS} (the workspace holds no more)")
     check_output_path(args.out, "--out", folder=True)
     check_output_path(args.json, "--json")
     render_frames = None

@@ -3,11 +3,12 @@ from __future__ import annotations
 
 import signal
 
+from .common import add_gripper_argument, apply_gripper_argument
+
 
 def add_arguments(p) -> None:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8080)
-    from .common import add_gripper_argument
 
     add_gripper_argument(p)
 
@@ -18,7 +19,6 @@ def _stop(signum, frame) -> None:
 
 def run(args, cfg) -> int:
     from ..service import GraspService, make_server
-    from .common import apply_gripper_argument
 
     # Ctrl-C and SIGTERM (docker stop, systemd) end the service cleanly, also when it was started
     # in the background of a script, where SIGINT arrives ignored and Python keeps it so.

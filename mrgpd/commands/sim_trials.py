@@ -7,14 +7,14 @@ writing one `--json` are refused (`OUT.lock`).
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
-from ..config import PROTOCOLS, load_config, with_values
+from ..config import MAX_SCENE_OBJECTS, PROTOCOLS, load_config, with_values
 from ..errors import InputError
 from ..progress import progress_bar
-from .common import (OutputLock, add_pipeline_arguments, apply_pipeline_arguments, check_output_path,
-                     parse_targets, pipeline_plan, sidecar_path, write_json)
-from .record import MAX_OBJECTS
+from .common import (OutputLock, add_pipeline_arguments, apply_pipeline_arguments, check_output_path, parse_targets,
+                     pipeline_plan, sidecar_path, write_json)
 
 
 def add_arguments(p) -> None:
@@ -45,16 +45,15 @@ def add_arguments(p) -> None:
 
 def _run_params(seeds: list[int], cfg, spec) -> dict:
     """What must match for a resumed run to continue the same experiment (not --rounds or
-    --workers, nor runtime settings, which do not change results)."""
+    --workers, nor the runtime and training sections, which do not change results)."""
     config = cfg.to_dict()
-    config.pop("runtime", None)
+    for section in ("runtime", "train_seg", "train_scorer"):
+        config.pop(section, None)
     return {"seed": seeds[0] if len(seeds) == 1 else seeds, "scene_type": spec.scene_type, "objects": spec.num_objects, "split": spec.split,
             "target": spec.target, "max_consecutive_failures": spec.max_consecutive_failures, "config": config}
 
 
 def _check_resume(params_path: Path, params: dict, log, rounds: int, seeds: list[int]) -> None:
-    import json
-
     from ..eval.trials import round_seed
 
     if params_path.exists():
@@ -102,8 +101,8 @@ def run(args, cfg) -> int:
         raise InputError("--rounds, --objects and --workers must be at least 1")
     if args.address and args.backend != "ray":
         raise InputError("--address: only with --backend ray")
-    if args.objects > MAX_OBJECTS:
-        raise InputError(f"--objects {args.objects}: at most {MAX_OBJECTS} objects fit the workspace")
+    if args.objects > MAX_SCENE_OBJECTS:
+        raise InputError(f"--objects {args.objects}: at most {MAX_SCENE_OBJECTS} objects fit the workspace")
     out = check_output_path(args.json, "--json")
     if args.protocol:  # the preset goes under the config file and --set, as sim.protocol in them would
         cfg = load_config(args.config, [f"sim.protocol={args.protocol}"] + list(args.overrides))
@@ -127,7 +126,6 @@ def run(args, cfg) -> int:
         try:
             if args.resume:
                 _check_resume(params_path, params, log, args.rounds, seeds)
-            import json
 
             from ..io import atomic_write_bytes
 

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from ..errors import InputError
+from .common import add_moved_flags, check_output_path
 
 
 def add_arguments(p) -> None:
@@ -15,16 +16,9 @@ def add_arguments(p) -> None:
     p.add_argument("--images", default=None, metavar="DIR", help="image folder of --coco")
     p.add_argument("--out", default="runs/seg", help="run folder: last.pt, log.jsonl, config.yaml")
     p.add_argument("--steps", type=int, default=6000, help="final step (a resumed run continues up to it)")
-    p.add_argument("--batch", type=int, default=2)
     p.add_argument("--resume", default=None, metavar="CKPT", help="checkpoint (last.pt) or exported weights file")
     p.add_argument("--val", action="append", default=[], metavar="DIR",
                    help="held-out dataset folder for periodic metrics (repeatable)")
-    p.add_argument("--val-scenes", type=int, default=50, help="scenes of --val used per evaluation")
-    p.add_argument("--val-every", type=int, default=500)
-    p.add_argument("--checkpoint-every", type=int, default=200)
-    p.add_argument("--lr", type=float, default=2e-4)
-    p.add_argument("--warmup", type=int, default=300)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=0, help="data-loading worker processes")
     p.add_argument("--classes", default=None,
                    help="comma-separated class names (default: the object set's, then the generic 'object')")
@@ -35,6 +29,8 @@ def add_arguments(p) -> None:
                    help="write fp16 weights at the end (default path: mrgpd/weights/maskrcnn_preact50.pt); "
                         "with --resume and --steps 0 (or not above the checkpoint's step), only exports")
     p.add_argument("--json", default=None, metavar="OUT", help="write the result summary as JSON")
+    add_moved_flags(p, {f"--{k.replace('_', '-')}": f"train_seg.{k}" for k in
+                        ("batch", "lr", "warmup", "seed", "val_scenes", "val_every", "checkpoint_every")})
 
 
 def run(args, cfg) -> int:
@@ -43,12 +39,12 @@ def run(args, cfg) -> int:
     from ..segmentation.maskrcnn import SHIPPED_WEIGHTS
     from ..segmentation.train import TrainOptions, train_segmentation, training_class_names
 
-    for name in ("steps", "batch", "val_scenes", "val_every", "checkpoint_every"):
-        if getattr(args, name) <= 0 and not (name == "steps" and args.resume and getattr(args, name) == 0):
-            raise InputError(f"--{name.replace('_', '-')}: must be positive, got {getattr(args, name)}")
+    if args.steps < 0 or (args.steps == 0 and not args.resume):
+        raise InputError(f"--steps: must be positive (0 only with --resume: export), got {args.steps}")
+    if args.workers < 0:
+        raise InputError(f"--workers: must not be negative, got {args.workers}")
     if not args.resume and not args.data and not args.coco:
         raise InputError("train-seg: give training data with --data DIR and/or --coco FILE.json --images DIR")
-    from .common import check_output_path
 
     check_output_path(args.out, "--out", folder=True)
     check_output_path(args.json, "--json")
@@ -56,9 +52,7 @@ def run(args, cfg) -> int:
     torch.set_num_threads(cfg.runtime.threads)
     opts = TrainOptions(
         data=list(args.data), coco=args.coco, images=args.images, out=args.out, steps=args.steps,
-        batch=args.batch, resume=args.resume, val=list(args.val), val_scenes=args.val_scenes, val_every=args.val_every,
-        checkpoint_every=args.checkpoint_every, lr=args.lr, warmup=args.warmup, seed=args.seed,
-        workers=args.workers,
+        resume=args.resume, val=list(args.val), workers=args.workers,
         export=None if args.export is None else (args.export or str(SHIPPED_WEIGHTS)),
         class_names=[c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else None,
         adapt=args.adapt,

@@ -34,11 +34,13 @@ to close the gaps between points.
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from ..gripper import GripperGeometry
+from ..parallel import map_in_threads, split_ranges
 from ..types import GraspSet
 
 NUM_VIEWS = 3
@@ -74,8 +76,6 @@ def _dilate3_stack(img: np.ndarray) -> np.ndarray:
     OpenCV's SIMD dilation runs on the whole stack as one tall image; then the first and
     last row of each image, which saw a row of the neighbouring image, are redone alone.
     """
-    import cv2
-
     H, W = img.shape[-2:]
     stack = img.reshape(-1, H, W)
     kernel = np.ones((3, 3), np.uint8)
@@ -305,8 +305,6 @@ def grasp_images_for(cloud, grasps: GraspSet, gripper: GripperGeometry, cfg, vie
     clouds; None only for camera-frame clouds). threads: the grasps split into that many parts
     imaged side by side (each image depends on its grasp alone: the same images).
     """
-    from ..parallel import map_in_threads, split_ranges
-
     parts = split_ranges(len(grasps), threads)
 
     def part(k: int) -> np.ndarray:

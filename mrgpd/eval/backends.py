@@ -19,10 +19,15 @@ that apply its per-scene function (`ray_map_unordered`), unordered as its proces
 from __future__ import annotations
 
 import contextlib
+import socket
 from typing import Iterator
 
 from ..config import Config, with_values
 from ..errors import InputError
+from ..sim.randomize import SceneRandomizer
+from ..sim.record import render_scene
+from ..sim.world import World
+from .trials import run_round
 
 
 class RoundWorker:
@@ -35,8 +40,6 @@ class RoundWorker:
         self.planner = make_plan(self.cfg, spec.target)
 
     def run(self, round_index: int, seed: int) -> tuple[int, list[dict]]:
-        from .trials import run_round
-
         return round_index, run_round(self.cfg, self.spec, seed, self.planner, round_index)
 
 
@@ -44,19 +47,13 @@ class RecordWorker:
     """One Ray actor's World (made once), rendering `record`'s scenes by index."""
 
     def __init__(self, cfg: Config, seed: int, scene_type: str, num_objects: int, split: str) -> None:
-        from ..sim.world import World
-
         self.world = World(cfg, 0)
         self.randomizer = None
         if cfg.render.randomize:
-            from ..sim.randomize import SceneRandomizer
-
             self.randomizer = SceneRandomizer(cfg)
         self.args = (seed, scene_type, num_objects, split)
 
     def run(self, index: int):
-        from ..sim.record import render_scene
-
         seed, scene_type, num_objects, split = self.args
         return index, render_scene(self.world, seed, index, scene_type, num_objects, split, self.randomizer)
 
@@ -72,7 +69,7 @@ class CallWorker:
 
 
 def _import_ray():
-    try:
+    try:  # lazy: Ray is optional (the ray extra)
         import ray
     except ImportError:
         raise InputError("--backend ray: Ray is not installed (pip install -e '.[ray]')") from None
@@ -82,8 +79,6 @@ def _import_ray():
 def _check_reachable(address: str) -> None:
     """A HOST:PORT (or ray://HOST:PORT) that nothing answers on fails here, in seconds, with one line;
     Ray itself keeps retrying for minutes."""
-    import socket
-
     hostport = address.split("://", 1)[-1]
     host, _, port = hostport.rpartition(":")
     if not host or not port.isdigit():

@@ -26,9 +26,9 @@ TRUE_TABLE_DISTANCE = 0.001
 
 def mesh_in_world(info: ObjectInfo):
     """The object's mesh (trimesh), scaled to metres and placed at T_world_object."""
-    import trimesh  # here: only judging on true meshes needs it
+    import trimesh  # lazy: 0.7 s, only judging on true meshes needs it
 
-    from ..sim.objects import resolve_mesh  # here: importing mrgpd.sim loads PyBullet
+    from ..sim.objects import resolve_mesh  # lazy: mrgpd.sim loads the simulator (PyBullet, trimesh)
 
     path = resolve_mesh(info.mesh)
     if not path.exists():
@@ -53,7 +53,7 @@ def sample_surfaces(meshes: dict[int, object], rng: np.random.Generator, spacing
                     table_half_size: float = 0.25, table_spacing: float = 0.004) -> SurfaceSamples:
     """Sample each mesh at about one point per `spacing`^2 of area, plus the table plane z = 0
     as a grid (normal +z) over [-table_half_size, table_half_size]^2."""
-    import trimesh  # here: only judging on true meshes needs it
+    import trimesh  # lazy: 0.7 s, only judging on true meshes needs it
 
     pts, nrm, ids = [], [], []
     for iid, mesh in meshes.items():

@@ -24,12 +24,18 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from .. import io
+from .. import io, vis
+from ..candidates.antipodal import antipodal_test
+from ..candidates.collision import SceneCollider, boxes_below_plane
 from ..config import Config
 from ..errors import InputError
+from ..geometry import transform_points, voxel_downsample
+from ..perception import depth_to_points, estimate_normals
+from ..segmentation.geometric import cluster_cloud
 from ..segmentation.metrics import evaluate_segmentation
-from ..support_plane import frame_in_world
+from ..support_plane import find_support_plane, frame_in_world
 from ..types import GraspSet, InstanceMasks
 from .ground_truth import GraspJudge, scene_ground_truth
 
@@ -72,12 +78,6 @@ class ObservedJudge:
     """
 
     def __init__(self, frame, gripper, cfg: Config) -> None:
-        from ..candidates.collision import SceneCollider
-        from ..geometry import transform_points
-        from ..perception import depth_to_points, estimate_normals, voxel_downsample
-        from ..segmentation.geometric import cluster_cloud
-        from ..support_plane import find_support_plane
-
         self.gripper, self.cfg = gripper, cfg
         points_camera, pixel_index = depth_to_points(frame)
         points = transform_points(frame.T_world_camera, points_camera)
@@ -107,11 +107,6 @@ class ObservedJudge:
         antipodal_judged: whether the view shows surfaces facing both fingers in the closing
         region (at least cfg.candidates.antipodal_min_contacts points each): a single view
         rarely sees an object's far side, and "antipodal" counts only where it does."""
-        from scipy.spatial import cKDTree
-
-        from ..candidates.antipodal import antipodal_test
-        from ..candidates.collision import boxes_below_plane
-
         n = len(grasps)
         if n == 0:
             return {k: np.zeros(0, bool) for k in ("one_object", "collision_free", "antipodal", "above_support",
@@ -225,10 +220,9 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
                                "reference_plane": obs.support.to_json()}
         per_scene.append(rec)
         if vis_dir is not None:
-            from .. import vis  # here: only --vis draws
             img = vis.draw_scene(frame, result.masks, result.grasps, pipeline.gripper, result.labels())
             vis.save_rgb(f"{vis_dir}/{frame.name or len(per_scene)}.png", img)
-            from ..vis3d import write_vis3d  # and the same scene in 3D
+            from ..vis3d import write_vis3d  # lazy: trimesh (0.7 s), for --vis only
             write_vis3d(f"{vis_dir}/{frame.name or len(per_scene)}.html", result, result.grasps, pipeline.gripper,
                         frame, cfg, title=f"mrgpd: {frame.name}")
         if progress:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import base64
 import collections
 import html
+import io
 import json
 import math
 from dataclasses import dataclass, field
@@ -36,6 +37,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError
+from ..io import atomic_write_bytes
 
 Z_95 = 1.959963984540054      # the standard normal's 0.975 quantile
 DEPTH_SCALE_BINS = [(0.0, 0.97), (0.97, 0.99), (0.99, 1.01), (1.01, 1.03), (1.03, math.inf)]
@@ -203,12 +205,12 @@ def load_trials(path: Path, attempts_file: Path, doc: dict | None = None, name: 
 
 # ---- figures ----------------------------------------------------------------------------
 def _pyplot():
-    try:
+    try:  # lazy: matplotlib is optional (the report extra)
         import matplotlib
     except ImportError:
         return None
     matplotlib.use("Agg")  # files only, never a window
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: as above
 
     return plt
 
@@ -409,8 +411,6 @@ def evaluate_section(docs: list[tuple[str, dict]]) -> str:
 
 
 def _png_bytes(fig) -> bytes:
-    import io
-
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight", metadata={"Software": None})
     return buf.getvalue()
@@ -453,7 +453,6 @@ def write_report(paths: list[Path], out: Path, attempts_of: Callable[[Path], Pat
         sections.append(evaluate_section(evals))
         if plt:
             figures.update(evaluate_figures(evals, plt))
-    from ..io import atomic_write_bytes
 
     written, imgs = [], []
     for name, fig in figures.items():

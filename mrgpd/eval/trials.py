@@ -16,11 +16,16 @@ segmenter and future planners all run through the same loop.
 """
 from __future__ import annotations
 
+import ctypes
 import json
 import multiprocessing as mp
 import os
+import signal
+import sys
+import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -28,8 +33,10 @@ import numpy as np
 from ..config import Config, with_values
 from ..errors import InputError
 from ..geometry import matrix_to_quat_xyzw
+from ..io import atomic_write_bytes
 from ..sim.world import World
 from ..types import GraspSet, RGBDFrame
+from ..vis3d import write_vis3d
 from .report import wilson_interval
 
 
@@ -100,7 +107,6 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
             planning_time = time.perf_counter() - t
             grasps = result.grasps
             if spec.vis3d_dir and result.result is not None:
-                from ..vis3d import write_vis3d
                 write_vis3d(f"{spec.vis3d_dir}/round{round_index:03d}_attempt{k}.html", result.result, grasps,
                             world.gripper, frame, cfg, title=f"mrgpd: round {round_index}, attempt {k}")
             rec = {"round": round_index, "seed": seed, "attempt": k, "objects_placed": num_placed,
@@ -224,8 +230,6 @@ class AttemptsLog:
     """
 
     def __init__(self, path, resume: bool) -> None:
-        from pathlib import Path
-
         self.path = Path(path)
         self.rounds: dict[tuple, list[dict]] = {}
         if resume and self.path.exists():
@@ -255,8 +259,6 @@ class AttemptsLog:
         return rounds
 
     def _rewrite(self) -> None:
-        from ..io import atomic_write_bytes
-
         atomic_write_bytes(self.path, b"".join(json.dumps(r).encode() + b"\n"
                                                 for i in sorted(self.rounds, key=_sort_key) for r in self.rounds[i]))
 
@@ -284,15 +286,8 @@ _WORKER: dict = {}
 def _die_with_parent() -> None:
     """A worker process ends when the process that started it does, even on SIGKILL (which runs no
     clean-up): Linux's PR_SET_PDEATHSIG, and a watchdog thread for other systems."""
-    import os
-    import signal
-    import sys
-    import threading
-
     parent = os.getppid()
     if sys.platform.startswith("linux"):
-        import ctypes
-
         try:
             ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
         except (OSError, AttributeError):
@@ -312,8 +307,6 @@ def _die_with_parent() -> None:
 def _init_worker(cfg: Config, spec: TrialSpec, threads: int, make_plan: PlannerFactory,
                  child: bool = False) -> None:
     if child:
-        import signal
-
         _die_with_parent()
         # Ctrl-C reaches the whole process group: the driver stops the pool, workers stay quiet.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -350,7 +343,7 @@ def run_trials(cfg: Config, spec: TrialSpec, rounds: int, seed: int, make_plan: 
             progress(res)
 
     if backend == "ray":
-        from .backends import ray_round_results
+        from .backends import ray_round_results  # lazy: Ray is optional, and backends imports this module
 
         for i, res in ray_round_results(cfg, spec, jobs, workers, address, make_plan):
             done(i, res)

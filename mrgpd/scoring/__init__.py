@@ -12,6 +12,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from ..errors import InputError
+from ..gripper import GripperGeometry
+from .heuristic import AntipodalHeuristicScorer
 
 
 @runtime_checkable
@@ -33,7 +35,7 @@ def load_scorer(cfg) -> Scorer:
     """The scorer `cfg.scoring.kind` names ('cnn' or 'antipodal'), configured from `cfg` (a Config)."""
     kind = cfg.scoring.kind
     if kind == "cnn":
-        from .cnn import CNNScorer, default_weights_path
+        from .cnn import CNNScorer, default_weights_path  # lazy: torch (4 s), only for this scorer
 
         path = cfg.scoring.weights or default_weights_path(cfg.descriptors.channels)
         scorer = CNNScorer(path, cfg.runtime.precision, cfg.runtime.device, cfg.scoring.batch_size,
@@ -44,9 +46,6 @@ def load_scorer(cfg) -> Scorer:
                              f"descriptors.image_size={cfg.descriptors.image_size}")
         return scorer
     if kind == "antipodal":
-        from ..gripper import GripperGeometry
-        from .heuristic import AntipodalHeuristicScorer
-
         c = cfg.candidates
         return AntipodalHeuristicScorer(GripperGeometry.load(cfg.gripper), c.friction_deg,
                                         c.antipodal_min_contacts, c.contact_thresh)

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from ..errors import InputError
 from ..parallel import map_in_threads
@@ -73,8 +74,6 @@ def to_float_batch(images: np.ndarray | torch.Tensor, device: torch.device,
 def fused_for_inference(net: LeNetScorerNet) -> nn.Module:
     """A copy of `net` for inference: each BatchNorm folded into the conv before it, NHWC memory
     format (oneDNN's fast path for bf16 on CPU). Same outputs as net.eval()."""
-    from torch.nn.utils.fusion import fuse_conv_bn_eval
-
     net = copy.deepcopy(net).eval()
     layers = list(net.features)
     fused: list[nn.Module] = []

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import TRAINING_LABELS
 from ..errors import InputError
 
 
-LABEL_KINDS = ("registered", "as_placed")
 
 
 def load_shards(data_dir: str | Path, label: str = "registered") -> dict[str, np.ndarray]:
@@ -24,8 +24,8 @@ def load_shards(data_dir: str | Path, label: str = "registered") -> dict[str, np
     label: 'registered' (the shards' `labels`: true geometry registered to the view's depth scale)
     or 'as_placed' (`labels_true`: true geometry where it is, what execution meets).
     """
-    if label not in LABEL_KINDS:
-        raise InputError(f"--label: expected one of {', '.join(LABEL_KINDS)}, got {label!r}")
+    if label not in TRAINING_LABELS:
+        raise InputError(f"train_scorer.label: expected one of {', '.join(TRAINING_LABELS)}, got {label!r}")
     key = "labels" if label == "registered" else "labels_true"
     d = Path(data_dir)
     if not d.is_dir():

@@ -12,29 +12,28 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.stats import rankdata
 from torch import nn
 
+from ..config import TrainScorerConfig
 from ..errors import InputError
 from ..progress import progress_bar
 from ..torch_utils import autocast
 from .cnn import LeNetScorerNet, save_weights, to_float_batch
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrainSettings:
-    epochs: int = 40
-    batch_size: int = 128
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    holdout_every: int = 10          # scenes with index % holdout_every == 0 are held out
+    """One run: the config's train_scorer section, its precision, and the command's counts."""
+    epochs: int
+    hyper: TrainScorerConfig = field(default_factory=TrainScorerConfig)
     precision: str = "auto"          # auto | bf16 autocast | fp32 (torch_utils.resolve_precision)
     time_limit_s: float = 0.0        # stop after the epoch that passes this (0 = no limit)
-    seed: int = 0
 
 
 def binary_metrics(prob: np.ndarray, labels: np.ndarray, threshold: float = 0.5) -> dict:
@@ -51,8 +50,6 @@ def binary_metrics(prob: np.ndarray, labels: np.ndarray, threshold: float = 0.5)
 
 def roc_auc(prob: np.ndarray, labels: np.ndarray) -> float:
     """Area under the ROC curve (the chance a random positive outscores a random negative; ties half)."""
-    from scipy.stats import rankdata
-
     y = labels.astype(bool)
     n_pos, n_neg = int(y.sum()), int((~y).sum())
     if n_pos == 0 or n_neg == 0:
@@ -107,17 +104,17 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
     images, labels, scene = data["images"], data["labels"].astype(np.float32), data["scene"]
     if images.ndim != 4 or images.dtype != np.uint8:
         raise InputError(f"data: images must be (N,C,S,S) uint8, got {images.shape} {images.dtype}")
-    tr, va, te = split_by_scene(scene, settings.holdout_every)
+    tr, va, te = split_by_scene(scene, settings.hyper.holdout_every)
     if len(tr) == 0 or len(va) == 0 or len(te) == 0:
         raise InputError(f"data: need scenes for training, validation and test (holdout_every="
-                         f"{settings.holdout_every}); got {len(tr)}, {len(va)} and {len(te)} samples")
+                         f"{settings.hyper.holdout_every}); got {len(tr)}, {len(va)} and {len(te)} samples")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     C, S = images.shape[1], images.shape[2]
-    torch.manual_seed(settings.seed)
-    rng = np.random.default_rng(settings.seed)
+    torch.manual_seed(settings.hyper.seed)
+    rng = np.random.default_rng(settings.hyper.seed)
     net = LeNetScorerNet(C, S).to(device).to(memory_format=torch.channels_last)   # oneDNN's fast layout
-    opt = torch.optim.AdamW(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
+    opt = torch.optim.AdamW(net.parameters(), lr=settings.hyper.lr, weight_decay=settings.hyper.weight_decay)
     start_epoch, best, history = 0, {}, []
     if resume:
         rp = Path(resume)
@@ -128,13 +125,13 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
         net.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         start_epoch, best, history = ck["epoch"], ck["best"], ck["history"]
-        rng = np.random.default_rng([settings.seed, start_epoch])
+        rng = np.random.default_rng([settings.hyper.seed, start_epoch])
         log(f"resumed from {rp} at epoch {start_epoch}")
     pos_frac = float(labels[tr].mean())
     # Weight positives so both classes count alike (the as-placed labels are not balanced).
     loss_fn = nn.BCEWithLogitsLoss(pos_weight=torch.tensor((1 - pos_frac) / max(pos_frac, 1e-6), device=device))
     t0 = time.perf_counter()
-    steps_per_epoch = -(-len(tr) // settings.batch_size)
+    steps_per_epoch = -(-len(tr) // settings.hyper.batch_size)
     bar = progress_bar(settings.epochs * steps_per_epoch, "train-scorer", "step",
                        initial=start_epoch * steps_per_epoch)
 
@@ -145,12 +142,12 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
     for epoch in range(start_epoch, settings.epochs):
         # Cosine schedule over the run's total epochs (computed, so a resumed run may extend it).
         for group in opt.param_groups:
-            group["lr"] = float(settings.lr * 0.5 * (1 + np.cos(np.pi * epoch / settings.epochs)))
+            group["lr"] = float(settings.hyper.lr * 0.5 * (1 + np.cos(np.pi * epoch / settings.epochs)))
         net.train()
         order = rng.permutation(tr)
         total, seen = 0.0, 0
-        for s in range(0, len(order), settings.batch_size):
-            idx = np.sort(order[s:s + settings.batch_size])
+        for s in range(0, len(order), settings.hyper.batch_size):
+            idx = np.sort(order[s:s + settings.hyper.batch_size])
             x = to_float_batch(images[idx], device, channels_last=True)
             y = torch.from_numpy(labels[idx]).to(device)
             with autocast(device, settings.precision):
@@ -175,8 +172,8 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
             meta = {"heldout": best["test"], "validation": best["val"], "epoch": best["epoch"],
                     "train_samples": int(len(tr)), "val_samples": int(len(va)), "test_samples": int(len(te)),
                     "train_positive_fraction": pos_frac, "data": data_summary or {},
-                    "split": f"scenes: validation index % {settings.holdout_every} == 0, "
-                             f"test index % {settings.holdout_every} == {settings.holdout_every // 2}"}
+                    "split": f"scenes: validation index % {settings.hyper.holdout_every} == 0, "
+                             f"test index % {settings.hyper.holdout_every} == {settings.hyper.holdout_every // 2}"}
             save_weights(out_dir / "best_fp16.pt", net, meta)
         # best and history through JSON: plain floats, not numpy scalars, which a data-only
         # (weights_only) load refuses.

@@ -16,10 +16,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
+from ..candidates.local_frame import ball_pairs
 from ..config import ScreeningConfig
 from ..gripper import GripperGeometry
+from ..parallel import map_in_threads, split_ranges
 from ..types import GraspSet, InstanceMasks, ObjectCloud
+
 
 def label_points(pixel_index: np.ndarray, masks: InstanceMasks) -> np.ndarray:
     """Instance id (N,) of each point from the mask holding its pixel; 0 for background or unknown pixel."""
@@ -53,10 +57,6 @@ def screen_candidates(grasps: GraspSet, points: np.ndarray, point_ids: np.ndarra
     Vectorised over (grasp, nearby point) pairs from one KD-tree query; `threads` parts of
     the grasps are judged side by side (each verdict depends on its grasp alone).
     """
-    from scipy.spatial import cKDTree
-
-    from ..parallel import map_in_threads, split_ranges
-
     n = len(grasps)
     if n == 0 or len(points) == 0:
         return ScreeningResult(np.zeros(n), np.zeros(n), np.zeros(n, bool), np.zeros(n, bool))
@@ -84,8 +84,6 @@ def _screen(grasps: GraspSet, points: np.ndarray, point_ids: np.ndarray, scene_t
             gripper: GripperGeometry, cfg: ScreeningConfig, approach_distance: float) -> ScreeningResult:
     """screen_candidates on one part of the grasps; `scene_tree` holds all `points`,
     `sweep_trees[u]` = (indices, tree) of the points of instances other than target u."""
-    from ..candidates.local_frame import ball_pairs
-
     n = len(grasps)
     tgt_all = grasps.instance_ids
     R, t = grasps.poses[:, :3, :3], grasps.positions

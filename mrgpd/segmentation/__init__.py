@@ -16,6 +16,8 @@ from typing import Protocol, runtime_checkable
 from ..config import Config
 from ..errors import InputError
 from ..types import InstanceMasks, RGBDFrame
+from .geometric import GeometricSegmenter
+from .oracle import OracleSegmenter
 
 SEGMENTER_KINDS = ("maskrcnn", "oracle", "geometric")
 #: the generic class: every shape not of a named class is trained as it; targets name the others
@@ -33,16 +35,12 @@ def load_segmenter(cfg: Config, kind: str | None = None) -> Segmenter:
     """The segmenter named by `kind` (default `cfg.segmentation.kind`), models loaded once."""
     kind = kind or cfg.segmentation.kind
     if kind == "maskrcnn":
-        from .maskrcnn import MaskRCNNSegmenter
+        from .maskrcnn import MaskRCNNSegmenter  # lazy: torch (4 s), only for this segmenter
 
         return MaskRCNNSegmenter(cfg)
     if kind == "oracle":
-        from .oracle import OracleSegmenter
-
         return OracleSegmenter()
     if kind == "geometric":
-        from .geometric import GeometricSegmenter
-
         return GeometricSegmenter(cfg)
     raise InputError(f"segmentation.kind: expected one of {', '.join(SEGMENTER_KINDS)}, got {kind!r}")
 

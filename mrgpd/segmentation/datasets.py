@@ -27,6 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from pycocotools.coco import COCO
 
 from ..errors import InputError
 from ..io import list_scenes, read_scene
@@ -123,7 +124,7 @@ def object_set_class_names(cfg) -> list[str] | None:
     """The class names of the simulator's object set (`cfg.sim.object_set`), or None when the
     simulator package is not there."""
     try:
-        from ..sim.objects import load_object_set
+        from ..sim.objects import load_object_set  # lazy: mrgpd.sim loads the simulator (PyBullet, trimesh)
     except ImportError:
         return None
     return load_object_set(cfg.sim.object_set).classes
@@ -138,8 +139,6 @@ class CocoSource:
     """
 
     def __init__(self, json_path: str | Path, images_dir: str | Path, class_names: list[str] | None = None) -> None:
-        from pycocotools.coco import COCO
-
         json_path, self.images_dir = Path(json_path), Path(images_dir)
         if not json_path.exists():
             raise InputError(f"{json_path}: COCO annotation file not found")

@@ -11,13 +11,15 @@ lies above it is clustered with Open3D's DBSCAN (Euclidean clustering with a den
 floor). Clustering runs on voxel centroids, not raw points, so its cost does not grow
 with the image resolution; every point inherits its voxel's cluster.
 
-The plane's RANSAC is ours (`perception.fit_plane_ransac`, numpy, vectorised over hypotheses)
+The plane's RANSAC is ours (`geometry.fit_plane_ransac`, numpy, vectorised over hypotheses)
 rather than Open3D's `segment_plane`, because Open3D's draws from a global, unseeded
 generator and our results must be reproducible from a seed.
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..config import Config, SegmentationConfig
 from ..geometry import transform_points
@@ -72,7 +74,7 @@ def cluster_cloud(points: np.ndarray, cfg: SegmentationConfig, table_distance: f
 
 def _cluster_voxels(points: np.ndarray, cfg: SegmentationConfig) -> tuple[np.ndarray, np.ndarray]:
     """DBSCAN on voxel centroids: (voxel labels (V,), inverse (N,) voxel of each point)."""
-    import open3d as o3d
+    import open3d as o3d  # lazy: 1.3 s to import, for the clustering only
 
     keys = np.floor(points / cfg.cluster_voxel).astype(np.int64)
     _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
@@ -115,8 +117,6 @@ UNEXPLAINED_LABEL = "object"
 def _pixel_spacing(px: np.ndarray, W: int) -> int:
     """Median distance (pixels, rounded up, 1..15) from each of the flat pixel indices `px` to
     its nearest other one."""
-    from scipy.spatial import cKDTree
-
     if len(px) < 2:
         return 1
     uv = np.c_[px % W, px // W].astype(np.float64)
@@ -137,9 +137,6 @@ def add_unexplained_clusters(masks: InstanceMasks, scene: ObjectCloud, cfg: Segm
     `shape` (H,W). A new mask holds its points' pixels and their 8 neighbours that no other
     mask holds. Returns `masks` itself when nothing is unexplained.
     """
-    from scipy.spatial import cKDTree
-    import cv2
-
     H, W = shape
     if len(scene) == 0:
         return masks

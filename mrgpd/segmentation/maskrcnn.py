@@ -21,8 +21,9 @@ from torchvision.models.detection import MaskRCNN
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
+from torchvision.ops import boxes as box_ops
 
-from ..config import Config, RuntimeConfig, SegmentationConfig
+from ..config import Config, SegmentationConfig
 from ..errors import InputError
 from ..torch_utils import autocast, fp16_state, fp32_state, load_file, pick_device, resolve_precision, save_atomic
 from ..types import InstanceMasks, RGBDFrame
@@ -120,8 +121,6 @@ def object_scored_detections(heads, class_logits: torch.Tensor, box_regression: 
     class and boxed by that class's regression; score threshold, small-box removal and one NMS
     across classes, then the top `detections_per_img`. Per image: boxes (K,4) in input pixels,
     scores (K,), labels (K,) int64 >= 1."""
-    from torchvision.ops import boxes as box_ops
-
     boxes_per_image = [len(p) for p in proposals]
     pred_boxes = heads.box_coder.decode(box_regression, proposals)  # (R, C, 4)
     probs = torch.softmax(class_logits.float(), -1)                  # (R, C)

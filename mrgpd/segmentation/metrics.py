@@ -25,6 +25,9 @@ import contextlib
 import io
 
 import numpy as np
+from pycocotools import mask as mask_utils
+from pycocotools.coco import COCO
+from pycocotools.cocoeval import COCOeval
 
 from ..types import InstanceMasks
 
@@ -63,10 +66,6 @@ def greedy_match(iou: np.ndarray, scores: np.ndarray, allowed: np.ndarray | None
 
 def _coco_ap(pred: list[InstanceMasks], gt: list[InstanceMasks], cat_of: dict[str, int] | None) -> dict:
     """COCO segm AP with pycocotools. `cat_of` maps label -> category id; None = class-agnostic."""
-    from pycocotools import mask as mask_utils
-    from pycocotools.coco import COCO
-    from pycocotools.cocoeval import COCOeval
-
     def rle(m: np.ndarray) -> dict:
         r = mask_utils.encode(np.asfortranarray(m.astype(np.uint8)))
         r["counts"] = r["counts"].decode("ascii")

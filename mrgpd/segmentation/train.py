@@ -2,7 +2,7 @@
 
 `train_segmentation(opts, cfg)` runs the loop behind `mrgpd train-seg`:
 
-- AdamW with a linear warm-up and a cosine decay to 10 % over `opts.steps` (the absolute
+- AdamW (`cfg.train_seg`) with a linear warm-up and a cosine decay to 10 % over `opts.steps` (the absolute
   final step: resuming with a larger `steps` continues the schedule from where it is);
 - forward passes under bf16 autocast on CPU (`cfg.runtime.precision`), or on CUDA when
   present; gradients clipped (training from scratch has early spikes);
@@ -12,7 +12,7 @@
   metrics (`evaluate_segmentation`) per `val_every` steps when a validation set is given;
 - `export_weights` writes the fp16 weights that ship in `mrgpd/weights/`.
 
-The data order and augmentation depend only on `opts.seed` and the step (see
+The data order and augmentation depend only on `cfg.train_seg.seed` and the step (see
 `datasets.SegmentationDataset`), so a resumed run sees what an uninterrupted one would.
 
 A resumed network keeps its architecture and classes; with `opts.adapt` it takes the config's
@@ -37,13 +37,14 @@ import torch
 from ..config import Config, with_values
 from ..errors import InputError
 from ..io import list_scenes, read_scene
+from ..progress import progress_bar
+from ..torch_utils import autocast, fp32_state, load_file, pick_device, save_atomic
 from . import GENERIC_CLASS
 from .datasets import (Augment, CocoSource, SceneFolderSource, SegmentationDataset, collate, object_set_class_names,
                        scene_class_names)
-from ..torch_utils import autocast, fp32_state, load_file, pick_device, save_atomic
 from .inputs import channel_names
-from .maskrcnn import (WEIGHTS_FORMAT, MaskRCNNSegmenter, arch_from_config, build_maskrcnn, check_input_mode,
-                       full_arch, maskrcnn_with_weights, save_weights)
+from .maskrcnn import (WEIGHTS_FORMAT, MaskRCNNSegmenter, arch_from_config, build_maskrcnn, check_input_mode, full_arch,
+                       maskrcnn_with_weights, save_weights)
 from .metrics import evaluate_segmentation
 from .oracle import OracleSegmenter
 
@@ -59,19 +60,9 @@ class TrainOptions:
     images: str | None = None                   # ... and its image folder
     out: str = "runs/seg"
     steps: int = 6000                           # absolute final step
-    batch: int = 2
     resume: str | None = None                   # a checkpoint or an exported weights file
     val: list = field(default_factory=list)    # held-out dataset folders
-    val_scenes: int = 50                        # how many of their scenes each evaluation uses (evenly spaced)
-    val_every: int = 500
-    checkpoint_every: int = 200
-    log_every: int = 10
-    lr: float = 2e-4
-    weight_decay: float = 1e-4
-    warmup: int = 300
-    clip_grad: float = 5.0
-    seed: int = 0
-    workers: int = 0
+    workers: int = 0                            # data-loading processes
     export: str | None = None                   # write fp16 weights here at the end
     class_names: list | None = None
     adapt: bool = False                         # resumed network to the config's input and these classes
@@ -261,7 +252,7 @@ def _model_and_optimizer(opts: TrainOptions, cfg: Config, ck: dict | None, adapt
         start = 0 if adapting else int(ck["step"])
     model.to(device).train()
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
+    opt = torch.optim.AdamW(params, lr=cfg.train_seg.lr, weight_decay=cfg.train_seg.weight_decay)
     if ck and ck.get("optimizer") and not adapting:
         opt.load_state_dict(ck["optimizer"])
     if ck and ck.get("torch_rng") is not None and not adapting:
@@ -274,25 +265,23 @@ def _training_data(opts: TrainOptions, cfg: Config, class_names: list[str], arch
     scenes). The item of
     each step is fixed by the seed, so a resumed run sees what an uninterrupted one would."""
     sources = build_sources(opts, class_names)
-    val_scenes = validation_scenes(opts.val, opts.val_scenes) if opts.val else []
+    val_scenes = validation_scenes(opts.val, cfg.train_seg.val_scenes) if opts.val else []
     data_info = {"train_images": ds_size(sources), "skipped_scenes": sum(getattr(s, "skipped", 0) for s in sources),
                  "val_scenes": len(val_scenes), "start_step": start}
     seg = cfg.segmentation
     ds = SegmentationDataset(sources, seg.input_width, seg.input_height,
-                             augment=Augment(), seed=opts.seed, length=max(opts.steps, start) * opts.batch,
+                             augment=Augment(), seed=cfg.train_seg.seed, length=max(opts.steps, start) * cfg.train_seg.batch,
                              input_mode=arch.get("input", "rgb"), depth_normals=arch.get("depth_normals", False),
                              depth_range=arch.get("depth_range", seg.depth_range),
                              cache_dir=seg.train_cache or None)
-    loader = torch.utils.data.DataLoader(ds, batch_size=opts.batch, collate_fn=collate,
-                                         sampler=range(start * opts.batch, opts.steps * opts.batch),
+    loader = torch.utils.data.DataLoader(ds, batch_size=cfg.train_seg.batch, collate_fn=collate,
+                                         sampler=range(start * cfg.train_seg.batch, opts.steps * cfg.train_seg.batch),
                                          num_workers=opts.workers, persistent_workers=opts.workers > 0)
     return loader, data_info, val_scenes
 
 
 def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -> dict:
     """Train; returns {'step', 'checkpoint', 'last_losses', 'val', 'seconds_per_step', ...}."""
-    from ..progress import progress_bar
-
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     device = pick_device(cfg.runtime.device)
@@ -312,7 +301,7 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
         json.dump(asdict(opts), f, indent=1)
 
     with torch.random.fork_rng(devices=[]):  # seeded here, global state untouched after
-        torch.manual_seed(opts.seed)
+        torch.manual_seed(cfg.train_seg.seed)
         model, opt, params, start = _model_and_optimizer(opts, cfg, ck, adapting, class_names, arch, device)
         loader, data_info, val_scenes = _training_data(opts, cfg, class_names, arch, start)
 
@@ -348,9 +337,9 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
                                            f"({ {k: float(v) for k, v in losses.items()} })")
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
-                    grad_norm = torch.nn.utils.clip_grad_norm_(params, opts.clip_grad)
+                    grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.train_seg.clip_grad)
                     for group in opt.param_groups:  # the schedule is a function of the step alone
-                        group["lr"] = opts.lr * lr_factor(step, opts.warmup, opts.steps)
+                        group["lr"] = cfg.train_seg.lr * lr_factor(step, cfg.train_seg.warmup, opts.steps)
                     opt.step()
                     step += 1
                     window_n += 1
@@ -358,19 +347,19 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
                     bar.update(1)
                     loss = float(loss.detach())
                     bar.set_postfix(loss=f"{loss:.3f}")
-                    if step % opts.log_every == 0:
+                    if step % cfg.train_seg.log_every == 0:
                         now = time.perf_counter()
                         log({"step": step, "loss": float(loss), **last_losses, "grad_norm": float(grad_norm),
                              "lr": opt.param_groups[0]["lr"], "seconds_per_step": (now - window_t) / window_n,
                              "time": time.time()})
                         window_t, window_n = now, 0
-                    if opts.val and (step % opts.val_every == 0 or step == opts.steps):
+                    if opts.val and (step % cfg.train_seg.val_every == 0 or step == opts.steps):
                         model.eval()
                         last_val = validate(model, class_names, cfg, val_scenes)
                         model.train()
                         log({"step": step, "val": last_val, "time": time.time()})
                         window_t, window_n = time.perf_counter(), 0  # validation time is not step time
-                    if step % opts.checkpoint_every == 0:
+                    if step % cfg.train_seg.checkpoint_every == 0:
                         save()
                     if flag.stop:
                         break

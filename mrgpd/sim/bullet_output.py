@@ -15,6 +15,8 @@ import os
 import sys
 import tempfile
 
+from pybullet_utils.bullet_client import BulletClient
+
 _DROP = (b"argv[0]=", b"pybullet build time:")
 
 
@@ -57,7 +59,5 @@ with pybullet_lines_dropped(2):
 
 def connect_direct():
     """A `BulletClient` in DIRECT mode, its connect line filtered from fd 1."""
-    from pybullet_utils.bullet_client import BulletClient
-
     with pybullet_lines_dropped(1):
         return BulletClient(connection_mode=pybullet.DIRECT)

@@ -17,10 +17,12 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pybullet
+from scipy import ndimage
 
 from ..config import CameraConfig
 from ..errors import InputError
 from ..geometry import CameraIntrinsics, invert, look_at
+from .sensor_noise import SENSOR_MODELS, apply_sensor_model
 
 # Optical frame to OpenGL eye frame (x right, y up, z backwards).
 _T_GL_OPTICAL = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -66,7 +68,6 @@ def apply_depth_noise(depth_m: np.ndarray, cfg: CameraConfig, rng: np.random.Gen
     valid = depth_m > 0
     if cfg.noise == "none":
         return depth_m, 1.0
-    from .sensor_noise import SENSOR_MODELS, apply_sensor_model
     if cfg.noise in SENSOR_MODELS:  # real-camera models (mrgpd.sim.sensor_noise)
         return apply_sensor_model(depth_m, cfg, rng), 1.0
     scale = 1.0
@@ -84,8 +85,6 @@ def apply_depth_noise(depth_m: np.ndarray, cfg: CameraConfig, rng: np.random.Gen
             if cfg.gp_interpolation == "bicubic":
                 out = out + cv2.resize(coarse, (W, H), interpolation=cv2.INTER_CUBIC)
             else:
-                from scipy import ndimage
-
                 out = out + ndimage.zoom(coarse, (H / h, W / w), order=1)
     else:
         raise InputError(f"camera.noise: expected none|gaussian|gamma|{'|'.join(SENSOR_MODELS)}, got {cfg.noise!r}")

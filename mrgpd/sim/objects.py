@@ -18,6 +18,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+import pybullet_data
 import yaml
 
 from ..errors import InputError
@@ -104,7 +105,6 @@ class ObjectSet:
     def _random_urdfs(self, lo: int, hi: int, split: str) -> list[ObjectSpec]:
         if not self._random:
             return []
-        import pybullet_data
 
         root = Path(pybullet_data.getDataPath()) / Path(self._random["root"]).name
         label = self._random.get("label", "object")

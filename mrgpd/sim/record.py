@@ -10,10 +10,12 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+
 from ..config import Config
 from ..errors import InputError
 from ..io import write_scene
 from ..progress import progress_bar
+from .randomize import SceneRandomizer
 from .world import SCENE_TYPES, World
 
 
@@ -85,7 +87,6 @@ def record_scenes(out_dir: str | Path, num_scenes: int, scene_type: str, num_obj
     todo = [i for i in range(num_scenes) if out / f"scene_{i:05d}" not in set(paths)]
     randomizer = None
     if cfg.render.randomize:  # domain-randomised looks and camera (mrgpd.sim.randomize)
-        from .randomize import SceneRandomizer
 
         randomizer = SceneRandomizer(cfg)
     world = World(cfg, 0)

@@ -26,6 +26,7 @@ from ..gripper import GripperGeometry
 from ..types import ObjectInfo, Outcome, RGBDFrame
 from .bullet_output import connect_direct
 from .camera import Camera, apply_depth_noise, side_view_pose
+from .execution import execute_grasp
 from .hand import Hand, pose_from_pybullet
 from .objects import ObjectSpec, load_object_set
 
@@ -395,6 +396,4 @@ class World:
     # ---- grasps -------------------------------------------------------------------
     def execute_grasp(self, T_world_grasp: np.ndarray, width: float) -> Outcome:
         """Run one grasp trial (see mrgpd.sim.execution); a successful grasp removes the object."""
-        from .execution import execute_grasp
-
         return execute_grasp(self, T_world_grasp, width)
