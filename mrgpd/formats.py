@@ -20,7 +20,6 @@ import io as _io
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .geometry import make_transform, matrix_to_quat_xyzw, quat_xyzw_to_matrix
@@ -195,6 +194,8 @@ def from_gpd(configs: list[dict], gripper: GripperGeometry, frame: str = "world"
 def nearest_object_points(grasps_world: GraspSet, objects) -> np.ndarray:
     """(N,3) world: per grasp, the point of its target object (ObjectCloud with that instance id)
     nearest the grasp centre; the grasp centre itself where the target has no cloud."""
+    from scipy.spatial import cKDTree  # lazy: 0.5 s, and the CLI reads this module to build its parser
+
     out = grasps_world.positions.copy()
     for o in objects:
         sel = np.flatnonzero(grasps_world.instance_ids == o.instance_id)
