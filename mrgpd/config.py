@@ -558,17 +558,11 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     validated as it is applied, so an error names the file or flag at fault."""
     cfg = Config()
     d = _read_yaml(Path(path)) if path else {}
-    parsed = []
-    for text in overrides or []:
-        keys, value = parse_override(text)
-        nested: Any = value
-        for k in reversed(keys):
-            nested = {k: nested}
-        parsed.append((text, keys, nested))
+    parsed = [(text, *parse_override(text)) for text in overrides or []]
     protocol = (d.get("sim") or {}).get("protocol", "mrgpd") if isinstance(d.get("sim"), dict) else "mrgpd"
-    for _, keys, nested in parsed:
+    for _, keys, value in parsed:
         if keys == ["sim", "protocol"]:
-            protocol = nested["sim"]["protocol"]
+            protocol = value
     if protocol not in PROTOCOLS:
         raise InputError(f"sim.protocol: expected one of {', '.join(PROTOCOLS)}, got {protocol!r}")
     if protocol != "mrgpd":
@@ -578,8 +572,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     if path:
         cfg = _apply(cfg, d, str(path))
         validate(cfg, str(path))
-    for text, _, nested in parsed:
+    for text, keys, value in parsed:
         source = f"--set {text if text.isprintable() else repr(text)}"  # one line, whatever was typed
-        cfg = _apply(cfg, nested, source)
-        validate(cfg, source)
+        cfg = with_values(cfg, {".".join(keys): value}, source)
     return cfg
