@@ -34,6 +34,14 @@ def invert(T: np.ndarray) -> np.ndarray:
     return make_transform(Rt, -np.einsum("...ij,...j->...i", Rt, t))
 
 
+def backed_off(T: np.ndarray, distance: float) -> np.ndarray:
+    """The poses (..., 4, 4) moved `distance` metres back along their own z (a grasp's approach):
+    where a hand starts its straight approach to the grasp, the pre-grasp pose."""
+    out = np.array(T, dtype=np.float64, copy=True)
+    out[..., :3, 3] -= distance * out[..., :3, 2]
+    return out
+
+
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply one transform (4,4) to points (N,3); returns (N,3)."""
     T = np.asarray(T, dtype=np.float64)

@@ -25,6 +25,7 @@ from mrgpd import io  # noqa: E402
 from mrgpd.candidates.collision import lowest_box_heights  # noqa: E402
 from mrgpd.config import load_config  # noqa: E402
 from mrgpd.errors import InputError  # noqa: E402
+from mrgpd.geometry import backed_off  # noqa: E402
 from mrgpd.eval.ground_truth import TABLE_PLANE_WORLD  # noqa: E402
 from mrgpd.pipeline import GraspPipeline  # noqa: E402
 
@@ -48,8 +49,7 @@ def check_dataset(pipeline: GraspPipeline, dataset: str, limit: int | None) -> d
         result = pipeline.run(io.read_scene(path, pipeline.cfg.runtime.max_image_pixels))
         found += bool(result.support is not None and result.support.found)
         poses = result.grasps.poses
-        pre = poses.copy()
-        pre[:, :3, 3] -= approach * poses[:, :3, 2]
+        pre = backed_off(poses, approach)
         z = np.minimum(lowest_hand_z(poses, pipeline.gripper), lowest_hand_z(pre, pipeline.gripper))
         grasps += len(z)
         below += int(np.sum(z < 0.0))

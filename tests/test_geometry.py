@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from mrgpd.errors import InputError
-from mrgpd.geometry import (CameraIntrinsics, axis_angle_to_matrix, deproject, invert, is_rigid, look_at,
+from mrgpd.geometry import (CameraIntrinsics, axis_angle_to_matrix, backed_off, deproject, invert, is_rigid, look_at,
                             make_transform, matrix_to_quat_xyzw, project, quat_xyzw_to_matrix, transform_points)
 
 
@@ -71,3 +71,14 @@ def test_look_at_points_optical_axis_at_target():
     target_camera = transform_points(invert(T), np.zeros((1, 3)))[0]
     np.testing.assert_allclose(target_camera[:2], 0, atol=1e-12)
     assert target_camera[2] > 0
+
+
+def test_backed_off_moves_each_pose_back_along_its_own_z():
+    """A grasp approaching along world -z (pointing down) backed off 5 cm starts 5 cm higher; a
+    tilted one moves along its own tilted axis; the rotation is kept."""
+    down = make_transform(np.diag([1.0, -1.0, -1.0]), [0.1, 0.2, 0.3])
+    tilted = make_transform(axis_angle_to_matrix(np.array([1.0, 0.0, 0.0]), np.pi / 2), [0.0, 0.0, 0.0])   # z axis -> -y
+    out = backed_off(np.stack([down, tilted]), 0.05)
+    assert np.allclose(out[0, :3, 3], [0.1, 0.2, 0.35]) and np.allclose(out[1, :3, 3], [0.0, 0.05, 0.0])
+    assert np.allclose(out[:, :3, :3], np.stack([down, tilted])[:, :3, :3])
+    assert np.allclose(backed_off(down, 0.0), down) and backed_off(down, 0.05) is not down

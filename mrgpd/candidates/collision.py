@@ -20,6 +20,7 @@ import fcl
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..geometry import backed_off
 from ..gripper import GripperGeometry
 from .local_frame import ball_pairs
 
@@ -118,9 +119,7 @@ class SceneCollider:
             idx = np.flatnonzero(free)
             if len(idx) == 0:
                 break
-            back = poses[idx].copy()
-            back[:, :3, 3] -= d * back[:, :3, 2]
-            free[idx] = self.collision_free(back, gripper)
+            free[idx] = self.collision_free(backed_off(poses[idx], d), gripper)
         return free
 
     def _prefilter(self, poses, gripper, width):

@@ -19,13 +19,14 @@ from scipy.spatial import cKDTree
 
 from ..config import CandidatesConfig, PerceptionConfig
 from ..errors import InputError
+from ..geometry import backed_off
 from ..gripper import GripperGeometry
 from ..parallel import map_in_threads
+from ..support_plane import SupportPlane
 from ..types import GraspSet, ObjectCloud
 from .collision import SceneCollider, boxes_below_plane
 from .hand_search import hand_search
 from .local_frame import local_frames
-from ..support_plane import SupportPlane
 from .sampling import above_plane, check_points, find_table_plane, sample_indices
 
 
@@ -142,9 +143,7 @@ def search_candidates(inp: CandidateInput, gripper: GripperGeometry, cfg: Candid
         return GraspSet.empty(inp.frame)
     free = scene.collider.approach_free(hands.poses, gripper, cfg.approach_distance)
     if cfg.pregrasp_table_clearance > 0.0 and scene.table_plane is not None:
-        T_pregrasp = hands.poses.copy()
-        T_pregrasp[:, :3, 3] -= cfg.approach_distance * T_pregrasp[:, :3, 2]
-        free &= ~boxes_below_plane(T_pregrasp, gripper, scene.table_plane, cfg.pregrasp_table_clearance)
+        free &= ~boxes_below_plane(backed_off(hands.poses, cfg.approach_distance), gripper, scene.table_plane, cfg.pregrasp_table_clearance)
     n = int(free.sum())
     return GraspSet(hands.poses[free], hands.widths[free], np.zeros(n), np.full(n, inp.instance_id, np.int64),
                     inp.frame)

@@ -103,7 +103,6 @@ def _flat_patch_axis(tree, normals, origins, normal, axis, w, count, axis_radius
     """Replace the axis of flat samples by the tangent direction along which the wider
     ring's normals vary least. Flat: the normals' spread across the tangent plane is small
     (second eigenvalue below 2 % of the first) so GPD's axis is noise."""
-    S = len(origins)
     flat = w[:, 1] < 0.02 * np.maximum(w[:, 2], 1e-12)
     if not np.any(flat):
         return axis

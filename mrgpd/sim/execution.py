@@ -32,7 +32,7 @@ import numpy as np
 import trimesh
 
 from ..errors import InputError
-from ..geometry import is_rigid, make_transform
+from ..geometry import backed_off, is_rigid, make_transform
 from ..gripper import GripperGeometry
 from ..types import Outcome
 
@@ -106,8 +106,7 @@ def execute_grasp(world, T_world_grasp: np.ndarray, width: float) -> Outcome:
     width = float(width) if np.isfinite(width) else g.max_width
     opening = g.max_width if s.pregrasp_opening == "full" else float(
         np.clip(width + s.open_margin, g.min_width, g.max_width))
-    T_pre = T_world_grasp.copy()
-    T_pre[:3, 3] -= world.cfg.candidates.approach_distance * T_world_grasp[:3, 2]
+    T_pre = backed_off(T_world_grasp, world.cfg.candidates.approach_distance)
     world.hand.spawn(T_pre, opening)
     try:
         outcome = (_trial_giga if giga else _trial)(world, T_pre, T_world_grasp)
