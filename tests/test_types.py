@@ -100,7 +100,7 @@ def test_outcome_rejects_unknown_reason():
 
 
 # ---- converters against hand-written poses ------------------------------------------------
-# Ours (CONTRACTS section 3): z = approach, y = closing, x = y cross z, origin at the centre
+# Ours (docs/FORMATS.md, "Frames"): z = approach, y = closing, x = y cross z, origin at the centre
 # of the closing region, finger_depth / 2 back from the fingertips.
 # GPD (gpd_ros GraspConfig.msg, gpd Hand): position = "bottom/base center of robot hand" (the
 # finger bases), orientation R = [approach binormal axis] as columns, binormal = "hand closing
