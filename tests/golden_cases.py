@@ -122,7 +122,7 @@ def assert_same_attempts(got: list[dict], want: list[dict]) -> None:
 # The ground-truth judges (offline evaluation, bench --gt, grasp-label data) on fixed inputs.
 JUDGE_PLANNER = ["runtime.threads=1", "segmentation.kind=oracle", "scoring.kind=antipodal",
                  "candidates.num_samples=200"]
-GRASP_DATA = {"overrides": ["runtime.threads=1", "candidates.num_samples=40", "camera.randomize_view=true"],
+GRASP_DATA = {"overrides": ["runtime.threads=1", "camera.randomize_view=true"], "samples_per_object": 40,
               "seed": 3, "index": 0, "per_class": 10, "max_candidates": 120, "execute_per_class": 1}
 
 
@@ -160,7 +160,7 @@ def judge_outputs(tmp: Path) -> dict:
     from mrgpd.graspdata import scene_samples
     g = GRASP_DATA
     s = scene_samples(load_config(None, g["overrides"]), g["seed"], g["index"], g["per_class"],
-                      g["max_candidates"], g["execute_per_class"])
+                      g["max_candidates"], g["execute_per_class"], g["samples_per_object"])
     out["grasp_data"] = {"candidates": s.candidates, "positives": s.positives, "labels": _bits(s.labels),
                          "labels_true": _bits(s.labels_true), "left": s.left.tolist(), "right": s.right.tolist(),
                          "widths": np.round(s.widths, 9).tolist(), "depth_scale": round(s.depth_scale, 9),

@@ -35,13 +35,13 @@ def add_arguments(parser) -> None:
 
 
 def _one(job):
-    cfg, seed, index, per_class, max_cands, execute = job
+    cfg, seed, index, per_class, max_cands, execute, samples = job
     import torch
 
     torch.set_num_threads(1)
-    from ..graspdata import scene_samples  # here: it loads PyBullet and the stages, which the parser does not need
+    from ..graspdata import scene_samples  # lazy: it loads PyBullet and the stages, which the parser does not need
 
-    return scene_samples(cfg, seed, index, per_class, max_cands, execute)
+    return scene_samples(cfg, seed, index, per_class, max_cands, execute, samples)
 
 
 def run(args, cfg) -> int:
@@ -60,10 +60,10 @@ def run(args, cfg) -> int:
     if out.exists() and any(out.glob("shard_*.npz")):
         raise InputError(f"{out}: already holds shards; choose a new --out folder")
     # Varied viewpoints: the scorer must not learn one camera.
-    cfg = with_values(cfg, {"candidates.num_samples": args.samples, "camera.randomize_view": True,
-                            "sim.split": "train"}, "gen-grasp-data")
+    cfg = with_values(cfg, {"camera.randomize_view": True, "sim.split": "train"}, "gen-grasp-data")
     writer = ShardWriter(out, args.shard_size)
-    jobs = [(cfg, args.seed, i, args.per_class, args.max_candidates, args.execute) for i in range(args.scenes)]
+    jobs = [(cfg, args.seed, i, args.per_class, args.max_candidates, args.execute, args.samples)
+            for i in range(args.scenes)]
     physical: list = []
     counts = {"scenes": 0, "scenes_with_samples": 0, "candidates": 0, "candidate_positives": 0,
               "samples": 0, "positives": 0}
@@ -71,7 +71,7 @@ def run(args, cfg) -> int:
 
     def summary() -> dict:
         c = counts
-        return {"out": str(out), "seed": args.seed, "split": "train", **c,
+        return {"out": str(out), "seed": args.seed, "split": "train", "samples_per_object": args.samples, **c,
                 "candidate_positive_rate": c["candidate_positives"] / max(c["candidates"], 1),
                 "label": "antipodal (GPD's test) and collision-free on the ground-truth meshes, registered to "
                          "the view's global depth scale (labels); as placed (labels_true)",

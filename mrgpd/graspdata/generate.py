@@ -91,8 +91,12 @@ def make_scene(cfg: Config, seed: int, index: int):
 
 
 def scene_samples(cfg: Config, seed: int, index: int, per_class: int = 40, max_candidates: int = 600,
-                  execute_per_class: int = 1) -> SceneSamples:
-    """Generate, image, label and balance the candidates of one scene; execute a few physically."""
+                  execute_per_class: int = 1, samples_per_object: int | None = None) -> SceneSamples:
+    """Generate, image, label and balance the candidates of one scene; execute a few physically.
+
+    The candidate search draws `samples_per_object` GPD samples for each object of the scene
+    (gen-grasp-data --samples); None: cfg.candidates.num_samples for the whole scene, as the
+    pipeline does."""
     d = cfg.descriptors
     empty = SceneSamples(index, np.zeros((0, d.channels, d.image_size, d.image_size), np.uint8),
                          np.zeros(0, np.uint8), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64),
@@ -107,9 +111,8 @@ def scene_samples(cfg: Config, seed: int, index: int, per_class: int = 40, max_c
         scene = scene_cloud(frame, cfg.perception)
         masks = InstanceMasks.from_id_image(frame.instances)
         objects = object_clouds(frame, masks, cfg.perception, scene)
-        # cfg.candidates.num_samples is per object here (gen-grasp-data --samples): the scene's
-        # budget is that many times the objects.
-        per_scene = dataclasses.replace(cfg.candidates, num_samples=cfg.candidates.num_samples * max(len(objects), 1))
+        per_scene = cfg.candidates if samples_per_object is None else dataclasses.replace(
+            cfg.candidates, num_samples=samples_per_object * max(len(objects), 1))
         cands = scene_candidates(objects, scene.points, world.gripper, per_scene, cfg.perception,
                                  int(rng.integers(2 ** 31)), viewpoint, frame="world")
         n_cands = len(cands)
