@@ -146,104 +146,135 @@ def timing_summary(timings: dict[str, list[float]]) -> dict:
     return {k: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))} for k, v in timings.items()}
 
 
+class _Tally:
+    """What the evaluation gathers over its scenes, and the evaluate JSON made of it."""
+
+    def __init__(self) -> None:
+        self.preds: list[InstanceMasks] = []
+        self.gts: list[InstanceMasks] = []
+        self.class_names: set[str] = set()
+        self.top1: list[bool] = []
+        self.aps: list[float] = []
+        self.aps_mu: list[np.ndarray] = []
+        self.chosen_free: list[bool] = []
+        self.cand_free: list[float] = []
+        self.observed: dict[str, list[bool]] = {}
+        self.timings: dict[str, list[float]] = {}
+        self.per_scene: list[dict] = []
+        self.truth_kinds = {"meshes": 0, "instances": 0, "observation_only": 0}
+
+    def add_masks(self, frame, predicted: InstanceMasks) -> None:
+        """The frame's instances.png as ground truth for `predicted` (the segmenter's masks)."""
+        labels = {o.instance_id: o.label for o in frame.objects}
+        self.gts.append(InstanceMasks.from_id_image(frame.instances, labels))
+        self.preds.append(predicted)
+        self.class_names.update(labels.values())
+
+    def add_timing(self, timing_s: dict[str, float]) -> None:
+        for k, v in timing_s.items():
+            self.timings.setdefault(k, []).append(v)
+
+    def judge_on_meshes(self, frame, result, gripper, cfg: Config) -> dict:
+        """The chosen grasp and the candidates judged on the true meshes; the scene's record fields."""
+        truth = scene_ground_truth(frame.objects, np.random.default_rng(0))
+        judge = GraspJudge.of_scene(truth, gripper, cfg)
+        best_ok = judge.success(result.grasps[:1])
+        self.top1.append(bool(best_ok[0]) if len(best_ok) else False)
+        self.aps_mu.append(precision_by_friction(judge, result.candidates))
+        self.aps.append(float(np.mean(self.aps_mu[-1])))
+        if len(result.grasps):
+            self.chosen_free.extend(judge.collision_free(result.grasps).tolist())
+        if len(result.candidates):
+            self.cand_free.append(float(judge.collision_free(result.candidates).mean()))
+        return {"top1_success": self.top1[-1], "ap": self.aps[-1]}
+
+    def judge_on_view(self, frame, result, gripper, cfg: Config) -> dict:
+        """The chosen grasps judged on the observation (a frame without meshes); the record fields."""
+        obs = ObservedJudge(frame, gripper, cfg)
+        verdict = obs.judge(result.grasps)
+        judged = verdict.pop("antipodal_judged")
+        for k, v in verdict.items():  # antipodal only where the view can judge it
+            self.observed.setdefault(k, []).extend((v[judged] if k == "antipodal" else v).tolist())
+        self.observed.setdefault("antipodal_judged", []).extend(judged.tolist())
+        if judged.any():
+            self.observed.setdefault("all", []).extend(np.all(np.stack(list(verdict.values())), axis=0)[judged].tolist())
+        return {"observed": {"ids_from": obs.ids_from, **{k: [bool(x) for x in v] for k, v in verdict.items()},
+                             "antipodal_judged": [bool(x) for x in judged],
+                             "positions": [[float(x) for x in p] for p in result.grasps.poses[:, :3, 3]],
+                             "reference_plane": obs.support.to_json()}}
+
+    def document(self) -> dict:
+        seg = evaluate_segmentation(self.preds, self.gts, sorted(self.class_names)) if self.gts else {}
+        observed = self.observed
+        return {
+            "scenes": len(self.per_scene),
+            "segmentation": seg,
+            "grasps": {
+                "top1_success": float(np.mean(self.top1)) if self.top1 else None,
+                "ap": float(np.mean(self.aps)) if self.aps else None,
+                "ap_by_friction": ({f"{mu:.1f}": float(v) for mu, v in zip(FRICTION_COEFFICIENTS,
+                                                                          np.mean(self.aps_mu, axis=0))}
+                                   if self.aps_mu else None),
+                "collision_free": float(np.mean(self.chosen_free)) if self.chosen_free else None,
+                "collision_free_candidates": float(np.mean(self.cand_free)) if self.cand_free else None,
+            },
+            # Shares over the chosen grasps; "antipodal" and "all" over those whose antipodality the view can judge.
+            "observed": {"chosen_grasps": len(observed.get("one_object", [])),
+                         **{k: float(np.mean(v)) if v else None for k, v in observed.items()},
+                         "counts": {k: int(np.sum(v)) for k, v in observed.items()}} if observed else None,
+            "ground_truth": self.truth_kinds,
+            "timing_s": timing_summary(self.timings),
+            "per_scene": self.per_scene,
+        }
+
+
+def _segmentation_scene(path, frame, pipeline, tally: _Tally) -> None:
+    if frame.instances is None:
+        raise InputError(f"{path}: no instances.png, so no segmentation ground truth to evaluate against")
+    t = time.perf_counter()
+    masks = pipeline.segment(frame)
+    tally.add_timing({"segmentation": time.perf_counter() - t})
+    tally.add_masks(frame, masks)
+    tally.per_scene.append({"scene": str(path), "objects": len(frame.objects), "found": len(masks)})
+
+
+def _grasp_scene(path, frame, cfg: Config, pipeline, tally: _Tally, vis_dir) -> None:
+    frame = frame_in_world(frame)
+    result = pipeline.run(frame)
+    tally.add_timing(result.timing_s)
+    rec = {"scene": str(path), "objects": len(frame.objects), "found": len(result.objects),
+           "grasps": len(result.grasps),
+           "ground_truth": (["meshes"] if frame.objects else []) + (["instances"] if frame.instances is not None
+                                                                    else []) or ["observation"],
+           "support_plane": None if result.support is None else result.support.to_json()}
+    tally.truth_kinds["meshes" if frame.objects else "instances" if frame.instances is not None
+                      else "observation_only"] += 1
+    if frame.instances is not None:
+        masks = result.segmenter_masks()  # the network's masks: the metrics are of the segmenter
+        tally.add_masks(frame, masks if masks is not None else InstanceMasks.empty(*frame.depth_m.shape))
+    judged = tally.judge_on_meshes if frame.objects else tally.judge_on_view
+    rec.update(judged(frame, result, pipeline.gripper, cfg))
+    tally.per_scene.append(rec)
+    if vis_dir is not None:
+        name = f"{vis_dir}/{frame.name or len(tally.per_scene)}"
+        vis.save_rgb(f"{name}.png", vis.draw_scene(frame, result.masks, result.grasps, pipeline.gripper,
+                                                   result.labels()))
+        from ..vis3d import write_vis3d  # lazy: trimesh (0.7 s), for --vis only
+        write_vis3d(f"{name}.html", result, result.grasps, pipeline.gripper, frame, cfg, title=f"mrgpd: {frame.name}")
+
+
 def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=None,
                     grasps: bool = True) -> dict:
     """The evaluate JSON (docs/FORMATS.md) over recorded scene folders.
 
     grasps=False evaluates the segmentation alone (no grasp stage, no ground-truth meshes)."""
-    preds: list[InstanceMasks] = []
-    gts: list[InstanceMasks] = []
-    top1, aps, aps_mu, chosen_free, cand_free = [], [], [], [], []
-    timings: dict[str, list[float]] = {}
-    per_scene = []
-    class_names: set[str] = set()
-    observed: dict[str, list[bool]] = {}
-    truth_kinds = {"meshes": 0, "instances": 0, "observation_only": 0}
+    tally = _Tally()
     for path in scene_paths:
         frame = io.read_scene(path, cfg.runtime.max_image_pixels)
         if grasps:
-            frame = frame_in_world(frame)
+            _grasp_scene(path, frame, cfg, pipeline, tally, vis_dir)
         else:
-            if frame.instances is None:
-                raise InputError(f"{path}: no instances.png, so no segmentation ground truth to evaluate against")
-            t = time.perf_counter()
-            masks = pipeline.segment(frame)
-            timings.setdefault("segmentation", []).append(time.perf_counter() - t)
-            labels = {o.instance_id: o.label for o in frame.objects}
-            gts.append(InstanceMasks.from_id_image(frame.instances, labels))
-            preds.append(masks)
-            class_names.update(labels.values())
-            per_scene.append({"scene": str(path), "objects": len(frame.objects), "found": len(masks)})
-            if progress:
-                progress()
-            continue
-        result = pipeline.run(frame)
-        for k, v in result.timing_s.items():
-            timings.setdefault(k, []).append(v)
-        rec = {"scene": str(path), "objects": len(frame.objects), "found": len(result.objects),
-               "grasps": len(result.grasps),
-               "ground_truth": (["meshes"] if frame.objects else []) + (["instances"] if frame.instances is not None
-                                                                        else []) or ["observation"],
-               "support_plane": None if result.support is None else result.support.to_json()}
-        truth_kinds["meshes" if frame.objects else "instances" if frame.instances is not None
-                    else "observation_only"] += 1
-        if frame.instances is not None:
-            labels = {o.instance_id: o.label for o in frame.objects}
-            gts.append(InstanceMasks.from_id_image(frame.instances, labels))
-            masks = result.segmenter_masks()  # the network's masks: the metrics are of the segmenter
-            preds.append(masks if masks is not None else InstanceMasks.empty(*frame.depth_m.shape))
-            class_names.update(labels.values())
-        if frame.objects:
-            truth = scene_ground_truth(frame.objects, np.random.default_rng(0))
-            judge = GraspJudge.of_scene(truth, pipeline.gripper, cfg)
-            best_ok = judge.success(result.grasps[:1])
-            top1.append(bool(best_ok[0]) if len(best_ok) else False)
-            aps_mu.append(precision_by_friction(judge, result.candidates))
-            aps.append(float(np.mean(aps_mu[-1])))
-            if len(result.grasps):
-                chosen_free.extend(judge.collision_free(result.grasps).tolist())
-            if len(result.candidates):
-                cand_free.append(float(judge.collision_free(result.candidates).mean()))
-            rec.update(top1_success=top1[-1], ap=aps[-1])
-        else:
-            obs = ObservedJudge(frame, pipeline.gripper, cfg)
-            verdict = obs.judge(result.grasps)
-            judged = verdict.pop("antipodal_judged")
-            for k, v in verdict.items():  # antipodal only where the view can judge it
-                observed.setdefault(k, []).extend((v[judged] if k == "antipodal" else v).tolist())
-            observed.setdefault("antipodal_judged", []).extend(judged.tolist())
-            if judged.any():
-                observed.setdefault("all", []).extend(np.all(np.stack(list(verdict.values())), axis=0)[judged].tolist())
-            rec["observed"] = {"ids_from": obs.ids_from, **{k: [bool(x) for x in v] for k, v in verdict.items()},
-                               "antipodal_judged": [bool(x) for x in judged],
-                               "positions": [[float(x) for x in p] for p in result.grasps.poses[:, :3, 3]],
-                               "reference_plane": obs.support.to_json()}
-        per_scene.append(rec)
-        if vis_dir is not None:
-            img = vis.draw_scene(frame, result.masks, result.grasps, pipeline.gripper, result.labels())
-            vis.save_rgb(f"{vis_dir}/{frame.name or len(per_scene)}.png", img)
-            from ..vis3d import write_vis3d  # lazy: trimesh (0.7 s), for --vis only
-            write_vis3d(f"{vis_dir}/{frame.name or len(per_scene)}.html", result, result.grasps, pipeline.gripper,
-                        frame, cfg, title=f"mrgpd: {frame.name}")
+            _segmentation_scene(path, frame, pipeline, tally)
         if progress:
             progress()
-    seg = evaluate_segmentation(preds, gts, sorted(class_names)) if gts else {}
-    return {
-        "scenes": len(per_scene),
-        "segmentation": seg,
-        "grasps": {
-            "top1_success": float(np.mean(top1)) if top1 else None,
-            "ap": float(np.mean(aps)) if aps else None,
-            "ap_by_friction": ({f"{mu:.1f}": float(v) for mu, v in zip(FRICTION_COEFFICIENTS, np.mean(aps_mu, axis=0))}
-                               if aps_mu else None),
-            "collision_free": float(np.mean(chosen_free)) if chosen_free else None,
-            "collision_free_candidates": float(np.mean(cand_free)) if cand_free else None,
-        },
-        # Shares over the chosen grasps; "antipodal" and "all" over those whose antipodality the view can judge.
-        "observed": {"chosen_grasps": len(observed.get("one_object", [])),
-                     **{k: float(np.mean(v)) if v else None for k, v in observed.items()},
-                     "counts": {k: int(np.sum(v)) for k, v in observed.items()}} if observed else None,
-        "ground_truth": truth_kinds,
-        "timing_s": timing_summary(timings),
-        "per_scene": per_scene,
-    }
+    return tally.document()
