@@ -20,7 +20,7 @@ from mrgpd.segmentation.train import TrainOptions, adapt_state_dict, training_cl
 from mrgpd.torch_utils import autocast
 from mrgpd.types import InstanceMasks, ObjectInfo, RGBDFrame
 
-from test_segmentation import CLASSES, tiny_cfg  # the same tiny network settings
+from test_segmentation import CLASSES, TINY_SEG, tiny_cfg  # the same tiny network settings
 
 
 def make_frame(h=96, w=128, third_label="mug") -> RGBDFrame:
@@ -138,7 +138,8 @@ def test_weights_record_their_input_and_refuse_another(tmp_path):
         seg.segment_batch([make_frame().color])
     # a file from before input modes (no 'input' in its arch) is an rgb network
     rgb = build_maskrcnn(len(CLASSES) + 1, tiny_cfg().segmentation)
-    save_weights(tmp_path / "old.pt", rgb, CLASSES, {"norm": "group", "mask_head_channels": 256, "mask_head_layers": 4})
+    save_weights(tmp_path / "old.pt", rgb, CLASSES,
+                 {"norm": "group", "mask_head_channels": TINY_SEG["mask_head_channels"], "mask_head_layers": 4})
     assert MaskRCNNSegmenter(tiny_cfg(), weights=tmp_path / "old.pt").input_mode == "rgb"
     with pytest.raises(InputError, match="segmentation.input=rgb"):
         MaskRCNNSegmenter(tiny_cfg(input="rgbd"), weights=tmp_path / "old.pt")

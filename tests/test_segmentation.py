@@ -30,9 +30,11 @@ FIXTURES = Path(__file__).parent / "fixtures"
 CLASSES = ["box", "mug"]
 
 
-# Small images and training samples (proposals, RoIs, anchors): the same code paths as the
-# defaults, a fraction of their cost per training step (test_commands passes them as --set).
+# Small images, training samples (proposals, RoIs, anchors) and a narrow mask head on few
+# detections (an untrained network keeps up to max_detections, each through the mask head): the
+# same code paths as the defaults, a fraction of their cost (test_commands passes them as --set).
 TINY_SEG = dict(input_width=128, input_height=96, rpn_pre_nms_top_n_train=200, rpn_post_nms_top_n_train=100,
+                mask_head_channels=32, max_detections=10,
                 rpn_batch_size_per_image=64, box_batch_size_per_image=64)
 
 
