@@ -96,6 +96,39 @@ def load_checkpoint(path: Path) -> dict:
     return ck
 
 
+def _resume(path: Path, net: nn.Module, opt, channels: int, size: int) -> tuple[int, dict, list]:
+    """Load a last.ckpt into `net` and `opt`; returns (epochs done, best epoch's record, history)."""
+    ck = load_checkpoint(path)
+    if (ck.get("channels"), ck.get("image_size")) != (channels, size):
+        raise InputError(f"--resume {path}: checkpoint is for {ck.get('channels')}x{ck.get('image_size')} images, "
+                         f"data are {channels}x{size}")
+    net.load_state_dict(ck["model"])
+    opt.load_state_dict(ck["optimizer"])
+    return ck["epoch"], ck["best"], ck["history"]
+
+
+def _train_epoch(net: nn.Module, opt, loss_fn, images: np.ndarray, labels: np.ndarray, order: np.ndarray,
+                 settings: TrainSettings, device, bar) -> float:
+    """One pass over the training samples in `order` (indices, in batches of the config's
+    batch_size, each batch sorted); returns the mean training loss."""
+    net.train()
+    total, seen = 0.0, 0
+    for s in range(0, len(order), settings.hyper.batch_size):
+        idx = np.sort(order[s:s + settings.hyper.batch_size])
+        x = to_float_batch(images[idx], device, channels_last=True)
+        y = torch.from_numpy(labels[idx]).to(device)
+        with autocast(device, settings.precision):
+            logits = net(x)
+        loss = loss_fn(logits.float(), y)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        total += loss.item() * len(idx)
+        seen += len(idx)
+        bar.update(1)
+    return total / max(seen, 1)
+
+
 def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weights_out: str | Path,
                  resume: str | Path | None = None, device: torch.device | None = None,
                  data_summary: dict | None = None, log=print) -> dict:
@@ -117,16 +150,9 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
     opt = torch.optim.AdamW(net.parameters(), lr=settings.hyper.lr, weight_decay=settings.hyper.weight_decay)
     start_epoch, best, history = 0, {}, []
     if resume:
-        rp = Path(resume)
-        ck = load_checkpoint(rp)
-        if (ck.get("channels"), ck.get("image_size")) != (C, S):
-            raise InputError(f"--resume {rp}: checkpoint is for {ck.get('channels')}x{ck.get('image_size')} images, "
-                             f"data are {C}x{S}")
-        net.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        start_epoch, best, history = ck["epoch"], ck["best"], ck["history"]
+        start_epoch, best, history = _resume(Path(resume), net, opt, C, S)
         rng = np.random.default_rng([settings.hyper.seed, start_epoch])
-        log(f"resumed from {rp} at epoch {start_epoch}")
+        log(f"resumed from {resume} at epoch {start_epoch}")
     pos_frac = float(labels[tr].mean())
     # Weight positives so both classes count alike (the as-placed labels are not balanced).
     loss_fn = nn.BCEWithLogitsLoss(pos_weight=torch.tensor((1 - pos_frac) / max(pos_frac, 1e-6), device=device))
@@ -143,23 +169,8 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
         # Cosine schedule over the run's total epochs (computed, so a resumed run may extend it).
         for group in opt.param_groups:
             group["lr"] = float(settings.hyper.lr * 0.5 * (1 + np.cos(np.pi * epoch / settings.epochs)))
-        net.train()
-        order = rng.permutation(tr)
-        total, seen = 0.0, 0
-        for s in range(0, len(order), settings.hyper.batch_size):
-            idx = np.sort(order[s:s + settings.hyper.batch_size])
-            x = to_float_batch(images[idx], device, channels_last=True)
-            y = torch.from_numpy(labels[idx]).to(device)
-            with autocast(device, settings.precision):
-                logits = net(x)
-            loss = loss_fn(logits.float(), y)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total += loss.item() * len(idx)
-            seen += len(idx)
-            bar.update(1)
-        m = {"epoch": epoch + 1, "train_loss": total / max(seen, 1), "seconds": round(time.perf_counter() - t0, 1),
+        train_loss = _train_epoch(net, opt, loss_fn, images, labels, rng.permutation(tr), settings, device, bar)
+        m = {"epoch": epoch + 1, "train_loss": train_loss, "seconds": round(time.perf_counter() - t0, 1),
              "lr": float(opt.param_groups[0]["lr"]),
              "val": binary_metrics(predict(net, images, va, device, settings.precision), labels[va]),
              "test": binary_metrics(predict(net, images, te, device, settings.precision), labels[te])}
