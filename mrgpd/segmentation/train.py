@@ -280,6 +280,26 @@ def _training_data(opts: TrainOptions, cfg: Config, class_names: list[str], arch
     return loader, data_info, val_scenes
 
 
+def _train_step(model, opt, params, images, targets, step: int, total_steps: int, cfg: Config,
+                device) -> tuple[float, dict, float]:
+    """One optimiser step on a batch (step is the 0-based index of this step): (loss, its terms,
+    gradient norm before clipping). A non-finite loss stops the run with a RuntimeError."""
+    images = [im.to(device) for im in images]
+    targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
+    with autocast(device, cfg.runtime.precision):
+        losses = model(images, targets)
+    loss = sum(v.float() for v in losses.values())
+    if not torch.isfinite(loss):
+        raise RuntimeError(f"step {step + 1}: loss is {float(loss)} ({ {k: float(v) for k, v in losses.items()} })")
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.train_seg.clip_grad)
+    for group in opt.param_groups:  # the schedule is a function of the step alone
+        group["lr"] = cfg.train_seg.lr * lr_factor(step, cfg.train_seg.warmup, total_steps)
+    opt.step()
+    return float(loss.detach()), {k: float(v.detach()) for k, v in losses.items()}, float(grad_norm)
+
+
 def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -> dict:
     """Train; returns {'step', 'checkpoint', 'last_losses', 'val', 'seconds_per_step', ...}."""
     out = Path(opts.out)
@@ -327,25 +347,11 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
         with _StopFlag() as flag:
             try:
                 for images, targets in loader:
-                    images = [im.to(device) for im in images]
-                    targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
-                    with autocast(device, cfg.runtime.precision):
-                        losses = model(images, targets)
-                    loss = sum(v.float() for v in losses.values())
-                    if not torch.isfinite(loss):
-                        raise RuntimeError(f"step {step + 1}: loss is {float(loss)} "
-                                           f"({ {k: float(v) for k, v in losses.items()} })")
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.train_seg.clip_grad)
-                    for group in opt.param_groups:  # the schedule is a function of the step alone
-                        group["lr"] = cfg.train_seg.lr * lr_factor(step, cfg.train_seg.warmup, opts.steps)
-                    opt.step()
+                    loss, last_losses, grad_norm = _train_step(model, opt, params, images, targets, step,
+                                                               opts.steps, cfg, device)
                     step += 1
                     window_n += 1
-                    last_losses = {k: float(v.detach()) for k, v in losses.items()}
                     bar.update(1)
-                    loss = float(loss.detach())
                     bar.set_postfix(loss=f"{loss:.3f}")
                     if step % cfg.train_seg.log_every == 0:
                         now = time.perf_counter()
