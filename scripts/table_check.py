@@ -25,8 +25,8 @@ from mrgpd import io  # noqa: E402
 from mrgpd.candidates.collision import lowest_box_heights  # noqa: E402
 from mrgpd.config import load_config  # noqa: E402
 from mrgpd.errors import InputError  # noqa: E402
-from mrgpd.geometry import backed_off  # noqa: E402
 from mrgpd.eval.ground_truth import TABLE_PLANE_WORLD  # noqa: E402
+from mrgpd.geometry import backed_off  # noqa: E402
 from mrgpd.pipeline import GraspPipeline  # noqa: E402
 
 

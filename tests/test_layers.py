@@ -31,21 +31,30 @@ def _module_name(path: Path) -> str:
     return ".".join(parts)
 
 
+def _package(path: Path) -> str:
+    """The package a file's relative imports start from."""
+    name = _module_name(path)
+    return name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+
+
+def _from_target(node: ast.ImportFrom, package: str) -> str:
+    """The absolute module a `from ... import` names."""
+    if not node.level:
+        return node.module or ""
+    base = package.split(".")
+    base = base[:len(base) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
 def _imports(path: Path) -> list[tuple[int, str]]:
     """(line, absolute module name) of every mrgpd import in the file."""
-    name = _module_name(path)
-    package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    package = _package(path)
     out = []
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
             out += [(node.lineno, a.name) for a in node.names if a.name.startswith("mrgpd.")]
         elif isinstance(node, ast.ImportFrom):
-            if node.level:
-                base = package.split(".")
-                base = base[:len(base) - (node.level - 1)]
-                target = ".".join(base + ([node.module] if node.module else []))
-            else:
-                target = node.module or ""
+            target = _from_target(node, package)
             if not target.startswith("mrgpd"):
                 continue
             if target == "mrgpd":  # `from mrgpd import io` or `from .. import vis`: the names are modules
@@ -97,8 +106,7 @@ COMMANDS_NEVER_LAZY = {"numpy", "yaml", "mrgpd.commands.common", "mrgpd.errors",
 
 def _in_function_imports(path: Path) -> list[tuple[int, str]]:
     """(line, module) of every import statement inside a function of the file."""
-    name = _module_name(path)
-    package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    package = _package(path)
     out = []
     for fn in ast.walk(ast.parse(path.read_text(), str(path))):
         if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
@@ -107,12 +115,7 @@ def _in_function_imports(path: Path) -> list[tuple[int, str]]:
             if isinstance(node, ast.Import):
                 out += [(node.lineno, a.name) for a in node.names]
             elif isinstance(node, ast.ImportFrom):
-                if node.level:
-                    base = package.split(".")
-                    base = base[:len(base) - (node.level - 1)]
-                    out.append((node.lineno, ".".join(base + ([node.module] if node.module else []))))
-                else:
-                    out.append((node.lineno, node.module or ""))
+                out.append((node.lineno, _from_target(node, package)))
     return sorted(set(out))
 
 

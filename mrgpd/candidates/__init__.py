@@ -2,8 +2,8 @@
 collision (python-fcl), the antipodal test, and tolerance of the depth camera's range error."""
 from .antipodal import AntipodalResult, antipodal_test
 from .collision import SceneCollider, hand_boxes
-from .generate import (CandidateInput, CandidateSampler, SceneGeometry, generate_candidates, prepare_candidates, scene_candidates,
-                       scene_geometry, search_candidates, seeded_scene_geometry)
+from .generate import (CandidateInput, CandidateSampler, SceneGeometry, generate_candidates, prepare_candidates,
+                       scene_candidates, scene_geometry, search_candidates, seeded_scene_geometry)
 from .depth_tolerance import depth_tolerant, tolerant_among_best
 from .hand_search import HandSearchResult, hand_search
 from .local_frame import LocalFrames, local_frames

@@ -143,7 +143,8 @@ def search_candidates(inp: CandidateInput, gripper: GripperGeometry, cfg: Candid
         return GraspSet.empty(inp.frame)
     free = scene.collider.approach_free(hands.poses, gripper, cfg.approach_distance)
     if cfg.pregrasp_table_clearance > 0.0 and scene.table_plane is not None:
-        free &= ~boxes_below_plane(backed_off(hands.poses, cfg.approach_distance), gripper, scene.table_plane, cfg.pregrasp_table_clearance)
+        free &= ~boxes_below_plane(backed_off(hands.poses, cfg.approach_distance), gripper, scene.table_plane,
+                                   cfg.pregrasp_table_clearance)
     n = int(free.sum())
     return GraspSet(hands.poses[free], hands.widths[free], np.zeros(n), np.full(n, inp.instance_id, np.int64),
                     inp.frame)

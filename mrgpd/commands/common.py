@@ -8,7 +8,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from ..config import Config, parse_workspace, with_values
+from ..config import MAX_SCENE_OBJECTS, Config, parse_workspace, with_values
 from ..errors import InputError
 from ..gripper import GripperGeometry
 
@@ -72,6 +72,12 @@ def parse_targets(text: str | None):
         raise InputError(f"--target {text!r}: expected a class name or a comma list of class names "
                          "(no empty names)")
     return parts[0] if len(parts) == 1 else parts
+
+
+def check_scene_objects(n: int) -> None:
+    """--objects: objects per simulated scene, 1 to MAX_SCENE_OBJECTS (record, sim-trials)."""
+    if not 1 <= n <= MAX_SCENE_OBJECTS:
+        raise InputError(f"--objects {n}: must be between 1 and {MAX_SCENE_OBJECTS} (the workspace holds no more)")
 
 
 def check_output_path(path, flag: str, folder: bool = False) -> Path | None:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from ..config import MAX_SCENE_OBJECTS
 from ..errors import InputError
-from .common import OutputLock, check_output_path, write_json
+from .common import OutputLock, check_output_path, check_scene_objects, write_json
 
 
 def add_arguments(parser) -> None:
@@ -32,8 +32,7 @@ def run(args, cfg) -> int:
 
     if args.backend != "ray" and (args.address or args.workers != 1):
         raise InputError("--address and --workers: only with --backend ray")
-    if not 1 <= args.objects <= MAX_SCENE_OBJECTS:
-        raise InputError(f"--objects {args.objects}: must be between 1 and {MAX_SCENE_OBJECTS} (the workspace holds no more)")
+    check_scene_objects(args.objects)
     check_output_path(args.out, "--out", folder=True)
     check_output_path(args.json, "--json")
     render_frames = None

@@ -10,11 +10,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..config import MAX_SCENE_OBJECTS, PROTOCOLS, load_config, with_values
+from ..config import PROTOCOLS, load_config, with_values
 from ..errors import InputError
 from ..progress import progress_bar
-from .common import (OutputLock, add_pipeline_arguments, apply_pipeline_arguments, check_output_path, parse_targets,
-                     pipeline_plan, sidecar_path, write_json)
+from .common import (OutputLock, add_pipeline_arguments, apply_pipeline_arguments, check_output_path,
+                     check_scene_objects, parse_targets, pipeline_plan, sidecar_path, write_json)
 
 
 def add_arguments(p) -> None:
@@ -49,8 +49,8 @@ def _run_params(seeds: list[int], cfg, spec) -> dict:
     config = cfg.to_dict()
     for section in ("runtime", "train_seg", "train_scorer"):
         config.pop(section, None)
-    return {"seed": seeds[0] if len(seeds) == 1 else seeds, "scene_type": spec.scene_type, "objects": spec.num_objects, "split": spec.split,
-            "target": spec.target, "max_consecutive_failures": spec.max_consecutive_failures, "config": config}
+    return {"seed": seeds[0] if len(seeds) == 1 else seeds, "scene_type": spec.scene_type, "objects": spec.num_objects,
+            "split": spec.split, "target": spec.target, "max_consecutive_failures": spec.max_consecutive_failures, "config": config}
 
 
 def _check_resume(params_path: Path, params: dict, log, rounds: int, seeds: list[int]) -> None:
@@ -97,12 +97,11 @@ def parse_seeds(text: str) -> list[int]:
 def run(args, cfg) -> int:
     from ..eval.trials import AttemptsLog, TrialSpec, across_seeds, run_trials, summarize
 
-    if args.rounds < 1 or args.objects < 1 or args.workers < 1:
-        raise InputError("--rounds, --objects and --workers must be at least 1")
+    if args.rounds < 1 or args.workers < 1:
+        raise InputError("--rounds and --workers must be at least 1")
+    check_scene_objects(args.objects)
     if args.address and args.backend != "ray":
         raise InputError("--address: only with --backend ray")
-    if args.objects > MAX_SCENE_OBJECTS:
-        raise InputError(f"--objects {args.objects}: at most {MAX_SCENE_OBJECTS} objects fit the workspace")
     out = check_output_path(args.json, "--json")
     if args.protocol:  # the preset goes under the config file and --set, as sim.protocol in them would
         cfg = load_config(args.config, [f"sim.protocol={args.protocol}"] + list(args.overrides))

@@ -262,20 +262,20 @@ def _model_and_optimizer(opts: TrainOptions, cfg: Config, ck: dict | None, adapt
 
 def _training_data(opts: TrainOptions, cfg: Config, class_names: list[str], arch: dict, start: int) -> tuple:
     """(loader of the batches of steps start..opts.steps, data summary for the log, validation
-    scenes). The item of
-    each step is fixed by the seed, so a resumed run sees what an uninterrupted one would."""
+    scenes). The item of each step is fixed by the seed, so a resumed run sees what an
+    uninterrupted one would."""
     sources = build_sources(opts, class_names)
     val_scenes = validation_scenes(opts.val, cfg.train_seg.val_scenes) if opts.val else []
     data_info = {"train_images": ds_size(sources), "skipped_scenes": sum(getattr(s, "skipped", 0) for s in sources),
                  "val_scenes": len(val_scenes), "start_step": start}
-    seg = cfg.segmentation
+    seg, batch = cfg.segmentation, cfg.train_seg.batch
     ds = SegmentationDataset(sources, seg.input_width, seg.input_height,
-                             augment=Augment(), seed=cfg.train_seg.seed, length=max(opts.steps, start) * cfg.train_seg.batch,
+                             augment=Augment(), seed=cfg.train_seg.seed, length=max(opts.steps, start) * batch,
                              input_mode=arch.get("input", "rgb"), depth_normals=arch.get("depth_normals", False),
                              depth_range=arch.get("depth_range", seg.depth_range),
                              cache_dir=seg.train_cache or None)
-    loader = torch.utils.data.DataLoader(ds, batch_size=cfg.train_seg.batch, collate_fn=collate,
-                                         sampler=range(start * cfg.train_seg.batch, opts.steps * cfg.train_seg.batch),
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch, collate_fn=collate,
+                                         sampler=range(start * batch, opts.steps * batch),
                                          num_workers=opts.workers, persistent_workers=opts.workers > 0)
     return loader, data_info, val_scenes
 

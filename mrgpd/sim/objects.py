@@ -105,7 +105,6 @@ class ObjectSet:
     def _random_urdfs(self, lo: int, hi: int, split: str) -> list[ObjectSpec]:
         if not self._random:
             return []
-
         root = Path(pybullet_data.getDataPath()) / Path(self._random["root"]).name
         label = self._random.get("label", "object")
         out = []

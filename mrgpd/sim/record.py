@@ -87,7 +87,6 @@ def record_scenes(out_dir: str | Path, num_scenes: int, scene_type: str, num_obj
     todo = [i for i in range(num_scenes) if out / f"scene_{i:05d}" not in set(paths)]
     randomizer = None
     if cfg.render.randomize:  # domain-randomised looks and camera (mrgpd.sim.randomize)
-
         randomizer = SceneRandomizer(cfg)
     world = World(cfg, 0)
     frames = None
