@@ -302,6 +302,9 @@ class SegmentationConfig:
     # farther than unexplained_margin from every masked object; not for kind "geometric".
     unexplained_clusters: bool = True
     unexplained_margin: float = 0.01  # m
+    # Clusters within this of one steep plane and wider than the gripper's opening both ways are
+    # walls (a bin's sides): obstacles, never targets (geometric.wall_clusters). 0: off.
+    surface_thickness: float = 0.01   # m
 
 
 @dataclass(frozen=True)

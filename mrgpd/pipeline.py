@@ -249,7 +249,8 @@ class GraspPipeline:
             support = scene_support(scene.points, self.cfg, seed, camera_world)
             if self.cfg.segmentation.unexplained_clusters and self.cfg.segmentation.kind != "geometric":
                 masks = add_unexplained_clusters(masks, scene, self.cfg.segmentation,
-                                                 self.cfg.perception.table_distance, frame.shape, seed, support)
+                                                 self.cfg.perception.table_distance, frame.shape, seed, support,
+                                                 self.gripper.max_width)
             objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
             objects = restrict_targets(objects, workspace, exclude, frame.shape, self.cfg.perception.min_object_points)
         best, tolerant, cands, found = self._grasp_objects(scene, objects, masks, timer, seed, camera_world,
@@ -284,7 +285,8 @@ class GraspPipeline:
             scene_camera = points_to_cloud(points, np.zeros(3), self.cfg.perception, "camera",
                                            outward_from_centroid=viewpoint is None)
         with timer("segmentation"):
-            labels = cluster_cloud(scene_camera.points, self.cfg.segmentation, self.cfg.perception.table_distance)
+            labels = cluster_cloud(scene_camera.points, self.cfg.segmentation, self.cfg.perception.table_distance,
+                                   surface_extent=self.gripper.max_width)
         with timer("cloud"):
             R, p = T_world_camera[:3, :3], T_world_camera[:3, 3]
             scene = ObjectCloud(0, "scene", scene_camera.points @ R.T + p, scene_camera.normals @ R.T,

@@ -14,7 +14,8 @@ from torch import nn
 from mrgpd import io
 from mrgpd.config import Config, with_values
 from mrgpd.errors import InputError
-from mrgpd.geometry import CameraIntrinsics
+from mrgpd.geometry import CameraIntrinsics, transform_points
+from mrgpd.perception import depth_to_points
 from mrgpd.segmentation import load_segmenter
 from mrgpd.segmentation.backbone import PreActBottleneck, PreActResNet, PreActResNetFPN
 from mrgpd.segmentation.datasets import CocoSource, SceneFolderSource, SegmentationDataset, Augment, collate
@@ -316,6 +317,55 @@ def test_cluster_cloud_on_a_bare_cloud():
     assert la != lb and np.mean(labels[4000:4800] == la) > 0.9 and np.mean(labels[4800:5600] == lb) > 0.9
     assert (cluster_cloud(np.zeros((0, 3)), cfg.segmentation, cfg.perception.table_distance) == -1).all()
 
+
+
+def test_a_wall_wider_than_the_opening_is_no_object():
+    """A bin's wall (40 x 15 cm, 4 mm of noise) is no target once the gripper's opening (8 cm) is
+    given; a plate 6 cm wide the jaw can close across, and a box-sized blob, stay objects."""
+    rng = np.random.default_rng(1)
+    table = np.c_[rng.uniform(-0.25, 0.25, (6000, 2)), np.zeros(6000)]
+    wall = np.c_[rng.uniform(-0.2, 0.2, 8000), 0.18 + rng.uniform(-0.002, 0.002, 8000), rng.uniform(0, 0.15, 8000)]
+    plate = np.c_[rng.uniform(-0.15, -0.09, 3000), -0.1 + rng.uniform(-0.002, 0.002, 3000), rng.uniform(0, 0.12, 3000)]
+    blob = rng.normal([0.08, 0.0, 0.04], 0.01, (800, 3))
+    pts = np.vstack([table, wall, plate, blob])
+    parts = np.repeat([0, 1, 2, 3], [len(table), len(wall), len(plate), len(blob)])
+    cfg = Config()
+    up = np.array([0, 0, 1.0])
+
+    def objects(surface_extent):
+        labels = cluster_cloud(pts, cfg.segmentation, cfg.perception.table_distance, up=up,
+                               surface_extent=surface_extent)
+        # each part is an object when most of its points carry one cluster label
+        return [np.mean(labels[parts == k] >= 0) > 0.8 and len(np.unique(labels[(parts == k) & (labels >= 0)])) == 1
+                for k in (1, 2, 3)]
+
+    assert objects(0.0) == [True, True, True]
+    assert objects(0.08) == [False, True, True]
+    # the wall lies within 1 cm of one plane: with a thickness test of 1 mm it is no wall
+    cfg = with_values(cfg, {"segmentation.surface_thickness": 0.001})
+    assert objects(0.08) == [True, True, True]
+    # laid flat (a level 40 x 15 cm slab 5 cm above the table) it is the top of an object
+    pts[parts == 1] = np.c_[pts[parts == 1][:, 0], pts[parts == 1][:, 2] + 0.03, 0.05 + pts[parts == 1][:, 1] - 0.18]
+    cfg = Config()
+    assert objects(0.08) == [True, True, True]
+
+
+def test_the_phoxi_bins_front_wall_is_no_object(shared_file):
+    """In the real PhoXi bin frame the bin's front wall stands at world y < -0.125 m (measured on
+    the frame: 37 x 15 cm, all background in its instances.png); the geometric segmenter makes it
+    an object only when the wall rule is off."""
+    frame = io.read_scene(shared_file("real/frames/gqcnn_phoxi_fcgqcnn_0"))
+    points_camera, pixel_index = depth_to_points(frame)
+    y_world = transform_points(frame.T_world_camera, points_camera)[:, 1]
+
+    def wall_masks(thickness):
+        cfg = with_values(Config(), {"segmentation.kind": "geometric", "segmentation.surface_thickness": thickness})
+        masks = load_segmenter(cfg).segment(frame)
+        on = masks.masks.reshape(len(masks), -1)[:, pixel_index]
+        return int(sum(np.mean(y_world[m] < -0.125) > 0.5 for m in on))
+
+    assert wall_masks(0.0) == 1
+    assert wall_masks(0.01) == 0
 
 # ---- metrics ------------------------------------------------------------------------------------
 

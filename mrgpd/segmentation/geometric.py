@@ -11,6 +11,12 @@ lies above it is clustered with Open3D's DBSCAN (Euclidean clustering with a den
 floor). Clustering runs on voxel centroids, not raw points, so its cost does not grow
 with the image resolution; every point inherits its voxel's cluster.
 
+A cluster that is a wall (`wall_clusters`: within cfg.surface_thickness of one plane that
+stands steeper than 45 degrees, and wider than the gripper's opening in both directions of that
+plane: a bin's or a box's side, a partition) is structure, not an object: no parallel jaw closes
+round it, and its points stay obstacles in the scene cloud like every other point. Level
+surfaces are left as they were: the top of a large object seen from above is one.
+
 The plane's RANSAC is ours (`geometry.fit_plane_ransac`, numpy, vectorised over hypotheses)
 rather than Open3D's `segment_plane`, because Open3D's draws from a global, unseeded
 generator and our results must be reproducible from a seed.
@@ -23,6 +29,7 @@ from scipy.spatial import cKDTree
 
 from ..config import Config, SegmentationConfig
 from ..geometry import transform_points
+from ..gripper import GripperGeometry
 from ..perception import crop_workspace, depth_to_points
 from ..support_plane import SupportPlane, find_support_plane
 from ..types import InstanceMasks, ObjectCloud, RGBDFrame
@@ -32,9 +39,11 @@ UP_WORLD = np.array([0.0, 0.0, 1.0])
 
 def cluster_cloud(points: np.ndarray, cfg: SegmentationConfig, table_distance: float,
                   up: np.ndarray | None = None, seed: int = 0, viewpoint: np.ndarray | None = None,
-                  support: SupportPlane | None = None) -> np.ndarray:
+                  support: SupportPlane | None = None, surface_extent: float = 0.0) -> np.ndarray:
     """Cluster label (N,) int64 of each of the (N,3) `points` (metres): 0..K-1 by cluster size
-    (largest first), -1 for the support plane, points below it, noise and small clusters.
+    (largest first), -1 for the support plane, points below it, noise and small clusters, and,
+    where `surface_extent` (m, the gripper's opening; 0: none) is given and up is known (the
+    support plane's normal, else `up`), walls (`wall_clusters`).
 
     `table_distance`: m, the table plane's smallest inlier band (perception.table_distance).
     `support`: the scene's support plane (mrgpd.support_plane) in the points' frame; None: found
@@ -66,10 +75,41 @@ def cluster_cloud(points: np.ndarray, cfg: SegmentationConfig, table_distance: f
     sizes = np.bincount(point_labels[valid], minlength=int(voxel_labels.max(initial=-1)) + 1)
     order = np.argsort(-sizes, kind="stable")
     keep = order[sizes[order] >= cfg.cluster_min_points]
+    up_dir = support.plane[:3] if support.plane is not None else up
+    if surface_extent > 0 and up_dir is not None and len(keep):
+        keep = keep[~wall_clusters(pts, point_labels, keep, np.asarray(up_dir, np.float64), cfg.surface_thickness,
+                                   surface_extent)]
     remap = np.full(len(sizes) + 1, -1, np.int64)  # last slot maps label -1 to -1
     remap[keep] = np.arange(len(keep))
     labels[idx] = remap[point_labels]
     return labels
+
+
+def wall_clusters(points: np.ndarray, labels: np.ndarray, clusters: np.ndarray, up: np.ndarray,
+                  thickness: float, min_extent: float) -> np.ndarray:
+    """Per cluster id in `clusters` (K,), whether it is a wall: 95 % of its points within
+    `thickness` (m) of its least-squares plane, that plane's normal more than 45 degrees from
+    `up` (3,), and more than `min_extent` (m) across in both of the plane's principal directions
+    (2.5-97.5 percentile spans, so a few stray points do not widen it). `points` (N,3), `labels`
+    (N,) the cluster id of each point. thickness <= 0: none is.
+
+    The front wall of the bin a PhoXi sees in ../shared/real/frames/gqcnn_phoxi_fcgqcnn_0 is
+    37 x 15 cm and 7 mm thick at the 95th percentile; an object a jaw can hold is narrower than
+    its opening in some direction.
+    """
+    out = np.zeros(len(clusters), bool)
+    if thickness <= 0:
+        return out
+    up = up / np.linalg.norm(up)
+    for i, k in enumerate(clusters):
+        p = points[labels == k]
+        centred = p - p.mean(axis=0)
+        _, _, vt = np.linalg.svd(centred, full_matrices=False)
+        proj = centred @ vt.T  # columns: the two in-plane principal directions, then the normal
+        spans = np.percentile(proj[:, :2], 97.5, axis=0) - np.percentile(proj[:, :2], 2.5, axis=0)
+        out[i] = (abs(vt[2] @ up) < np.sqrt(0.5) and np.percentile(np.abs(proj[:, 2]), 95) < thickness
+                  and spans.min() > min_extent)
+    return out
 
 
 def _cluster_voxels(points: np.ndarray, cfg: SegmentationConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -97,6 +137,7 @@ class GeometricSegmenter:
     def __init__(self, cfg: Config, seed: int = 0) -> None:
         self.cfg = cfg
         self.seed = seed
+        self.surface_extent = GripperGeometry.load(cfg.gripper).max_width
 
     def segment(self, frame: RGBDFrame) -> InstanceMasks:
         H, W = frame.shape
@@ -104,7 +145,8 @@ class GeometricSegmenter:
         points_world = transform_points(frame.T_world_camera, points_camera)
         inside = crop_workspace(points_world, self.cfg.perception.workspace_min, self.cfg.perception.workspace_max)
         labels = cluster_cloud(points_world[inside], self.cfg.segmentation, self.cfg.perception.table_distance,
-                               up=UP_WORLD, seed=self.seed, viewpoint=np.asarray(frame.T_world_camera)[:3, 3])
+                               up=UP_WORLD, seed=self.seed, viewpoint=np.asarray(frame.T_world_camera)[:3, 3],
+                               surface_extent=self.surface_extent)
         ids = np.zeros(H * W, np.uint16)
         on = labels >= 0
         ids[pixel_index[inside][on]] = labels[on] + 1
@@ -126,10 +168,11 @@ def _pixel_spacing(px: np.ndarray, W: int) -> int:
 
 def add_unexplained_clusters(masks: InstanceMasks, scene: ObjectCloud, cfg: SegmentationConfig,
                              table_distance: float, shape: tuple[int, int], seed: int = 0,
-                             support: SupportPlane | None = None) -> InstanceMasks:
+                             support: SupportPlane | None = None, surface_extent: float = 0.0) -> InstanceMasks:
     """`masks` plus one mask (label "object", score 0) per cluster of the scene points that no
     mask holds and that lie more than cfg.unexplained_margin from every masked point (mask
-    borders and a half-masked object's other side are not new objects). The table is the
+    borders and a half-masked object's other side are not new objects), walls wider than
+    `surface_extent` (m, the gripper's opening) excepted (`wall_clusters`). The table is the
     scene's `support` plane (world frame; None: found as in `cluster_cloud`, its smallest band
     `table_distance`, perception.table_distance); clusters need cfg.cluster_min_points points.
 
@@ -157,7 +200,8 @@ def add_unexplained_clusters(masks: InstanceMasks, scene: ObjectCloud, cfg: Segm
         if obj.any():
             d, _ = cKDTree(scene.points[obj]).query(scene.points[free], distance_upper_bound=cfg.unexplained_margin)
             free = free[~np.isfinite(d)]
-    labels = cluster_cloud(scene.points[free], cfg, table_distance, up=UP_WORLD, seed=seed, support=support)
+    labels = cluster_cloud(scene.points[free], cfg, table_distance, up=UP_WORLD, seed=seed, support=support,
+                           surface_extent=surface_extent)
     if labels.max(initial=-1) < 0:
         return masks
     next_id = int(masks.instance_ids.max(initial=0)) + 1
