@@ -3,7 +3,7 @@ import open3d as o3d
 import pytest
 
 from mrgpd.config import PerceptionConfig
-from mrgpd.geometry import CameraIntrinsics, fit_plane_ransac, look_at, voxel_downsample
+from mrgpd.geometry import CameraIntrinsics, fit_plane_ransac, look_at, voxel_downsample, voxel_keys
 from mrgpd.perception import estimate_normals, object_clouds, scene_cloud, smallest_eigenvectors
 from mrgpd.types import InstanceMasks, RGBDFrame
 
@@ -50,6 +50,17 @@ def test_voxel_downsample_keeps_real_points():
     out, _, kept = voxel_downsample(pts, 0.01)
     np.testing.assert_array_equal(out, pts[kept])
     assert len(out) <= 125
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e7])  # 1e7 m: too wide for one int64 key, rows ranked instead
+def test_voxel_keys_group_and_order_voxels_as_their_index_rows_do(scale):
+    pts = np.random.default_rng(3).uniform(-0.015, 0.015, (5000, 3)) * scale
+    rows = np.floor(pts / 0.003).astype(np.int64)
+    _, first_rows, inverse_rows = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+    _, first_keys, inverse_keys = np.unique(voxel_keys(pts, 0.003), return_index=True, return_inverse=True)
+    np.testing.assert_array_equal(first_keys, first_rows)   # the same first point of each voxel
+    np.testing.assert_array_equal(inverse_keys, inverse_rows.reshape(-1))   # in the same order
+    assert len(first_keys) < len(pts) / 2 or scale > 1   # at 3 mm most voxels hold several points
 
 
 def test_normals_orient_towards_viewpoint():

@@ -28,7 +28,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..config import Config, SegmentationConfig
-from ..geometry import transform_points
+from ..geometry import transform_points, voxel_keys
 from ..gripper import GripperGeometry
 from ..perception import crop_workspace, depth_to_points
 from ..support_plane import SupportPlane, find_support_plane
@@ -116,8 +116,7 @@ def _cluster_voxels(points: np.ndarray, cfg: SegmentationConfig) -> tuple[np.nda
     """DBSCAN on voxel centroids: (voxel labels (V,), inverse (N,) voxel of each point)."""
     import open3d as o3d  # lazy: 1.3 s to import, for the clustering only
 
-    keys = np.floor(points / cfg.cluster_voxel).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    _, inverse, counts = np.unique(voxel_keys(points, cfg.cluster_voxel), return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
     centroids = np.zeros((len(counts), 3))
     np.add.at(centroids, inverse, points)
