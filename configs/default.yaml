@@ -183,7 +183,7 @@ segmentation:
   cluster_min_points: 30
   unexplained_clusters: true
   unexplained_margin: 0.01
-  surface_thickness: 0.01
+  wall_thickness: 0.01
 screening:
   enabled: true
   iou_i: 0.7

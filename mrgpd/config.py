@@ -304,7 +304,7 @@ class SegmentationConfig:
     unexplained_margin: float = 0.01  # m
     # Clusters within this of one steep plane and wider than the gripper's opening both ways are
     # walls (a bin's sides): obstacles, never targets (geometric.wall_clusters). 0: off.
-    surface_thickness: float = 0.01   # m
+    wall_thickness: float = 0.01   # m
 
 
 @dataclass(frozen=True)

@@ -286,7 +286,7 @@ class GraspPipeline:
                                            outward_from_centroid=viewpoint is None)
         with timer("segmentation"):
             labels = cluster_cloud(scene_camera.points, self.cfg.segmentation, self.cfg.perception.table_distance,
-                                   surface_extent=self.gripper.max_width)
+                                   wall_extent=self.gripper.max_width)
         with timer("cloud"):
             R, p = T_world_camera[:3, :3], T_world_camera[:3, 3]
             scene = ObjectCloud(0, "scene", scene_camera.points @ R.T + p, scene_camera.normals @ R.T,

@@ -332,9 +332,9 @@ def test_a_wall_wider_than_the_opening_is_no_object():
     cfg = Config()
     up = np.array([0, 0, 1.0])
 
-    def objects(surface_extent):
+    def objects(wall_extent):
         labels = cluster_cloud(pts, cfg.segmentation, cfg.perception.table_distance, up=up,
-                               surface_extent=surface_extent)
+                               wall_extent=wall_extent)
         # each part is an object when most of its points carry one cluster label
         return [np.mean(labels[parts == k] >= 0) > 0.8 and len(np.unique(labels[(parts == k) & (labels >= 0)])) == 1
                 for k in (1, 2, 3)]
@@ -342,7 +342,7 @@ def test_a_wall_wider_than_the_opening_is_no_object():
     assert objects(0.0) == [True, True, True]
     assert objects(0.08) == [False, True, True]
     # the wall lies within 1 cm of one plane: with a thickness test of 1 mm it is no wall
-    cfg = with_values(cfg, {"segmentation.surface_thickness": 0.001})
+    cfg = with_values(cfg, {"segmentation.wall_thickness": 0.001})
     assert objects(0.08) == [True, True, True]
     # laid flat (a level 40 x 15 cm slab 5 cm above the table) it is the top of an object
     pts[parts == 1] = np.c_[pts[parts == 1][:, 0], pts[parts == 1][:, 2] + 0.03, 0.05 + pts[parts == 1][:, 1] - 0.18]
@@ -359,7 +359,7 @@ def test_the_phoxi_bins_front_wall_is_no_object(shared_file):
     y_world = transform_points(frame.T_world_camera, points_camera)[:, 1]
 
     def wall_masks(thickness):
-        cfg = with_values(Config(), {"segmentation.kind": "geometric", "segmentation.surface_thickness": thickness})
+        cfg = with_values(Config(), {"segmentation.kind": "geometric", "segmentation.wall_thickness": thickness})
         masks = load_segmenter(cfg).segment(frame)
         on = masks.masks.reshape(len(masks), -1)[:, pixel_index]
         return int(sum(np.mean(y_world[m] < -0.125) > 0.5 for m in on))

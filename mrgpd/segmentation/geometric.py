@@ -11,7 +11,7 @@ lies above it is clustered with Open3D's DBSCAN (Euclidean clustering with a den
 floor). Clustering runs on voxel centroids, not raw points, so its cost does not grow
 with the image resolution; every point inherits its voxel's cluster.
 
-A cluster that is a wall (`wall_clusters`: within cfg.surface_thickness of one plane that
+A cluster that is a wall (`wall_clusters`: within cfg.wall_thickness of one plane that
 stands steeper than 45 degrees, and wider than the gripper's opening in both directions of that
 plane: a bin's or a box's side, a partition) is structure, not an object: no parallel jaw closes
 round it, and its points stay obstacles in the scene cloud like every other point. Level
@@ -39,10 +39,10 @@ UP_WORLD = np.array([0.0, 0.0, 1.0])
 
 def cluster_cloud(points: np.ndarray, cfg: SegmentationConfig, table_distance: float,
                   up: np.ndarray | None = None, seed: int = 0, viewpoint: np.ndarray | None = None,
-                  support: SupportPlane | None = None, surface_extent: float = 0.0) -> np.ndarray:
+                  support: SupportPlane | None = None, wall_extent: float = 0.0) -> np.ndarray:
     """Cluster label (N,) int64 of each of the (N,3) `points` (metres): 0..K-1 by cluster size
     (largest first), -1 for the support plane, points below it, noise and small clusters, and,
-    where `surface_extent` (m, the gripper's opening; 0: none) is given and up is known (the
+    where `wall_extent` (m, the gripper's opening; 0: none) is given and up is known (the
     support plane's normal, else `up`), walls (`wall_clusters`).
 
     `table_distance`: m, the table plane's smallest inlier band (perception.table_distance).
@@ -76,9 +76,9 @@ def cluster_cloud(points: np.ndarray, cfg: SegmentationConfig, table_distance: f
     order = np.argsort(-sizes, kind="stable")
     keep = order[sizes[order] >= cfg.cluster_min_points]
     up_dir = support.plane[:3] if support.plane is not None else up
-    if surface_extent > 0 and up_dir is not None and len(keep):
-        keep = keep[~wall_clusters(pts, point_labels, keep, np.asarray(up_dir, np.float64), cfg.surface_thickness,
-                                   surface_extent)]
+    if wall_extent > 0 and up_dir is not None and len(keep):
+        keep = keep[~wall_clusters(pts, point_labels, keep, np.asarray(up_dir, np.float64), cfg.wall_thickness,
+                                   wall_extent)]
     remap = np.full(len(sizes) + 1, -1, np.int64)  # last slot maps label -1 to -1
     remap[keep] = np.arange(len(keep))
     labels[idx] = remap[point_labels]
@@ -136,7 +136,7 @@ class GeometricSegmenter:
     def __init__(self, cfg: Config, seed: int = 0) -> None:
         self.cfg = cfg
         self.seed = seed
-        self.surface_extent = GripperGeometry.load(cfg.gripper).max_width
+        self.wall_extent = GripperGeometry.load(cfg.gripper).max_width
 
     def segment(self, frame: RGBDFrame) -> InstanceMasks:
         H, W = frame.shape
@@ -145,7 +145,7 @@ class GeometricSegmenter:
         inside = crop_workspace(points_world, self.cfg.perception.workspace_min, self.cfg.perception.workspace_max)
         labels = cluster_cloud(points_world[inside], self.cfg.segmentation, self.cfg.perception.table_distance,
                                up=UP_WORLD, seed=self.seed, viewpoint=np.asarray(frame.T_world_camera)[:3, 3],
-                               surface_extent=self.surface_extent)
+                               wall_extent=self.wall_extent)
         ids = np.zeros(H * W, np.uint16)
         on = labels >= 0
         ids[pixel_index[inside][on]] = labels[on] + 1
@@ -167,11 +167,11 @@ def _pixel_spacing(px: np.ndarray, W: int) -> int:
 
 def add_unexplained_clusters(masks: InstanceMasks, scene: ObjectCloud, cfg: SegmentationConfig,
                              table_distance: float, shape: tuple[int, int], seed: int = 0,
-                             support: SupportPlane | None = None, surface_extent: float = 0.0) -> InstanceMasks:
+                             support: SupportPlane | None = None, wall_extent: float = 0.0) -> InstanceMasks:
     """`masks` plus one mask (label "object", score 0) per cluster of the scene points that no
     mask holds and that lie more than cfg.unexplained_margin from every masked point (mask
     borders and a half-masked object's other side are not new objects), walls wider than
-    `surface_extent` (m, the gripper's opening) excepted (`wall_clusters`). The table is the
+    `wall_extent` (m, the gripper's opening) excepted (`wall_clusters`). The table is the
     scene's `support` plane (world frame; None: found as in `cluster_cloud`, its smallest band
     `table_distance`, perception.table_distance); clusters need cfg.cluster_min_points points.
 
@@ -200,7 +200,7 @@ def add_unexplained_clusters(masks: InstanceMasks, scene: ObjectCloud, cfg: Segm
             d, _ = cKDTree(scene.points[obj]).query(scene.points[free], distance_upper_bound=cfg.unexplained_margin)
             free = free[~np.isfinite(d)]
     labels = cluster_cloud(scene.points[free], cfg, table_distance, up=UP_WORLD, seed=seed, support=support,
-                           surface_extent=surface_extent)
+                           wall_extent=wall_extent)
     if labels.max(initial=-1) < 0:
         return masks
     next_id = int(masks.instance_ids.max(initial=0)) + 1
