@@ -318,7 +318,6 @@ def test_cluster_cloud_on_a_bare_cloud():
     assert (cluster_cloud(np.zeros((0, 3)), cfg.segmentation, cfg.perception.table_distance) == -1).all()
 
 
-
 def test_a_wall_wider_than_the_opening_is_no_object():
     """A bin's wall (40 x 15 cm, 4 mm of noise) is no target once the gripper's opening (8 cm) is
     given; a plate 6 cm wide the jaw can close across, and a box-sized blob, stay objects."""
@@ -366,6 +365,7 @@ def test_the_phoxi_bins_front_wall_is_no_object(shared_file):
 
     assert wall_masks(0.0) == 1
     assert wall_masks(0.01) == 0
+
 
 # ---- metrics ------------------------------------------------------------------------------------
 

@@ -50,7 +50,8 @@ def _run_params(seeds: list[int], cfg, spec) -> dict:
     for section in ("runtime", "train_seg", "train_scorer"):
         config.pop(section, None)
     return {"seed": seeds[0] if len(seeds) == 1 else seeds, "scene_type": spec.scene_type, "objects": spec.num_objects,
-            "split": spec.split, "target": spec.target, "max_consecutive_failures": spec.max_consecutive_failures, "config": config}
+            "split": spec.split, "target": spec.target, "max_consecutive_failures": spec.max_consecutive_failures,
+            "config": config}
 
 
 def _check_resume(params_path: Path, params: dict, log, rounds: int, seeds: list[int]) -> None:
