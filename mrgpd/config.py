@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -376,6 +377,9 @@ class Config:
             yaml.safe_dump(self.to_dict(), f, sort_keys=False)
 
 
+_EXPONENT_NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+
+
 def _coerce(value: Any, tp: Any, where: str) -> Any:
     """Check `value` against the annotated type `tp`, converting int to float where harmless."""
     options = typing.get_args(tp)
@@ -384,6 +388,8 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             return None
         return _coerce(value, next(a for a in options if a is not type(None)), where)
     if tp in (float, "float"):
+        if isinstance(value, str) and _EXPONENT_NUMBER.fullmatch(value.strip()):
+            value = float(value)  # YAML 1.1 reads 1e-4 (no dot) as a string; a user means the number
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f"{where}: expected a number, got {value!r}")
         return float(value)

@@ -22,6 +22,9 @@ def test_typed_overrides():
     # an optional number: null, or a number
     assert load_config(None, ["perception.table_height=0"]).perception.table_height == 0.0
     assert load_config(None, ["perception.table_height=null"]).perception.table_height is None
+    # 1e-4 without a dot is a string to YAML 1.1; a number is meant, on the command line and in a file
+    assert load_config(None, ["train_seg.lr=1e-4"]).train_seg.lr == 1e-4
+    assert load_config(None, ["train_seg.lr=2.5E-3"]).train_seg.lr == 2.5e-3
 
 
 @pytest.mark.parametrize("override, match", [
@@ -32,6 +35,8 @@ def test_typed_overrides():
     ("candidates.num_samples", "KEY=VALUE"),
     ("candidates.num_samples=__import__('os')", "integer"),
     ("perception.table_height=low", "number"),
+    ("train_seg.lr=1e-4x", "number"),
+    ("train_seg.lr=e-4", "number"),
 ])
 def test_bad_overrides(override, match):
     with pytest.raises(InputError, match=match):
