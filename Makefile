@@ -38,9 +38,10 @@ syslibs:
 demo: $(STAMP)
 	$(VENV)/bin/mrgpd demo
 
-# Two test processes: the suite's time is mostly independent network and simulator tests.
+# Two test processes (idle ones take queued tests from the busy): the suite is mostly independent
+# network and simulator tests.
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2
+	$(PY) -m pytest -q -n 2 --dist worksteal
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow

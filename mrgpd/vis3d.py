@@ -11,6 +11,7 @@ by score from red, the lowest shown, to green, the highest), and for RGB-D input
 from __future__ import annotations
 
 import base64
+import functools
 import html
 from pathlib import Path
 
@@ -38,12 +39,18 @@ def gripper_mesh(gripper: GripperGeometry, width: float) -> trimesh.Trimesh:
     if flange_z < palm_back - 1e-6:
         r = min(gripper.palm_height, gripper.finger_thickness * 2) / 2
         boxes.append((np.array([0.0, 0.0, (palm_back + flange_z) / 2]), np.array([r, r, (palm_back - flange_z) / 2])))
-    parts = []
-    for c, h in boxes:
-        b = trimesh.creation.box(extents=2 * np.asarray(h, dtype=np.float64))
-        b.apply_translation(c)
-        parts.append(b)
-    return trimesh.util.concatenate(parts)
+    # One unit box scaled and moved per part (not a trimesh box each: --all draws hundreds of hands).
+    unit_v, unit_f = _unit_box()
+    vertices = np.concatenate([unit_v * np.asarray(h, np.float64) + np.asarray(c, np.float64) for c, h in boxes])
+    faces = np.concatenate([unit_f + len(unit_v) * i for i in range(len(boxes))])
+    return trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+
+
+@functools.lru_cache(maxsize=1)
+def _unit_box() -> tuple[np.ndarray, np.ndarray]:
+    """(8,3) corners at +-1 and (12,3) outward-wound triangles of trimesh's box."""
+    box = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
+    return np.asarray(box.vertices), np.asarray(box.faces)
 
 
 def score_colours(scores: np.ndarray) -> np.ndarray:

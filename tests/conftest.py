@@ -31,3 +31,15 @@ def shared_file(shared):
             pytest.skip(f"{path} not present in the shared data")
         return path
     return get
+
+if os.environ.get("EXP_ONE_THREAD"):
+    import torch
+    import mrgpd.torch_utils as _tu
+    from contextlib import contextmanager
+    _orig = _tu.torch_threads
+    @contextmanager
+    def _one(threads):
+        with _orig(1):
+            yield
+    _tu.torch_threads = _one
+    torch.set_num_threads(1)

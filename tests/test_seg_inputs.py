@@ -89,11 +89,12 @@ def test_encode_input_channels_and_errors():
 
 # ---- every input mode: build, one training step, inference -------------------------------------
 
-# depth without its normal channels is the one variant only `make test-slow` trains (make test's time).
-MODES = [dict(input="rgb"), dict(input="depth"),
-         pytest.param(dict(input="depth", depth_normals=False), marks=pytest.mark.slow), dict(input="rgbd"),
-         dict(input="rgbd", weight_std=True, channels_last=True, rpn_pre_nms_top_n_train=100,
-              rpn_post_nms_top_n_train=50, rpn_batch_size_per_image=64, box_batch_size_per_image=32)]
+# One network per mode in make test: the cheap-step options ride on the depth one; depth without its
+# normal channels is trained only by `make test-slow`.
+MODES = [dict(input="rgb"),
+         dict(input="depth", weight_std=True, channels_last=True, rpn_pre_nms_top_n_train=100,
+              rpn_post_nms_top_n_train=50, rpn_batch_size_per_image=64, box_batch_size_per_image=32),
+         pytest.param(dict(input="depth", depth_normals=False), marks=pytest.mark.slow), dict(input="rgbd")]
 
 
 @pytest.mark.parametrize("seg", MODES, ids=lambda s: "-".join(f"{k}={v}" for k, v in s.items()))

@@ -654,3 +654,27 @@ def test_object_scores_keep_an_object_whose_probability_splits_between_classes(t
         assert model.roi_heads.postprocess_detections.__func__ is RoIHeads.postprocess_detections
     finally:
         heads.score_thresh, heads.nms_thresh = old
+
+
+@pytest.mark.slow
+def test_a_resumed_run_trains_as_an_uninterrupted_one(tmp_path):
+    """Two steps in one run, and one step then a resumed second (the checkpoint's tensors, optimiser
+    and RNG): the same losses and the same weights, exactly."""
+    io.write_scene(tmp_path / "d" / "s0", make_frame(96, 128))
+    io.write_scene(tmp_path / "d" / "s1", make_frame(96, 128, objects=False))
+    cfg = with_values(tiny_cfg(), {"runtime.precision": "fp32", "train_seg.batch": 1, "train_seg.log_every": 1,
+                                   "train_seg.checkpoint_every": 100, "train_seg.warmup": 1})
+
+    def run(name, steps, resume=""):
+        return train_segmentation(TrainOptions(data=[str(tmp_path / "d")], out=str(tmp_path / name), steps=steps,
+                                               resume=resume, class_names=CLASSES), cfg, progress=False)
+
+    torch.manual_seed(3)
+    whole = run("whole", 2)
+    torch.manual_seed(3)
+    run("split", 1)
+    split = run("split", 2, resume=str(tmp_path / "split" / "last.pt"))
+    assert split["last_losses"] == whole["last_losses"]
+    a = torch.load(tmp_path / "whole" / "last.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "split" / "last.pt", weights_only=True)["model"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

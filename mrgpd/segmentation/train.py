@@ -241,15 +241,16 @@ def _model_and_optimizer(opts: TrainOptions, cfg: Config, ck: dict | None, adapt
                          arch: dict, device) -> tuple:
     """(model in train mode on `device`, AdamW, its parameters, first step): from the checkpoint
     (weights, optimiser, torch RNG) when resuming; an adapted network is a new run from step 0."""
-    model = build_maskrcnn(len(class_names) + 1, cfg.segmentation, arch)
     start = 0
-    if ck:
-        state = ck["model"]
-        if adapting:
-            state = adapt_state_dict(model.state_dict(), state, ck["arch"], arch, ck["class_names"], class_names)
-        model.load_state_dict(state)
-        # an adapted network is a new run: its steps, warm-up and schedule count from 0
-        start = 0 if adapting else int(ck["step"])
+    if ck and not adapting:  # the checkpoint's tensors, without initialising a network to overwrite
+        model = maskrcnn_with_weights(len(class_names) + 1, cfg.segmentation, arch, ck["model"],
+                                      f"--resume {opts.resume}")
+        start = int(ck["step"])
+    else:
+        model = build_maskrcnn(len(class_names) + 1, cfg.segmentation, arch)
+        if ck:  # an adapted network is a new run: its steps, warm-up and schedule count from 0
+            model.load_state_dict(adapt_state_dict(model.state_dict(), ck["model"], ck["arch"], arch,
+                                                   ck["class_names"], class_names))
     model.to(device).train()
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.train_seg.lr, weight_decay=cfg.train_seg.weight_decay)
@@ -276,6 +277,9 @@ def _training_data(opts: TrainOptions, cfg: Config, class_names: list[str], arch
                              cache_dir=seg.train_cache or None)
     loader = torch.utils.data.DataLoader(ds, batch_size=batch, collate_fn=collate,
                                          sampler=range(start * batch, opts.steps * batch),
+                                         # its own generator: the loader's base seed is not drawn from the
+                                         # global RNG, which a resumed run restores to the step it stopped at
+                                         generator=torch.Generator().manual_seed(cfg.train_seg.seed),
                                          num_workers=opts.workers, persistent_workers=opts.workers > 0)
     return loader, data_info, val_scenes
 
@@ -333,7 +337,11 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
         t_start = time.perf_counter()
         window_t, window_n = time.perf_counter(), 0
 
+        saved_step = start
+
         def save() -> None:
+            nonlocal saved_step
+            saved_step = step
             save_atomic({"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "optimizer": opt.state_dict(),
                          "step": step, "class_names": class_names, "arch": arch, "last_val": last_val,
                          "torch_rng": torch.get_rng_state(), "options": asdict(opts)}, ckpt_path)
@@ -373,7 +381,7 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
                 pass
             finally:
                 bar.close()
-                if step > start:
+                if step > saved_step:  # not again when the last step's checkpoint was just written
                     save()
     elapsed = time.perf_counter() - t_start
     result = {"step": step, "checkpoint": str(ckpt_path), "last_losses": last_losses, "val": last_val,
