@@ -8,6 +8,7 @@ screening off). `GraspPlanner` is the small public API a motion planner uses.
 from __future__ import annotations
 
 import functools
+import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -112,7 +113,9 @@ def _in_torch_threads(method):
     """`method` run with torch's threads at self.cfg.runtime.threads, put back after."""
     @functools.wraps(method)
     def run_in_threads(self, *args, **kwargs):
-        from .torch_utils import torch_threads  # lazy: torch (4 s), loaded with the first run, not the import
+        if "torch" not in sys.modules:  # no network stage was built (each loads torch when it is): none to thread
+            return method(self, *args, **kwargs)
+        from .torch_utils import torch_threads
 
         with torch_threads(self.cfg.runtime.threads):
             return method(self, *args, **kwargs)
