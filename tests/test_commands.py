@@ -59,10 +59,16 @@ def train_one_step(recorded, tmp_path):
     return run, weights
 
 
-def test_train_seg_a_step_on_the_recorded_scene_and_export(recorded, tmp_path):
+def test_train_seg_a_step_on_the_recorded_scene_resume_and_export(recorded, tmp_path):
+    """train-seg through the command: a step with validation and an fp16 export, a resumed second
+    step, an export from the checkpoint alone, and the exported weights segment a frame."""
+    import math
+
     import torch
 
+    from mrgpd.config import load_config
     from mrgpd.segmentation.datasets import object_set_class_names
+    from mrgpd.segmentation.maskrcnn import MaskRCNNSegmenter, load_weights
 
     run, weights = train_one_step(recorded, tmp_path)
     result = json.loads((tmp_path / "r.json").read_text())
@@ -74,19 +80,30 @@ def test_train_seg_a_step_on_the_recorded_scene_and_export(recorded, tmp_path):
     # The object set's classes, then the generic class every other shape is trained as.
     assert exported["class_names"] == object_set_class_names(Config()) + ["object"]
     assert all(v.dtype == torch.float16 for v in exported["state_dict"].values() if v.is_floating_point())
+    assert all(v.dtype == torch.float32 for v in load_weights(weights)["state_dict"].values() if v.is_floating_point())
+    # resumed to step 2: the log goes on from step 1
+    assert main(["train-seg", "--data", str(recorded / "ds"), "--out", str(run), "--resume", str(run / "last.pt"),
+                 "--steps", "2", "--set", "train_seg.batch=1", "--set", "train_seg.log_every=1"] + SMALL_SEG) == 0
+    losses = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines() if '"loss"' in x]
+    assert [x["step"] for x in losses][-1] == 2 and all(math.isfinite(x["loss"]) for x in losses)
+    # an export from the checkpoint alone, without data, loaded as the segmenter loads weights
+    assert main(["train-seg", "--resume", str(run / "last.pt"), "--steps", "0", "--export", str(tmp_path / "w2.pt"),
+                 "--out", str(run), "--json", str(tmp_path / "e.json")] + SMALL_SEG) == 0
+    assert json.loads((tmp_path / "e.json").read_text())["step"] == 2
+    cfg = load_config(None, [x for x in SMALL_SEG if x != "--set"])
+    seg = MaskRCNNSegmenter(cfg, weights=tmp_path / "w2.pt")
+    (scene,) = io.list_scenes(recorded / "ds")
+    assert seg.class_names == exported["class_names"] and seg.segment(io.read_scene(scene)).masks.shape[1:] == (480, 640)
 
 
 @pytest.mark.slow
-def test_train_seg_weights_drive_detect_and_resume_only_exports(recorded, tmp_path):
+def test_train_seg_weights_drive_detect(recorded, tmp_path):
     run, weights = train_one_step(recorded, tmp_path)
     (scene,) = io.list_scenes(recorded / "ds")
     out = tmp_path / "d.json"
     assert main(["detect", str(scene), "--json", str(out), "--set", f"segmentation.weights={weights}",
                  "--set", "scoring.kind=antipodal", "--set", "candidates.num_samples=40"] + SMALL_SEG) == 0
     assert {"frame", "objects", "grasps"} <= set(json.loads(out.read_text()))
-    assert main(["train-seg", "--resume", str(run / "last.pt"), "--steps", "0", "--export", str(tmp_path / "w2.pt"),
-                 "--out", str(run)] + SMALL_SEG) == 0
-    assert (tmp_path / "w2.pt").exists()
 
 
 @pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])

@@ -184,7 +184,9 @@ def test_training_step_finite_losses_with_and_without_objects(tiny_model, precis
     tiny_model.eval()
 
 
-@pytest.mark.parametrize("precision", ["fp32", BF16_SLOW])
+# make test trains, resumes and exports through the command (test_commands); the API's own run, slow
+@pytest.mark.slow
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_train_resume_export_load(tmp_path, precision):
     data = tmp_path / "data"
     io.write_scene(data / "s0", make_frame(96, 128))
