@@ -115,7 +115,7 @@ def _in_torch_threads(method):
     def run_in_threads(self, *args, **kwargs):
         if "torch" not in sys.modules:  # no network stage was built (each loads torch when it is): none to thread
             return method(self, *args, **kwargs)
-        from .torch_utils import torch_threads
+        from .torch_utils import torch_threads  # lazy: it imports torch, which a network stage has loaded by now
 
         with torch_threads(self.cfg.runtime.threads):
             return method(self, *args, **kwargs)
