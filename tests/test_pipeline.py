@@ -174,41 +174,6 @@ def test_detect_on_real_cloud_closes_across_the_can(tmp_path, shared_file):
     assert np.median(widths) > 0.045  # across a 5.6 cm can, not along a chord at its rim
 
 
-def test_sim_trials_one_round(tmp_path):
-    out = tmp_path / "t.json"
-    args = ["sim-trials", "--scene-type", "packed", "--objects", "2", "--rounds", "1", "--seed", "0",
-            "--json", str(out), "--split", "test"]
-    for s in FAST:
-        args += ["--set", s]
-    assert main(args) == 0
-    doc = json.loads(out.read_text())
-    for key in ("rounds", "attempts", "successes", "objects_total", "objects_cleared", "success_rate",
-                "declutter_rate", "planning_time_s", "config"):
-        assert key in doc
-    assert doc["rounds"] == 1 and doc["objects_total"] == 2 and doc["attempts"] >= 1
-    sim = doc["config"]["sim"]  # the recorded config is the one that ran, not the defaults
-    assert (sim["scene_type"], sim["objects"], sim["split"]) == ("packed", 2, "test")
-    lines = (tmp_path / "t.attempts.jsonl").read_text().splitlines()
-    records = [json.loads(x) for x in lines]
-    assert len(records) >= 1 and all("reason" in r for r in records)
-    for r in records:  # what a failure can be read from
-        assert 0.8 < r["depth_noise_scale"] < 1.2
-        if r["reason"] == "no_grasp":
-            assert len(r["labels_left"]) == r["objects_left"]
-        else:
-            assert len(r["quaternion_xyzw"]) == 4 and isinstance(r["touched"], list)
-            assert isinstance(r["depth_tolerant"], bool) and len(r["camera_position"]) == 3
-            assert r["reason"] == "collision_pregrasp" or r["approach_short_m"] is not None
-    # The README's reading of a run: its row and its success by depth-noise scale.
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    script = Path(__file__).resolve().parents[1] / "scripts" / "trials_report.py"
-    done = subprocess.run([sys.executable, str(script), str(out)], capture_output=True, text=True)
-    assert done.returncode == 0 and "success by depth-noise scale" in done.stdout, done.stderr
-
-
 def test_bench_grasp_stage_on_a_shipped_view(tmp_path):
     """`mrgpd bench grasp-stage` runs end to end on a camera-frame cloud and reports its stages."""
     from mrgpd.perception import depth_to_points

@@ -1,6 +1,9 @@
 """The clutter-removal loop: a seed fixes the attempts, worker processes do not change them,
 and the summary's rates are the attempts' counts."""
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -58,6 +61,28 @@ def test_two_rounds_same_attempts_with_one_and_two_worker_processes(tmp_path):
     assert {k: v for k, v in one.items() if "time" not in k} == {k: v for k, v in two.items() if "time" not in k}
     check_rates_are_the_counts(one, a1)
     assert one["success_rate"] == pytest.approx(2 / 3) and one["declutter_rate"] == 1.0
+    check_the_records_and_the_report(one, a1, tmp_path / "w1.json")
+
+
+def check_the_records_and_the_report(doc, records, path):
+    """The summary records the config that ran; each attempt what a failure is read from; the
+    README's reading of a run (scripts/trials_report.py) prints its row and depth-noise breakdown."""
+    for key in ("rounds", "attempts", "successes", "objects_total", "objects_cleared", "success_rate",
+                "declutter_rate", "planning_time_s", "config"):
+        assert key in doc
+    sim = doc["config"]["sim"]  # the recorded config is the one that ran, not the defaults
+    assert (sim["scene_type"], sim["objects"], sim["split"]) == ("packed", 1, "test")
+    for r in records:
+        assert 0.8 < r["depth_noise_scale"] < 1.2
+        if r["reason"] == "no_grasp":
+            assert len(r["labels_left"]) == r["objects_left"]
+        else:
+            assert len(r["quaternion_xyzw"]) == 4 and isinstance(r["touched"], list)
+            assert isinstance(r["depth_tolerant"], bool) and len(r["camera_position"]) == 3
+            assert r["reason"] == "collision_pregrasp" or r["approach_short_m"] is not None
+    script = Path(__file__).resolve().parents[1] / "scripts" / "trials_report.py"
+    done = subprocess.run([sys.executable, str(script), str(path)], capture_output=True, text=True)
+    assert done.returncode == 0 and "success by depth-noise scale" in done.stdout, done.stderr
 
 
 @pytest.mark.slow
