@@ -70,6 +70,7 @@ def check_the_records_and_the_report(doc, records, path):
     for key in ("rounds", "attempts", "successes", "objects_total", "objects_cleared", "success_rate",
                 "declutter_rate", "planning_time_s", "config"):
         assert key in doc
+    assert doc["rounds"] == 2 and doc["objects_total"] == 2 and doc["attempts"] >= 1
     sim = doc["config"]["sim"]  # the recorded config is the one that ran, not the defaults
     assert (sim["scene_type"], sim["objects"], sim["split"]) == ("packed", 1, "test")
     for r in records:
