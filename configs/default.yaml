@@ -176,6 +176,10 @@ segmentation:
   train_cache: ''
   mask_head_channels: 256
   mask_head_layers: 4
+  backbone_depth: 50
+  backbone_width: 64
+  fpn_channels: 256
+  box_head_size: 1024
   plane_min_fraction: 0.1
   cluster_eps: 0.01
   cluster_voxel: 0.003

@@ -291,6 +291,13 @@ class SegmentationConfig:
     train_cache: str = ""
     mask_head_channels: int = 256     # mask head: layers x (3x3 conv, GroupNorm, ReLU)
     mask_head_layers: int = 4
+    # The network's size (stored with the weights): a pre-activation ResNet of this depth (50, 26
+    # or 14) whose first stage is this wide, the FPN's channels and the box head's width. The
+    # default is MR-GPD's ResNet-50 + FPN; smaller ones train faster (the tests' networks).
+    backbone_depth: int = 50
+    backbone_width: int = 64
+    fpn_channels: int = 256
+    box_head_size: int = 1024
     # geometric segmenter: table plane (inlier distance perception.table_distance) + Euclidean clustering.
     # The plane must hold this fraction of the points: the segmenter's own, looser than the
     # planner's perception.table_min_fraction.
@@ -483,7 +490,8 @@ _POSITIVE = {
     "scoring": {"batch_size"},
     "segmentation": {"input_width", "input_height", "max_detections", "rpn_pre_nms_top_n", "rpn_post_nms_top_n",
                      "box_batch_size_per_image", "mask_head_channels", "mask_head_layers", "cluster_eps",
-                     "cluster_voxel", "cluster_density"},
+                     "cluster_voxel", "cluster_density", "backbone_depth", "backbone_width", "fpn_channels",
+                     "box_head_size"},
     "runtime": {"threads", "max_image_pixels"},
     "train_seg": {"batch", "lr", "val_scenes", "val_every", "checkpoint_every", "log_every"},
     "train_scorer": {"batch_size", "lr", "holdout_every"},

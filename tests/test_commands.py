@@ -96,7 +96,6 @@ def test_train_seg_a_step_on_the_recorded_scene_resume_and_export(recorded, tmp_
     assert seg.class_names == exported["class_names"] and seg.segment(io.read_scene(scene)).masks.shape[1:] == (480, 640)
 
 
-@pytest.mark.slow
 def test_train_seg_weights_drive_detect(recorded, tmp_path):
     run, weights = train_one_step(recorded, tmp_path)
     (scene,) = io.list_scenes(recorded / "ds")

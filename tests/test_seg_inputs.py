@@ -14,7 +14,7 @@ from mrgpd.segmentation import GENERIC_CLASS
 from mrgpd.segmentation.backbone import WSConv2d
 from mrgpd.segmentation.datasets import Augment, SceneFolderSource, SegmentationDataset
 from mrgpd.segmentation.inputs import channel_names, depth_channel, encode_input, normal_channels
-from mrgpd.segmentation.maskrcnn import (MaskRCNNSegmenter, arch_from_config, build_maskrcnn,
+from mrgpd.segmentation.maskrcnn import (SIZE_KEYS, MaskRCNNSegmenter, arch_from_config, build_maskrcnn,
                                          save_weights)
 from mrgpd.segmentation.train import TrainOptions, adapt_state_dict, training_class_names
 from mrgpd.torch_utils import autocast
@@ -89,12 +89,11 @@ def test_encode_input_channels_and_errors():
 
 # ---- every input mode: build, one training step, inference -------------------------------------
 
-# One network per mode in make test: the cheap-step options ride on the depth one; depth without its
-# normal channels is trained only by `make test-slow`.
+# One network per mode; the cheap-step options ride on the depth one.
 MODES = [dict(input="rgb"),
          dict(input="depth", weight_std=True, channels_last=True, rpn_pre_nms_top_n_train=100,
               rpn_post_nms_top_n_train=50, rpn_batch_size_per_image=64, box_batch_size_per_image=32),
-         pytest.param(dict(input="depth", depth_normals=False), marks=pytest.mark.slow), dict(input="rgbd")]
+         dict(input="depth", depth_normals=False), dict(input="rgbd")]
 
 
 @pytest.mark.parametrize("seg", MODES, ids=lambda s: "-".join(f"{k}={v}" for k, v in s.items()))
@@ -137,10 +136,12 @@ def test_weights_record_their_input_and_refuse_another(tmp_path):
         MaskRCNNSegmenter(tiny_cfg(), weights=tmp_path / "d.pt")
     with pytest.raises(InputError, match="segment_frames"):
         seg.segment_batch([make_frame().color])
-    # a file from before input modes (no 'input' in its arch) is an rgb network
+    # a file from before input modes (no 'input' in its arch) is an rgb network (the size keys,
+    # which came later, say what the tiny network is)
     rgb = build_maskrcnn(len(CLASSES) + 1, tiny_cfg().segmentation)
+    size = {k: TINY_SEG[k] for k in SIZE_KEYS}
     save_weights(tmp_path / "old.pt", rgb, CLASSES,
-                 {"norm": "group", "mask_head_channels": TINY_SEG["mask_head_channels"], "mask_head_layers": 4})
+                 {"norm": "group", "mask_head_channels": TINY_SEG["mask_head_channels"], "mask_head_layers": 4, **size})
     assert MaskRCNNSegmenter(tiny_cfg(), weights=tmp_path / "old.pt").input_mode == "rgb"
     with pytest.raises(InputError, match="segmentation.input=rgb"):
         MaskRCNNSegmenter(tiny_cfg(input="rgbd"), weights=tmp_path / "old.pt")
@@ -151,6 +152,31 @@ def test_shipped_weights_load_as_rgb_without_the_generic_class():
     assert seg.input_mode == "rgb" and GENERIC_CLASS not in seg.class_names
     assert seg.target_classes == seg.class_names
     assert arch_from_config(Config().segmentation).keys() == {"norm", "mask_head_channels", "mask_head_layers"}
+
+
+def test_a_file_whose_tensors_do_not_fit_its_arch_is_one_clear_error(tmp_path):
+    """Weights of the tiny network written as if they were ResNet-50's (their arch without the
+    size keys): an InputError naming the file, not a state_dict traceback."""
+    rgb = build_maskrcnn(len(CLASSES) + 1, tiny_cfg().segmentation)
+    save_weights(tmp_path / "w.pt", rgb, CLASSES,
+                 {"norm": "group", "mask_head_channels": TINY_SEG["mask_head_channels"], "mask_head_layers": 4})
+    with pytest.raises(InputError, match="w.pt: weights do not fit the network"):
+        MaskRCNNSegmenter(tiny_cfg(), weights=tmp_path / "w.pt")
+
+
+def test_network_size_keys_build_that_network_and_are_recorded():
+    """backbone_depth 26 and width 32: two blocks a stage, stage widths 32..256 (x4 out), and the
+    arch written with the weights carries exactly the keys that differ from ResNet-50's."""
+    cfg = tiny_cfg(backbone_depth=26, backbone_width=32)
+    model = build_maskrcnn(len(CLASSES) + 1, cfg.segmentation)
+    body = model.backbone.body
+    assert [len(s.blocks) for s in body.stages] == [2, 2, 2, 2] and body.stage_channels == (128, 256, 512, 1024)
+    assert model.backbone.out_channels == 32 and model.roi_heads.box_head.fc7.out_features == 128
+    arch = arch_from_config(cfg.segmentation)
+    assert {k: arch[k] for k in SIZE_KEYS} == {"backbone_depth": 26, "backbone_width": 32, "fpn_channels": 32,
+                                               "box_head_size": 128}
+    with pytest.raises(InputError, match="backbone_depth must be one of"):
+        build_maskrcnn(4, tiny_cfg(backbone_depth=18).segmentation)
 
 
 # ---- the generic class -------------------------------------------------------------------------

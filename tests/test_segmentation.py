@@ -34,9 +34,12 @@ CLASSES = ["box", "mug"]
 # Small images, training samples (proposals, RoIs, anchors) and a narrow mask head on few
 # detections (an untrained network keeps up to max_detections, each through the mask head): the
 # same code paths as the defaults, a fraction of their cost (test_commands passes them as --set).
+# A small network of the same code (a ResNet-14 of a quarter the width, a 32-channel FPN and
+# heads): the tests of training and inference mechanics run in seconds.
 TINY_SEG = dict(input_width=128, input_height=96, rpn_pre_nms_top_n_train=200, rpn_post_nms_top_n_train=100,
                 mask_head_channels=32, max_detections=10,
-                rpn_batch_size_per_image=64, box_batch_size_per_image=64)
+                rpn_batch_size_per_image=64, box_batch_size_per_image=64,
+                backbone_depth=14, backbone_width=16, fpn_channels=32, box_head_size=128)
 
 
 def tiny_cfg(**seg) -> Config:
@@ -130,13 +133,7 @@ def tiny_model():
     return model
 
 
-# bf16 autocast is emulated on CPUs without AVX512-BF16 (25x slower than fp32 per convolution on an
-# AVX2 machine): the bf16 variants of the network tests are `make test-slow`'s; `make test` runs
-# them at fp32.
-BF16_SLOW = pytest.param("bf16", marks=pytest.mark.slow)
-
-
-@pytest.mark.parametrize("precision", ["fp32", BF16_SLOW])
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_segmenter_masks_at_input_resolution(tiny_model, precision):
     cfg = with_values(tiny_cfg(score_thresh=0.0), {"runtime.precision": precision})
     seg = MaskRCNNSegmenter(cfg, model=tiny_model, class_names=CLASSES)
@@ -163,7 +160,7 @@ def test_segmenter_empty_result_and_bad_input(tiny_model):
         seg.segment_batch([np.zeros((10, 10), np.float32)])
 
 
-@pytest.mark.parametrize("precision", ["fp32", BF16_SLOW])
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_training_step_finite_losses_with_and_without_objects(tiny_model, precision):
     tiny_model.train()
     image = torch.rand(3, 96, 128)
@@ -184,8 +181,6 @@ def test_training_step_finite_losses_with_and_without_objects(tiny_model, precis
     tiny_model.eval()
 
 
-# make test trains, resumes and exports through the command (test_commands); the API's own run, slow
-@pytest.mark.slow
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_train_resume_export_load(tmp_path, precision):
     data = tmp_path / "data"
@@ -658,7 +653,6 @@ def test_object_scores_keep_an_object_whose_probability_splits_between_classes(t
         heads.score_thresh, heads.nms_thresh = old
 
 
-@pytest.mark.slow
 def test_a_resumed_run_trains_as_an_uninterrupted_one(tmp_path):
     """Two steps in one run, and one step then a resumed second (the checkpoint's tensors, optimiser
     and RNG): the same losses and the same weights, exactly."""

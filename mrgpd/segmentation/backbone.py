@@ -32,6 +32,19 @@ NormFactory = Callable[[int], nn.Module]
 RESNET50_LAYERS = (3, 4, 6, 3)
 RESNET50_WIDTHS = (64, 128, 256, 512)
 EXPANSION = 4
+#: bottleneck blocks per stage of the depths `segmentation.backbone_depth` takes (3 convs a block,
+#: plus the stem and the classifier a classification net would have: 50 = 3 * 16 + 2)
+DEPTH_LAYERS = {50: RESNET50_LAYERS, 26: (2, 2, 2, 2), 14: (1, 1, 1, 1)}
+
+
+def stage_layout(depth: int, width: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """(blocks per stage, bottleneck width per stage) of a pre-activation ResNet of `depth` whose
+    first stage is `width` wide (each later stage doubles it): (50, 64) is ResNet-50."""
+    if depth not in DEPTH_LAYERS:
+        raise ValueError(f"segmentation.backbone_depth must be one of {sorted(DEPTH_LAYERS)}, got {depth}")
+    if width < 8 or width % 8:
+        raise ValueError(f"segmentation.backbone_width must be a positive multiple of 8, got {width}")
+    return DEPTH_LAYERS[depth], tuple(width * 2 ** i for i in range(4))
 
 
 def norm_factory(kind: str, groups: int = 32) -> NormFactory:
@@ -143,14 +156,14 @@ class PreActResNet(nn.Module):
         make_norm = norm_factory(norm)
         self.weight_std = weight_std
         # The stem is a plain conv -> norm -> ReLU -> max-pool, as in the v2 ImageNet networks.
+        channels = widths[0]
         self.stem = nn.Sequential(OrderedDict(
-            conv=nn.Conv2d(in_channels, 64, 7, stride=2, padding=3, bias=False),
-            norm=make_norm(64),
+            conv=nn.Conv2d(in_channels, channels, 7, stride=2, padding=3, bias=False),
+            norm=make_norm(channels),
             relu=nn.ReLU(inplace=False),
             pool=nn.MaxPool2d(3, stride=2, padding=1),
         ))
         stages = []
-        channels = 64
         for i, (blocks, width) in enumerate(zip(layers, widths)):
             stages.append(PreActResNetStage(channels, width, blocks, 1 if i == 0 else 2, make_norm, weight_std))
             channels = width * EXPANSION
@@ -183,7 +196,8 @@ class PreActResNet(nn.Module):
 
 
 class PreActResNetFPN(nn.Module):
-    """Pre-activation ResNet-50 + FPN (P2..P5 and a max-pooled P6), for torchvision detectors.
+    """Pre-activation ResNet (ResNet-50 by default; see stage_layout) + FPN (P2..P5 and a
+    max-pooled P6), for torchvision detectors.
 
     Input (B,in_channels,H,W); output an OrderedDict '0','1','2','3','pool' of (B, out_channels, H/s, W/s)
     for s = 4, 8, 16, 32, 64. `out_channels` is what `torchvision.models.detection.MaskRCNN`
@@ -191,9 +205,10 @@ class PreActResNetFPN(nn.Module):
     """
 
     def __init__(self, norm: str = "group", out_channels: int = 256, fpn_norm: bool = True, in_channels: int = 3,
-                 weight_std: bool = False) -> None:
+                 weight_std: bool = False, depth: int = 50, width: int = 64) -> None:
         super().__init__()
-        self.body = PreActResNet(norm=norm, in_channels=in_channels, weight_std=weight_std)
+        layers, widths = stage_layout(depth, width)
+        self.body = PreActResNet(layers, widths, norm=norm, in_channels=in_channels, weight_std=weight_std)
         # GroupNorm in the FPN as well when training from scratch (Wu & He 2018).
         fpn_norm_layer = norm_factory(norm) if fpn_norm else None
         self.fpn = FeaturePyramidNetwork(list(self.body.stage_channels), out_channels,

@@ -37,12 +37,17 @@ WEIGHTS_FORMAT = "mrgpd-maskrcnn-preact50-v1"
 
 # Architecture settings stored with the weights (everything that changes tensor shapes or what
 # the network computes). Weights files from before a key existed have the value in LEGACY_ARCH.
-ARCH_KEYS = ("norm", "mask_head_channels", "mask_head_layers", "input", "depth_normals", "depth_range", "weight_std")
-LEGACY_ARCH = {"input": "rgb", "depth_normals": False, "depth_range": 0.25, "weight_std": False}
+ARCH_KEYS = ("norm", "mask_head_channels", "mask_head_layers", "input", "depth_normals", "depth_range", "weight_std",
+             "backbone_depth", "backbone_width", "fpn_channels", "box_head_size")
+LEGACY_ARCH = {"input": "rgb", "depth_normals": False, "depth_range": 0.25, "weight_std": False,
+               "backbone_depth": 50, "backbone_width": 64, "fpn_channels": 256, "box_head_size": 1024}
+# The network's size: ResNet-50, a 256-channel FPN and a 1024-wide box head unless said otherwise.
+SIZE_KEYS = ("backbone_depth", "backbone_width", "fpn_channels", "box_head_size")
 
 
 def arch_from_config(seg: SegmentationConfig) -> dict:
     arch = {"norm": seg.norm, "mask_head_channels": seg.mask_head_channels, "mask_head_layers": seg.mask_head_layers}
+    arch.update({k: int(getattr(seg, k)) for k in SIZE_KEYS if getattr(seg, k) != LEGACY_ARCH[k]})
     mode = check_mode(seg.input)
     if mode != "rgb" or seg.weight_std:  # an rgb network without them is written as before
         arch.update(input=mode, depth_normals=bool(seg.depth_normals and mode != "rgb"),
@@ -75,10 +80,16 @@ def build_maskrcnn(num_classes: int, seg: SegmentationConfig, arch: dict | None 
     arch = full_arch(arch_from_config(seg)) if arch is None else dict(arch_from_config(seg), **full_arch(arch))
     mode = check_mode(arch["input"])
     in_channels = len(channel_names(mode, arch["depth_normals"]))
-    backbone = PreActResNetFPN(norm=arch["norm"], in_channels=in_channels, weight_std=arch["weight_std"])
+    try:
+        backbone = PreActResNetFPN(norm=arch["norm"], out_channels=int(arch["fpn_channels"]), in_channels=in_channels,
+                                   weight_std=arch["weight_std"], depth=int(arch["backbone_depth"]),
+                                   width=int(arch["backbone_width"]))
+    except ValueError as e:
+        raise InputError(str(e)) from None
     # Objects span roughly 15-150 px at 320x240, so the anchors start at 16 px on P2.
     anchors = AnchorGenerator(sizes=((16,), (32,), (64,), (128,), (256,)), aspect_ratios=((0.5, 1.0, 2.0),) * 5)
-    box_head = TwoMLPHead(backbone.out_channels * 7 * 7, 1024)
+    box_size = int(arch["box_head_size"])
+    box_head = TwoMLPHead(backbone.out_channels * 7 * 7, box_size)
     mask_head = MaskRCNNHeads(backbone.out_channels, [arch["mask_head_channels"]] * arch["mask_head_layers"], 1,
                               norm_layer=norm_factory(arch["norm"]))
     if arch["weight_std"]:
@@ -96,7 +107,7 @@ def build_maskrcnn(num_classes: int, seg: SegmentationConfig, arch: dict | None 
         rpn_batch_size_per_image=seg.rpn_batch_size_per_image,
         rpn_pre_nms_top_n_test=seg.rpn_pre_nms_top_n, rpn_post_nms_top_n_test=seg.rpn_post_nms_top_n,
         box_head=box_head,
-        box_predictor=FastRCNNPredictor(1024, num_classes),
+        box_predictor=FastRCNNPredictor(box_size, num_classes),
         box_score_thresh=seg.score_thresh,
         box_nms_thresh=seg.nms_thresh,
         box_detections_per_img=seg.max_detections,
@@ -151,7 +162,11 @@ def maskrcnn_with_weights(num_classes: int, seg: SegmentationConfig, arch: dict,
     InputError naming `where`."""
     with torch.device("meta"):
         model = build_maskrcnn(num_classes, seg, arch)
-    missing, unexpected = model.load_state_dict(state_dict, strict=False, assign=True)
+    try:
+        missing, unexpected = model.load_state_dict(state_dict, strict=False, assign=True)
+    except RuntimeError as e:  # tensors of another shape: the file's arch does not describe them
+        first = str(e).split("\n\t")[1] if "\n\t" in str(e) else str(e)
+        raise InputError(f"{where}: weights do not fit the network ({first.strip()[:200]})") from None
     unset = [n for n, t in [*model.named_parameters(), *model.named_buffers()] if t.is_meta]
     if missing or unexpected or unset:
         raise InputError(f"{where}: weights do not fit the network "
