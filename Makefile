@@ -39,9 +39,11 @@ demo: $(STAMP)
 	$(VENV)/bin/mrgpd demo
 
 # Two test processes (idle ones take queued tests from the busy): the suite is mostly independent
-# network and simulator tests.
+# network and simulator tests. Plugins are named, not discovered: open3d's dependency dash
+# registers one whose 209 modules pytest would assertion-rewrite on every import of open3d.
+PYTEST_PLUGINS = PYTEST_DISABLE_PLUGIN_AUTOLOAD=1 $(PY) -m pytest -p xdist -p _hypothesis_pytestplugin
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist worksteal
+	$(PYTEST_PLUGINS) -q -n 2 --dist worksteal
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow

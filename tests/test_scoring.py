@@ -158,16 +158,16 @@ def test_metrics_and_scene_split():
 
 
 def test_tiny_gen_grasp_data_train_scorer_and_resume_through_the_commands(tmp_path):
-    """Seconds, not minutes: six one-object scenes (scene 0 validates, scene 5 tests, as
-    split_by_scene says for holdout_every 10), three samples of each class per scene, one grasp
-    of each class executed; one epoch, then a resume to the second."""
+    """Seconds, not minutes: three one-object scenes (scene 0 validates, scene 1 tests, scene 2
+    trains, as split_by_scene says for holdout_every 3), three samples of each class per scene,
+    one grasp of each class executed; one epoch, then a resume to the second."""
     import json
 
     from mrgpd.cli import main
     from mrgpd.scoring.dataset import load_shards
 
     data = tmp_path / "data"
-    assert main(["gen-grasp-data", "--out", str(data), "--scenes", "6", "--seed", "3", "--per-class", "3",
+    assert main(["gen-grasp-data", "--out", str(data), "--scenes", "3", "--seed", "3", "--per-class", "3",
                  "--samples", "12", "--max-candidates", "60", "--execute", "1", "--set", "sim.objects=1"]) == 0
     d = load_shards(data)
     assert d["images"].dtype == np.uint8 and d["images"].shape[1:] == (15, 60, 60)
@@ -175,17 +175,19 @@ def test_tiny_gen_grasp_data_train_scorer_and_resume_through_the_commands(tmp_pa
     for scene in np.unique(d["scene"]):                    # balanced within every scene
         labels = d["labels"][d["scene"] == scene]
         assert labels.sum() * 2 == len(labels) == 6
-    assert {0, 5} <= set(d["scene"].tolist())
+    assert set(d["scene"].tolist()) == {0, 1, 2}
     summary = json.loads((data / "summary.json").read_text())
     assert summary["samples"] == len(d["labels"]) and summary["positives"] == int(d["labels"].sum())
     assert summary["physical"]["executed"] == summary["physical"]["executed_positive"] * 2 > 0
     assert main(["gen-grasp-data", "--out", str(data), "--scenes", "1"]) == 2   # refuses to mix runs
     run, w = tmp_path / "run", tmp_path / "w.pt"
-    assert main(["train-scorer", "--data", str(data), "--out", str(run), "--epochs", "1", "--weights-out", str(w)]) == 0
+    split = ["--set", "train_scorer.holdout_every=3"]
+    assert main(["train-scorer", "--data", str(data), "--out", str(run), "--epochs", "1", "--weights-out", str(w)]
+                + split) == 0
     first = json.loads((run / "log.jsonl").read_text())
     assert first["epoch"] == 1 and first["lr"] == 1e-3 and first["test"]["n"] == 6 and first["val"]["n"] == 6
     assert main(["train-scorer", "--data", str(data), "--out", str(run), "--epochs", "2",
-                 "--resume", str(run / "last.ckpt"), "--weights-out", str(w)]) == 0
+                 "--resume", str(run / "last.ckpt"), "--weights-out", str(w)] + split) == 0
     log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     # Continued, not restarted: epoch 2 of 2 on the cosine schedule, lr 1e-3 (1 + cos(pi / 2)) / 2.
     assert [x["epoch"] for x in log] == [1, 2] and log[1]["lr"] == pytest.approx(5e-4) and log[0] == first
@@ -213,6 +215,6 @@ def test_gen_grasp_data_and_train_scorer_end_to_end(tmp_path):
     assert main(["train-scorer", "--data", str(data), "--out", str(run), "--epochs", "1",
                  "--weights-out", str(w)]) == 0
     assert main(["train-scorer", "--data", str(data), "--out", str(run), "--epochs", "2",
-                 "--resume", str(run / "last.ckpt"), "--weights-out", str(w)]) == 0
+                 "--resume", str(run / "last.ckpt"), "--weights-out", str(w)] + split) == 0
     assert len((run / "log.jsonl").read_text().splitlines()) == 2
     assert CNNScorer(w, "fp32", "cpu").score(d["images"][:4]).shape == (4,)
