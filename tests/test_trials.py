@@ -1,14 +1,13 @@
 """The clutter-removal loop: a seed fixes the attempts, worker processes do not change them,
 and the summary's rates are the attempts' counts."""
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
 from mrgpd.cli import main
 from mrgpd.eval.trials import without_wall_clock
+
+from test_scripts_small import run_script  # the script run in this process
 
 FAST = ["--segmenter", "oracle", "--set", "scoring.kind=antipodal", "--set", "candidates.num_samples=40",
         "--set", "runtime.threads=2"]
@@ -81,8 +80,7 @@ def check_the_records_and_the_report(doc, records, path):
             assert len(r["quaternion_xyzw"]) == 4 and isinstance(r["touched"], list)
             assert isinstance(r["depth_tolerant"], bool) and len(r["camera_position"]) == 3
             assert r["reason"] == "collision_pregrasp" or r["approach_short_m"] is not None
-    script = Path(__file__).resolve().parents[1] / "scripts" / "trials_report.py"
-    done = subprocess.run([sys.executable, str(script), str(path)], capture_output=True, text=True)
+    done = run_script("trials_report.py", path)
     assert done.returncode == 0 and "success by depth-noise scale" in done.stdout, done.stderr
 
 
