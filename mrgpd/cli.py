@@ -35,7 +35,10 @@ def _load(module_name: str):
     return importlib.import_module(f"mrgpd.commands.{module_name}")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line; with `only` (a subcommand's name) only that subcommand's arguments
+    are added, so that a run imports its own command module and not the other ten (a second of
+    imports: torch, open3d, pybullet)."""
     parser = argparse.ArgumentParser(prog="mrgpd", description="MR-GPD grasp detection: Mask R-CNN + GPD.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in SUBCOMMANDS.items():
@@ -43,9 +46,15 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--config", default=None, help="YAML config file (see configs/default.yaml)")
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                        help="override one config value, e.g. --set candidates.num_samples=200 (repeatable)")
-        _load(module_name).add_arguments(p)
+        if only is None or name == only:
+            _load(module_name).add_arguments(p)
         p.set_defaults(_module=module_name)
     return parser
+
+
+def _named_command(argv: list[str]) -> str:
+    """The subcommand argv names (its first word that is one), else "" (help or an error follows)."""
+    return next((a for a in argv if a in SUBCOMMANDS), "")
 
 
 def _quiet_openmp() -> None:
@@ -56,7 +65,8 @@ def _quiet_openmp() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     _quiet_openmp()
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_named_command(argv))
     args = parser.parse_args(argv)
     if not args.command:
         parser.print_help()
