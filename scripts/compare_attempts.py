@@ -5,7 +5,7 @@
 
 Each line is re-serialised with sorted keys and the lines are sorted by (round, attempt), so
 the order in which workers finished does not count. The wall-clock fields
-(`planning_time_s`, `stage_times_s`) are measured, never equal between two runs, and are
+(`planning_time_s`, `stage_times_s`, `attempt_time_s`) are measured, never equal between two runs, and are
 dropped unless --keep-times. Prints the verdict and the first differing record; exit 0 when
 equal, 1 when not, 2 on a bad file.
 """

@@ -44,7 +44,8 @@ def report(path: Path) -> list[str]:
              f"{_interval(successes, doc['attempts'])}), declutter {successes / total if total else 0.0:.3f} "
              f"({successes}/{total}), knocked out {knocked}, "
              f"planned class lifted {on_class}/{doc['attempts']}, planning median "
-             f"{doc['planning_time_s']['median']:.2f} s, outcomes {doc['outcomes']}"]
+             f"{doc['planning_time_s']['median']:.2f} s, {_rate(doc.get('attempts_per_minute_per_worker'))}, "
+             f"outcomes {doc['outcomes']}"]
     seeds = sorted({a["base_seed"] for a in attempts if a.get("base_seed") is not None})
     if len(seeds) > 1:
         rates = []
@@ -86,6 +87,11 @@ def report(path: Path) -> list[str]:
 def _interval(k: int, n: int) -> str:
     ci = wilson_interval(k, n)
     return "-" if ci is None else f"{ci[0]:.3f}-{ci[1]:.3f}"
+
+
+def _rate(per_minute) -> str:
+    """One worker's attempts a minute, or that the file does not say (written before the field)."""
+    return "attempts/min per worker -" if per_minute is None else f"{per_minute:.1f} attempts/min per worker"
 
 
 def main() -> int:

@@ -21,6 +21,11 @@ def run_trials(tmp_path, name, objects, seed, workers):
     return json.loads(out.read_text()), attempts
 
 
+def measured(summary_key):
+    """Summary keys that are wall-clock measurements (times, throughput), never equal between runs."""
+    return "time" in summary_key or "per_minute" in summary_key
+
+
 def without_timing(attempts):
     return [without_wall_clock(r) for r in attempts]  # wall-clock, the only fields allowed to differ
 
@@ -57,7 +62,7 @@ def test_two_rounds_same_attempts_with_one_and_two_worker_processes(tmp_path):
     assert [r["round"] for r in a1] == [0, 0, 1]
     assert [r["reason"] for r in a1] == ["slipped", "success", "success"]
     assert without_timing(a1) == without_timing(a2)
-    assert {k: v for k, v in one.items() if "time" not in k} == {k: v for k, v in two.items() if "time" not in k}
+    assert {k: v for k, v in one.items() if not measured(k)} == {k: v for k, v in two.items() if not measured(k)}
     check_rates_are_the_counts(one, a1)
     assert one["success_rate"] == pytest.approx(2 / 3) and one["declutter_rate"] == 1.0
     check_the_records_and_the_report(one, a1, tmp_path / "w1.json")
@@ -80,8 +85,14 @@ def check_the_records_and_the_report(doc, records, path):
             assert len(r["quaternion_xyzw"]) == 4 and isinstance(r["touched"], list)
             assert isinstance(r["depth_tolerant"], bool) and len(r["camera_position"]) == 3
             assert r["reason"] == "collision_pregrasp" or r["approach_short_m"] is not None
+    # One worker's throughput is the records' own attempt times (render, plan, execute), each
+    # longer than its planning.
+    assert all(r["attempt_time_s"] > r["planning_time_s"] > 0 for r in records)
+    assert doc["attempts_per_minute_per_worker"] == pytest.approx(
+        60 * len(records) / sum(r["attempt_time_s"] for r in records))
     done = run_script("trials_report.py", path)
     assert done.returncode == 0 and "success by depth-noise scale" in done.stdout, done.stderr
+    assert "attempts/min per worker" in done.stdout
 
 
 @pytest.mark.slow

@@ -61,7 +61,7 @@ PlanFn = Callable[[RGBDFrame], Plan]
 
 #: Attempt-record fields that are measured wall-clock times, so never equal between two runs of
 #: the same seed; everything else in a record is (workers, backends and resumed runs alike).
-WALL_CLOCK_KEYS = ("planning_time_s", "stage_times_s")
+WALL_CLOCK_KEYS = ("planning_time_s", "stage_times_s", "attempt_time_s")
 
 
 def without_wall_clock(record: dict) -> dict:
@@ -101,6 +101,7 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
         # MAX_CONSECUTIVE_FAILURES = 2 failures in a row, with no cap on the attempts.
         cap = np.inf if cfg.sim.protocol == "giga" else 3 * num_placed
         while world.objects() and failures < spec.max_consecutive_failures and k < cap:
+            t_attempt = time.perf_counter()
             frame = world.render()
             t = time.perf_counter()
             result = plan(frame)
@@ -115,7 +116,8 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
                    "depth_noise_scale": world.last_depth_scale}
             if len(grasps) == 0:
                 rec.update(success=False, reason="no_grasp", instance_id=0, label="", score=None, width=None,
-                           labels_left=sorted(o.label for o in world.objects()))
+                           labels_left=sorted(o.label for o in world.objects()),
+                           attempt_time_s=time.perf_counter() - t_attempt)
                 attempts.append(rec)
                 break
             T_world_grasp, width = grasps.poses[0], float(grasps.widths[0])
@@ -137,7 +139,8 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
                        approach_short_m=outcome.to_dict()["approach_short_m"],
                        depth_tolerant=bool(result.depth_tolerant is not None and result.depth_tolerant[0]),
                        camera_position=np.asarray(frame.T_world_camera)[:3, 3].tolist(),
-                       knocked_out=world.knocked_out - knocked_before)
+                       knocked_out=world.knocked_out - knocked_before,
+                       attempt_time_s=time.perf_counter() - t_attempt)  # render, plan and execute
             attempts.append(rec)
             failures = 0 if outcome.success else failures + 1
             k += 1
@@ -161,6 +164,8 @@ def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
     objects_cleared = sum(r["objects_cleared_in_round"] for r in by_round.values())
     knocked_out = sum(r.get("objects_knocked_out_in_round", 0) for r in by_round.values())
     times = np.array([r["planning_time_s"] for r in attempts], dtype=np.float64)
+    # Older attempt files have no attempt_time_s: their throughput is unknown (None).
+    spent = [r["attempt_time_s"] for r in attempts if "attempt_time_s" in r]
     stages = sorted({k for r in attempts for k in r["stage_times_s"]})
     reasons: dict[str, int] = {}
     for r in attempts:
@@ -179,6 +184,10 @@ def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
                             "p95": float(np.percentile(times, 95)) if len(times) else None},
         "stage_time_s_median": {k: float(np.median([r["stage_times_s"].get(k, 0.0) for r in attempts]))
                                 for k in stages},
+        # Throughput of one worker process (runtime.threads threads): executed attempts and the
+        # views that found nothing, over the wall time spent on them (scene set-up not counted).
+        "attempts_per_minute_per_worker": (60.0 * len(spent) / sum(spent)
+                                           if spent and len(spent) == len(attempts) and sum(spent) > 0 else None),
         "outcomes": reasons,
         "config": cfg.to_dict(),
     }
