@@ -177,6 +177,12 @@ def test_network_size_keys_build_that_network_and_are_recorded():
                                                "box_head_size": 128}
     with pytest.raises(InputError, match="backbone_depth must be one of"):
         build_maskrcnn(4, tiny_cfg(backbone_depth=18).segmentation)
+    # GroupNorm's 32 groups: a width that doubles to 48, or a 33-channel head, is refused by key
+    for key, value, culprit in (("backbone_width", 24, "48 channels"), ("mask_head_channels", 33, "33 channels"),
+                                ("fpn_channels", 40, "40 channels")):
+        with pytest.raises(InputError, match=f"segmentation.{key}: {culprit}"):
+            build_maskrcnn(4, tiny_cfg(**{key: value}).segmentation)
+    build_maskrcnn(4, tiny_cfg(norm="batch", backbone_width=24).segmentation)  # BatchNorm splits nothing
 
 
 # ---- the generic class -------------------------------------------------------------------------

@@ -28,7 +28,7 @@ from ..errors import InputError
 from ..torch_utils import autocast, fp16_state, fp32_state, load_file, pick_device, resolve_precision, save_atomic
 from ..types import InstanceMasks, RGBDFrame
 from . import GENERIC_CLASS
-from .backbone import PreActResNetFPN, norm_factory, standardize_convs
+from .backbone import EXPANSION, PreActResNetFPN, norm_factory, stage_layout, standardize_convs
 from .inputs import channel_names, check_mode, encode_input, mean_std
 
 #: where the shipped weights live
@@ -68,6 +68,24 @@ def check_input_mode(arch: dict, seg: SegmentationConfig, where: str) -> None:
                          f"{seg.input} (set --set segmentation.input={mode}, or give weights trained on {seg.input})")
 
 
+def _check_group_norm_channels(arch: dict) -> None:
+    """An InputError naming the key when a GroupNorm (32 groups, fewer below 32 channels) would
+    get a channel count it cannot split: every stage width, the FPN's and the mask head's."""
+    if arch["norm"] != "group":
+        return
+    try:
+        _, widths = stage_layout(int(arch["backbone_depth"]), int(arch["backbone_width"]))
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    counts = {"backbone_width": [c for w in widths for c in (w, w * EXPANSION)],
+              "fpn_channels": [int(arch["fpn_channels"])], "mask_head_channels": [int(arch["mask_head_channels"])]}
+    for key, channels in counts.items():
+        bad = [c for c in channels if c >= 32 and c % 32]
+        if bad:
+            raise InputError(f"segmentation.{key}: {bad[0]} channels cannot be split into GroupNorm's 32 groups "
+                             f"(use a value below 32 or a multiple of 32{', doubled each stage' if key == 'backbone_width' else ''})")
+
+
 def build_maskrcnn(num_classes: int, seg: SegmentationConfig, arch: dict | None = None) -> MaskRCNN:
     """Mask R-CNN with `num_classes` classes *including* background (index 0).
 
@@ -80,6 +98,7 @@ def build_maskrcnn(num_classes: int, seg: SegmentationConfig, arch: dict | None 
     arch = full_arch(arch_from_config(seg)) if arch is None else dict(arch_from_config(seg), **full_arch(arch))
     mode = check_mode(arch["input"])
     in_channels = len(channel_names(mode, arch["depth_normals"]))
+    _check_group_norm_channels(arch)
     try:
         backbone = PreActResNetFPN(norm=arch["norm"], out_channels=int(arch["fpn_channels"]), in_channels=in_channels,
                                    weight_std=arch["weight_std"], depth=int(arch["backbone_depth"]),
