@@ -29,7 +29,7 @@ from ..gripper import GripperGeometry
 from ..parallel import map_in_threads, split_ranges
 from ..types import GraspSet, ObjectCloud
 from .collision import SceneCollider
-from .local_frame import ball_pairs
+from .local_frame import ball_pairs_unordered
 
 
 def sideways_view_shift(poses: np.ndarray, viewpoint: np.ndarray, fraction: float) -> np.ndarray:
@@ -57,7 +57,7 @@ def closing_region_counts(poses: np.ndarray, points: np.ndarray, gripper: Grippe
     tree = cKDTree(points)
     half = gripper.closing_region_half_extents()
     reach = float(np.linalg.norm(half)) + float(np.linalg.norm(offsets, axis=2).max())
-    owner, idx = ball_pairs(tree, poses[:, :3, 3], reach)
+    owner, idx = ball_pairs_unordered(tree, poses[:, :3, 3], reach)  # counted only: any order
     R = poses[:, :3, :3]
     local = np.einsum("pij,pi->pj", R[owner], points[idx] - poses[owner, :3, 3])  # R^T (p - t)
     offsets_local = np.einsum("nij,kni->knj", R, offsets)                           # R^T offset

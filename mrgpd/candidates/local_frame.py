@@ -33,6 +33,16 @@ def ball_pairs(tree: cKDTree, centres: np.ndarray, radius: float, workers: int =
     return owner, index
 
 
+def ball_pairs_unordered(tree: cKDTree, centres: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """`ball_pairs` in no particular order: owner (P,) centre index and index (P,) into the tree's
+    points, as flat arrays straight from a tree-to-tree query (no Python lists: 2-3x faster on
+    millions of pairs). For callers that only count or take extremes per owner."""
+    if len(centres) == 0 or tree.n == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    pairs = cKDTree(centres).sparse_distance_matrix(tree, radius, output_type="ndarray")
+    return pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
+
+
 def _segment_sum(values: np.ndarray, owner: np.ndarray, n: int) -> np.ndarray:
     """Sum of rows of `values` (P,...) per owner (P,) in [0, n): (n,...)."""
     flat = values.reshape(len(values), -1)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..candidates.local_frame import ball_pairs
+from ..candidates.local_frame import ball_pairs_unordered
 from ..config import ScreeningConfig
 from ..gripper import GripperGeometry
 from ..parallel import map_in_threads, split_ranges
@@ -88,9 +88,16 @@ def _screen(grasps: GraspSet, points: np.ndarray, point_ids: np.ndarray, scene_t
     tgt_all = grasps.instance_ids
     R, t = grasps.poses[:, :3, :3], grasps.positions
 
-    # Closing region: all points (table included, it is not the target either).
+    # Closing region: all points (table included, it is not the target either). The pairs within
+    # the box's bounding sphere come as flat arrays in no order (only counts are taken of them);
+    # the thin x extent (hand_height) drops most before the full transform, with a margin so
+    # that the test on the transformed points alone decides.
     r_close = float(np.linalg.norm(gripper.closing_region_half_extents()))
-    owner, idx = ball_pairs(scene_tree, t, r_close)
+    owner, idx = ball_pairs_unordered(scene_tree, t, r_close)
+    x_axis = R[:, :, 0]
+    x = np.einsum("pi,pi->p", points[idx], x_axis[owner]) - np.einsum("ni,ni->n", t, x_axis)[owner]
+    near = np.abs(x) <= gripper.hand_height / 2 + 1e-9
+    owner, idx = owner[near], idx[near]
     local = np.einsum("pij,pi->pj", R[owner], points[idx] - t[owner])
     w = grasps.widths[owner]
     in_closing = ((np.abs(local[:, 0]) <= gripper.hand_height / 2) & (np.abs(local[:, 1]) <= w / 2)
@@ -124,7 +131,7 @@ def _screen(grasps: GraspSet, points: np.ndarray, point_ids: np.ndarray, scene_t
             continue
         others, tree = sweep_trees[int(u)]
         g = np.flatnonzero(tgt_all == u)
-        q, j = ball_pairs(tree, centres_world[g].reshape(-1, 3), r_sweep)
+        q, j = ball_pairs_unordered(tree, centres_world[g].reshape(-1, 3), r_sweep)
         if len(q) == 0:
             continue
         grasp, finger = g[q // 2], q % 2
