@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 
 from ..geometry import backed_off
 from ..gripper import GripperGeometry
-from .local_frame import ball_pairs
+from .local_frame import ball_pairs_unordered
 
 
 def hand_boxes(poses: np.ndarray, gripper: GripperGeometry, width: float | None = None
@@ -70,7 +70,7 @@ class SceneCollider:
     """
 
     def __init__(self, points: np.ndarray, table_plane: np.ndarray | None = None, point_radius: float = 0.0015,
-                 table_distance: float = 0.005, workers: int = 1) -> None:
+                 table_distance: float = 0.005) -> None:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         if table_plane is not None:
             # The table is the half-space; its points would only duplicate it (with their noise).
@@ -78,7 +78,6 @@ class SceneCollider:
         self.points = points
         self.table_plane = table_plane
         self.point_radius = float(point_radius)
-        self.workers = workers
         self.tree = cKDTree(points) if len(points) else None
 
     def collision_free(self, poses: np.ndarray, gripper: GripperGeometry, width: float | None = None,
@@ -137,8 +136,9 @@ class SceneCollider:
             piece = half[b].copy()
             piece[1] /= n_pieces
             offsets = (2 * np.arange(n_pieces) - (n_pieces - 1)) * piece[1]
-            pairs = [ball_pairs(self.tree, centres[:, b] + off * R[:, :, 1], float(np.linalg.norm(piece)) + r,
-                                self.workers) for off in offsets]
+            # Any order: a grasp is hit by any centre inside, and the undecided pairs go to FCL as sets.
+            pairs = [ball_pairs_unordered(self.tree, centres[:, b] + off * R[:, :, 1], float(np.linalg.norm(piece)) + r)
+                     for off in offsets]
             owner = np.concatenate([o for o, _ in pairs])
             idx = np.concatenate([i for _, i in pairs])
             if len(owner) == 0:

@@ -66,7 +66,7 @@ class SceneGeometry:
 
 
 def scene_geometry(scene_points: np.ndarray, cfg: CandidatesConfig, perception: PerceptionConfig,
-                   rng: np.random.Generator, viewpoint: np.ndarray | None = None, workers: int = 1,
+                   rng: np.random.Generator, viewpoint: np.ndarray | None = None,
                    support: SupportPlane | None = None, up: np.ndarray | None = None) -> SceneGeometry:
     """Find the table (cfg.table_remove; the support plane of perception's table settings,
     RANSAC seeded from `rng`, unless the caller's `support` finding is given) and build the
@@ -81,7 +81,7 @@ def scene_geometry(scene_points: np.ndarray, cfg: CandidatesConfig, perception: 
     plane = None if support is None else support.floor
     band = perception.table_distance if support is None else support.band  # without a plane, unused
     # The collider keeps the points above the table, with their KD-tree: the obstacles too.
-    return SceneGeometry(scene, support, SceneCollider(scene, plane, cfg.point_radius, band, workers))
+    return SceneGeometry(scene, support, SceneCollider(scene, plane, cfg.point_radius, band))
 
 
 @dataclass
@@ -156,8 +156,7 @@ def generate_candidates(cloud: ObjectCloud, scene_points: np.ndarray | None, gri
     """Collision-free grasp candidates on one `cloud` against `scene_points` (K,3) (None: the
     cloud itself), poses `T_frame_grasp` in the cloud's frame, instance_ids = cloud.instance_id,
     scores 0. The table (perception's settings) is found from `rng`, then the samples drawn from it."""
-    scene = scene_geometry(cloud.points if scene_points is None else scene_points, cfg, perception, rng, viewpoint,
-                           workers)
+    scene = scene_geometry(cloud.points if scene_points is None else scene_points, cfg, perception, rng, viewpoint)
     return search_candidates(prepare_candidates(cloud, scene, cfg, rng, viewpoint), gripper, cfg, workers)
 
 

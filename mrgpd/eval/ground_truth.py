@@ -100,8 +100,7 @@ class GraspJudge:
         self.points, self.normals, self.table_plane = points, normals, table_plane
         self.gripper, self.cfg, self.workers = gripper, cfg, workers
         self.tree = cKDTree(points) if len(points) else None
-        self.collider = SceneCollider(points, table_plane, cfg.candidates.point_radius, TRUE_TABLE_DISTANCE,
-                                      workers)
+        self.collider = SceneCollider(points, table_plane, cfg.candidates.point_radius, TRUE_TABLE_DISTANCE)
 
     @classmethod
     def of_scene(cls, truth: "SurfaceSamples", gripper: GripperGeometry, cfg: Config,
