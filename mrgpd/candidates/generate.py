@@ -138,7 +138,7 @@ def search_candidates(inp: CandidateInput, gripper: GripperGeometry, cfg: Candid
     # An object alone on no table (nothing above the plane): its own points are the obstacles.
     obstacles, tree = (scene.obstacles, scene.obstacle_tree) if len(scene.obstacles) else (inp.points, None)
     hands = hand_search(frames, obstacles, gripper, cfg, tree=tree, table_plane=scene.table_plane,
-                        viewpoint=inp.viewpoint, workers=workers)
+                        viewpoint=inp.viewpoint)
     if len(hands) == 0:
         return GraspSet.empty(inp.frame)
     free = scene.collider.approach_free(hands.poses, gripper, cfg.approach_distance)

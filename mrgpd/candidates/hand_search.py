@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 
 from ..config import CandidatesConfig
 from ..gripper import GripperGeometry
-from .local_frame import LocalFrames, ball_pairs
+from .local_frame import LocalFrames, ball_pairs_grouped
 
 _INF = np.float32(np.inf)
 
@@ -199,7 +199,7 @@ def _table_limit(plane, origins, R, centres_y, cfg, gripper):
 
 def hand_search(frames: LocalFrames, points: np.ndarray, gripper: GripperGeometry, cfg: CandidatesConfig,
                 tree: cKDTree | None = None, table_plane: np.ndarray | None = None,
-                viewpoint: np.ndarray | None = None, workers: int = 1, chunk: int = 96) -> HandSearchResult:
+                viewpoint: np.ndarray | None = None, chunk: int = 96) -> HandSearchResult:
     """Hands around each valid frame against the obstacle `points` (N,3), same frame as the frames.
 
     table_plane: (4,) plane the hand must stay above (see sampling.find_table_plane) or None.
@@ -215,7 +215,7 @@ def hand_search(frames: LocalFrames, points: np.ndarray, gripper: GripperGeometr
     parts = []
     for start in range(0, len(hf), chunk):  # chunks bound memory; each chunk is fully vectorised
         sel = np.arange(start, min(start + chunk, len(hf)))
-        res = _search_chunk(hf.subset(sel), points, tree, radius, gripper, cfg, table_plane, workers)
+        res = _search_chunk(hf.subset(sel), points, tree, radius, gripper, cfg, table_plane)
         if len(res):
             parts.append(dataclasses.replace(res, sample=hf.sample[sel[res.sample]]))
     if not parts:
@@ -243,7 +243,7 @@ class _HandPoints:
     hyp: np.ndarray
 
 
-def _crop(frames: HandFrames, points, tree, radius, gripper, cfg, workers) -> _HandPoints | None:
+def _crop(frames: HandFrames, points, tree, radius, gripper, cfg) -> _HandPoints | None:
     """Step 1, crop: the obstacle points within reach of any hand at each frame, turned into
     each of its hypotheses' coordinates and cut to the hand's box (None: no point)."""
     S, O = len(frames), frames.angles.shape[1]
@@ -252,7 +252,8 @@ def _crop(frames: HandFrames, points, tree, radius, gripper, cfg, workers) -> _H
     t0 = cfg.init_bite
     # One neighbour query per sample; a flat sample's two frames share it.
     uniq, first_row, inv = np.unique(frames.sample, return_index=True, return_inverse=True)
-    owner_u, idx_u = ball_pairs(tree, frames.origins[first_row], radius, workers)
+    # Grouped by sample; within a sample any order: every reduction below is a count, min, max or any.
+    owner_u, idx_u = ball_pairs_grouped(tree, frames.origins[first_row], radius)
     n_u = np.bincount(owner_u, minlength=len(uniq))
     start_u = np.concatenate([[0], np.cumsum(n_u)[:-1]])
     lengths = n_u[inv]
@@ -404,13 +405,12 @@ def _recentre(hp: _HandPoints, rows, mid_best, t_best, c_best, origins, R, table
     return np.where(recentre, mid_best, c_best)
 
 
-def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_plane, workers
-                  ) -> HandSearchResult:
+def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_plane) -> HandSearchResult:
     """GPD's hand search on one chunk of frames, step by step (crop, collision, push, closing
     region, pick, re-centre); `sample` indexes the chunk's frames."""
     S, P = len(frames), cfg.num_finger_placements
     W, fd = gripper.max_width, gripper.finger_depth
-    hp = _crop(frames, points, tree, radius, gripper, cfg, workers)
+    hp = _crop(frames, points, tree, radius, gripper, cfg)
     if hp is None:
         return HandSearchResult.empty()
     # (P,L) layout: each placement's row is contiguous, so the per-hypothesis reductions

@@ -43,6 +43,18 @@ def ball_pairs_unordered(tree: cKDTree, centres: np.ndarray, radius: float) -> t
     return pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
 
 
+def ball_pairs_grouped(tree: cKDTree, centres: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """`ball_pairs` with owner ascending but the points of one owner in no particular order (the
+    tree-to-tree query, then a stable counting sort of the owners): for callers whose reductions
+    per owner (counts, min, max, any) do not depend on the order."""
+    owner, index = ball_pairs_unordered(tree, centres, radius)
+    if len(owner) == 0:
+        return owner, index
+    key = owner.astype(np.uint16) if len(centres) <= np.iinfo(np.uint16).max else owner
+    order = np.argsort(key, kind="stable")  # a radix sort for 16-bit keys
+    return owner[order], index[order]
+
+
 def _segment_sum(values: np.ndarray, owner: np.ndarray, n: int) -> np.ndarray:
     """Sum of rows of `values` (P,...) per owner (P,) in [0, n): (n,...)."""
     flat = values.reshape(len(values), -1)
