@@ -321,3 +321,30 @@ def test_flat_bar_is_grasped_over_its_whole_height(gripper):
     tips_z = (g.poses[:, :3, 3] + g.poses[:, :3, 2] * gripper.finger_depth / 2)[:, 2]
     assert np.median(tips_z) < 0.008  # down at the table
     assert len(candidates_on(p, n, gripper, min_grasp_depth_at_table=0.02)) == 0
+
+
+def test_the_three_neighbour_pair_queries_give_the_same_pairs():
+    """A 1 cm grid and three centres, radius 1.5 cm: a centre on the grid has the grid points at
+    0, 1 and sqrt(2) cm within reach (1 + 6 + 12 = 19), one far off none. ball_pairs sorts by
+    owner, the grouped query keeps owners ascending, the unordered one the same set."""
+    from scipy.spatial import cKDTree
+
+    from mrgpd.candidates.local_frame import ball_pairs, ball_pairs_grouped, ball_pairs_unordered
+
+    g = np.arange(-3, 4) * 0.01
+    points = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    centres = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.5, 0.5, 0.5]])  # the last one: no neighbour
+    tree = cKDTree(points)
+    # Offsets (i, j, k) cm with i^2 + j^2 + k^2 <= 2.25: 1 + 6 (one axis) + 12 (two axes) = 19.
+    expected = sum(1 for i in range(-1, 2) for j in range(-1, 2) for k in range(-1, 2) if i * i + j * j + k * k <= 2)
+    assert expected == 19
+    owner, index = ball_pairs(tree, centres, 0.015)
+    assert np.array_equal(np.bincount(owner, minlength=3), [19, 19, 0]) and np.all(np.diff(owner) >= 0)
+    pairs = set(zip(owner.tolist(), index.tolist()))
+    o_g, i_g = ball_pairs_grouped(tree, centres, 0.015)
+    assert np.all(np.diff(o_g) >= 0) and set(zip(o_g.tolist(), i_g.tolist())) == pairs and len(o_g) == len(owner)
+    o_u, i_u = ball_pairs_unordered(tree, centres, 0.015)
+    assert set(zip(o_u.tolist(), i_u.tolist())) == pairs and len(o_u) == len(owner)
+    for fn in (ball_pairs, ball_pairs_grouped, ball_pairs_unordered):
+        o, i = fn(tree, np.zeros((0, 3)), 0.015)
+        assert len(o) == len(i) == 0
