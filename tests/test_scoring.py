@@ -215,6 +215,6 @@ def test_gen_grasp_data_and_train_scorer_end_to_end(tmp_path):
     assert main(["train-scorer", "--data", str(data), "--out", str(run), "--epochs", "1",
                  "--weights-out", str(w)]) == 0
     assert main(["train-scorer", "--data", str(data), "--out", str(run), "--epochs", "2",
-                 "--resume", str(run / "last.ckpt"), "--weights-out", str(w)] + split) == 0
+                 "--resume", str(run / "last.ckpt"), "--weights-out", str(w)]) == 0
     assert len((run / "log.jsonl").read_text().splitlines()) == 2
     assert CNNScorer(w, "fp32", "cpu").score(d["images"][:4]).shape == (4,)
