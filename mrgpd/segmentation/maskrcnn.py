@@ -68,15 +68,17 @@ def check_input_mode(arch: dict, seg: SegmentationConfig, where: str) -> None:
                          f"{seg.input} (set --set segmentation.input={mode}, or give weights trained on {seg.input})")
 
 
-def _check_group_norm_channels(arch: dict) -> None:
-    """An InputError naming the key when a GroupNorm (32 groups, fewer below 32 channels) would
-    get a channel count it cannot split: every stage width, the FPN's and the mask head's."""
-    if arch["norm"] != "group":
-        return
+def _check_buildable(arch: dict) -> None:
+    """An InputError naming the key for an arch the network cannot be built from: an unknown norm
+    or backbone depth, a width not a multiple of 8, or (GroupNorm: 32 groups, fewer below 32
+    channels) a channel count it cannot split, of a stage, the FPN or the mask head."""
     try:
+        norm_factory(arch["norm"])
         _, widths = stage_layout(int(arch["backbone_depth"]), int(arch["backbone_width"]))
     except ValueError as e:
         raise InputError(str(e)) from None
+    if arch["norm"] != "group":
+        return
     counts = {"backbone_width": [c for w in widths for c in (w, w * EXPANSION)],
               "fpn_channels": [int(arch["fpn_channels"])], "mask_head_channels": [int(arch["mask_head_channels"])]}
     for key, channels in counts.items():
@@ -98,13 +100,10 @@ def build_maskrcnn(num_classes: int, seg: SegmentationConfig, arch: dict | None 
     arch = full_arch(arch_from_config(seg)) if arch is None else dict(arch_from_config(seg), **full_arch(arch))
     mode = check_mode(arch["input"])
     in_channels = len(channel_names(mode, arch["depth_normals"]))
-    _check_group_norm_channels(arch)
-    try:
-        backbone = PreActResNetFPN(norm=arch["norm"], out_channels=int(arch["fpn_channels"]), in_channels=in_channels,
-                                   weight_std=arch["weight_std"], depth=int(arch["backbone_depth"]),
-                                   width=int(arch["backbone_width"]))
-    except ValueError as e:
-        raise InputError(str(e)) from None
+    _check_buildable(arch)
+    backbone = PreActResNetFPN(norm=arch["norm"], out_channels=int(arch["fpn_channels"]), in_channels=in_channels,
+                               weight_std=arch["weight_std"], depth=int(arch["backbone_depth"]),
+                               width=int(arch["backbone_width"]))
     # Objects span roughly 15-150 px at 320x240, so the anchors start at 16 px on P2.
     anchors = AnchorGenerator(sizes=((16,), (32,), (64,), (128,), (256,)), aspect_ratios=((0.5, 1.0, 2.0),) * 5)
     box_size = int(arch["box_head_size"])
