@@ -136,6 +136,8 @@ def test_evaluate_segmentation_only(tmp_path):
                  "--set", "segmentation.kind=oracle"]) == 0
     doc = json.loads(out.read_text())
     assert doc["segmentation"]["mask_ap"] == 1.0 and doc["grasps"]["top1_success"] is None
+    # per scene: the labelled instances and how many a mask matched (all of them, for the oracle)
+    assert all(s["instances"] == s["matched"] == s["objects"] > 0 for s in doc["per_scene"])
     # several datasets are pooled
     assert main(["evaluate", str(FIXTURE.parent), str(FIXTURE), "--json", str(out), "--segmentation-only",
                  "--set", "segmentation.kind=oracle"]) == 0

@@ -34,7 +34,7 @@ from ..errors import InputError
 from ..geometry import transform_points, voxel_downsample
 from ..perception import depth_to_points, estimate_normals
 from ..segmentation.geometric import cluster_cloud
-from ..segmentation.metrics import evaluate_segmentation
+from ..segmentation.metrics import evaluate_segmentation, greedy_match, mask_iou
 from ..support_plane import find_support_plane, frame_in_world
 from ..types import GraspSet, InstanceMasks
 from .ground_truth import GraspJudge, scene_ground_truth
@@ -163,12 +163,16 @@ class _Tally:
         self.per_scene: list[dict] = []
         self.truth_kinds = {"meshes": 0, "instances": 0, "observation_only": 0}
 
-    def add_masks(self, frame, predicted: InstanceMasks) -> None:
-        """The frame's instances.png as ground truth for `predicted` (the segmenter's masks)."""
+    def add_masks(self, frame, predicted: InstanceMasks) -> dict:
+        """The frame's instances.png as ground truth for `predicted` (the segmenter's masks); the
+        scene's record fields: labelled instances and those a mask matches at IoU 0.5, any class."""
         labels = {o.instance_id: o.label for o in frame.objects}
-        self.gts.append(InstanceMasks.from_id_image(frame.instances, labels))
+        truth = InstanceMasks.from_id_image(frame.instances, labels)
+        self.gts.append(truth)
         self.preds.append(predicted)
         self.class_names.update(labels.values())
+        matched = greedy_match(mask_iou(predicted.masks, truth.masks), predicted.scores)
+        return {"instances": len(truth), "matched": len(matched)}
 
     def add_timing(self, timing_s: dict[str, float]) -> None:
         for k, v in timing_s.items():
@@ -234,8 +238,8 @@ def _segmentation_scene(path, frame, pipeline, tally: _Tally) -> None:
     t = time.perf_counter()
     masks = pipeline.segment(frame)
     tally.add_timing({"segmentation": time.perf_counter() - t})
-    tally.add_masks(frame, masks)
-    tally.per_scene.append({"scene": str(path), "objects": len(frame.objects), "found": len(masks)})
+    tally.per_scene.append({"scene": str(path), "objects": len(frame.objects), "found": len(masks),
+                            **tally.add_masks(frame, masks)})
 
 
 def _grasp_scene(path, frame, cfg: Config, pipeline, tally: _Tally, vis_dir) -> None:
@@ -251,7 +255,7 @@ def _grasp_scene(path, frame, cfg: Config, pipeline, tally: _Tally, vis_dir) -> 
                       else "observation_only"] += 1
     if frame.instances is not None:
         masks = result.segmenter_masks()  # the network's masks: the metrics are of the segmenter
-        tally.add_masks(frame, masks if masks is not None else InstanceMasks.empty(*frame.depth_m.shape))
+        rec.update(tally.add_masks(frame, masks if masks is not None else InstanceMasks.empty(*frame.depth_m.shape)))
     judged = tally.judge_on_meshes if frame.objects else tally.judge_on_view
     rec.update(judged(frame, result, pipeline.gripper, cfg))
     tally.per_scene.append(rec)
