@@ -152,7 +152,7 @@ scoring:
 segmentation:
   kind: maskrcnn
   weights: ''
-  input: rgb
+  input: rgbd
   depth_normals: true
   depth_range: 0.25
   norm: group

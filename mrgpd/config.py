@@ -260,7 +260,7 @@ class SegmentationConfig:
     weights: str = ""                 # empty = the weights shipped in the package
     # What the network sees (mrgpd.segmentation.inputs): rgb | depth | rgbd. Weights record
     # theirs; loading weights of another input is refused.
-    input: str = "rgb"
+    input: str = "rgbd"
     depth_normals: bool = True        # depth and rgbd: surface-normal channels beside the depth
     depth_range: float = 0.25         # m, the depth channel spans +- this about the image's median depth
     norm: str = "group"               # group | batch

@@ -147,11 +147,11 @@ def test_weights_record_their_input_and_refuse_another(tmp_path):
         MaskRCNNSegmenter(tiny_cfg(input="rgbd"), weights=tmp_path / "old.pt")
 
 
-def test_shipped_weights_load_as_rgb_without_the_generic_class():
+def test_shipped_weights_read_rgbd_with_the_generic_class():
     seg = MaskRCNNSegmenter(Config())
-    assert seg.input_mode == "rgb" and GENERIC_CLASS not in seg.class_names
-    assert seg.target_classes == seg.class_names
-    assert arch_from_config(Config().segmentation).keys() == {"norm", "mask_head_channels", "mask_head_layers"}
+    assert seg.input_mode == "rgbd" and seg.class_names[-1] == GENERIC_CLASS
+    assert seg.target_classes == seg.class_names[:-1]  # --target names the classes, never "object"
+    assert arch_from_config(Config().segmentation)["input"] == "rgbd"
 
 
 def test_a_file_whose_tensors_do_not_fit_its_arch_is_one_clear_error(tmp_path):
