@@ -2,12 +2,13 @@
 """The learning curve of a `mrgpd train-seg` run, as a PNG: its losses against the step.
 
     python scripts/plot_training.py runs/seg/log.jsonl --out curve.png [--smooth 5]
-        [--point STEP:LABEL=VALUE ...]
+        [--point STEP:LABEL=VALUE ...] [--until STEP]
 
 The run's log.jsonl has one record per logged step ("loss" and each loss term); held-out
 metrics ("val") are drawn on a second axis when the run had --val. `--point` adds measured
 evaluations made outside the run (e.g. `--point 400:real_precision=0.41`), one marker each,
-so the curve and the figures that matter sit in one picture. Needs matplotlib.
+so the curve and the figures that matter sit in one picture. `--until` draws the steps up to
+one (e.g. the exported weights') of a run that went on. Needs matplotlib.
 """
 from __future__ import annotations
 
@@ -20,8 +21,9 @@ from pathlib import Path
 TERMS = ("loss", "loss_classifier", "loss_box_reg", "loss_mask", "loss_objectness", "loss_rpn_box_reg")
 
 
-def read_log(path: Path) -> tuple[dict, dict]:
-    """(term -> [(step, value)], val metric -> [(step, value)]) from a train-seg log.jsonl."""
+def read_log(path: Path, until: int | None = None) -> tuple[dict, dict]:
+    """(term -> [(step, value)], val metric -> [(step, value)]) from a train-seg log.jsonl, the
+    steps up to `until` when given."""
     losses: dict = defaultdict(list)
     val: dict = defaultdict(list)
     for n, line in enumerate(path.read_text().splitlines(), 1):
@@ -32,7 +34,7 @@ def read_log(path: Path) -> tuple[dict, dict]:
         except ValueError:
             raise ValueError(f"{path} line {n}: not JSON") from None
         step = r.get("step")
-        if not isinstance(step, int):
+        if not isinstance(step, int) or (until is not None and step > until):
             continue
         for k in TERMS:
             if isinstance(r.get(k), (int, float)):
@@ -70,9 +72,10 @@ def main() -> int:
     ap.add_argument("--smooth", type=int, default=5, help="trailing-mean window, in logged points")
     ap.add_argument("--point", action="append", default=[], help="STEP:LABEL=VALUE, a measured evaluation")
     ap.add_argument("--title", default=None)
+    ap.add_argument("--until", type=int, default=None, help="the last step drawn")
     args = ap.parse_args()
     try:
-        losses, val = read_log(args.log)
+        losses, val = read_log(args.log, args.until)
         points = [parse_point(p) for p in args.point]
     except (OSError, ValueError) as e:
         print(f"plot_training: {e}", file=sys.stderr)

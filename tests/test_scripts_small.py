@@ -65,6 +65,10 @@ def test_plot_training_draws_the_logged_losses_and_points(tmp_path):
     assert res.returncode == 2 and "STEP:LABEL=VALUE" in res.stderr and not (tmp_path / "d.png").exists()
     res = run_script("plot_training.py", _write(tmp_path / "e.jsonl", log[:1]), "--out", tmp_path / "e.png")
     assert res.returncode == 2 and "no logged losses" in res.stderr
+    # --until: the steps up to one (none logged losses before step 10)
+    assert run_script("plot_training.py", path, "--out", tmp_path / "f.png", "--until", "30").returncode == 0
+    res = run_script("plot_training.py", path, "--out", tmp_path / "g.png", "--until", "5")
+    assert res.returncode == 2 and "no logged losses" in res.stderr
 
 
 def test_table_check_finds_the_table_and_no_hand_below_it_on_the_shipped_scene(tmp_path):
