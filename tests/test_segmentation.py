@@ -38,8 +38,8 @@ CLASSES = ["box", "mug"]
 # heads): the tests of training and inference mechanics run in seconds.
 # The tests' tiny network reads colour (the shipped one reads rgbd): most tests feed it colour
 # images; test_seg_inputs builds each input mode.
-TINY_SEG = dict(input="rgb", input_width=128, input_height=96, rpn_pre_nms_top_n_train=200, rpn_post_nms_top_n_train=100,
-                mask_head_channels=32, max_detections=10,
+TINY_SEG = dict(input="rgb", input_width=128, input_height=96,
+                rpn_pre_nms_top_n_train=200, rpn_post_nms_top_n_train=100, mask_head_channels=32, max_detections=10,
                 rpn_batch_size_per_image=64, box_batch_size_per_image=64,
                 backbone_depth=14, backbone_width=16, fpn_channels=32, box_head_size=128)
 
@@ -463,8 +463,8 @@ SHIPPED_SCENE = FIXTURES / "scene_packed"  # test-split instances of the trained
 # What the shipped weights find on this scene (4 objects) at the default 0.5 score threshold.
 # The rgb network before them found all 4 with the right class at IoU 0.86-0.93. The rgbd
 # network (issue 14: real-frame class-agnostic recall 0.43 -> 0.80, held-out class accuracy up)
-# finds all 4 at IoU 0.89-0.94 but calls both mugs "cylinder" (scores 0.998 and 1.00): a class it has
-# still to learn here, not a loading fault. Raise the floors as the weights improve.
+# finds all 4 at IoU 0.89-0.94 but calls both mugs "cylinder" (scores 0.998 and 1.00): a class
+# it has still to learn here, not a loading fault. Raise the floors as the weights improve.
 SHIPPED_FLOOR_FOUND = 4          # ground-truth objects matched at IoU >= 0.5
 SHIPPED_FLOOR_RIGHT_CLASS = 2    # of those, with the right class
 SHIPPED_FLOOR_IOU = 0.7          # every match at least this
