@@ -107,6 +107,10 @@ perception:
   normal_max_nn: 30
   min_object_points: 30
   table_height: null
+  table_prior: true
+  depth_scale_range:
+  - 0.9
+  - 1.1
   table_distance: 0.005
   table_min_fraction: 0.2
   workspace: null
@@ -133,7 +137,8 @@ candidates:
   contact_thresh: 0.003
   seed: 0
   min_samples_per_object: 60
-  depth_tolerance: 0.05
+  depth_tolerance: 0.03
+  depth_tolerance_calibrated: 0.01
   depth_tolerance_top_k: 32
 descriptors:
   image_size: 60

@@ -154,8 +154,14 @@ class PerceptionConfig:
     min_object_points: int = 30       # object clouds with fewer points are dropped
     # World z (m) of the table top when the set-up knows it: each depth image is then scaled so
     # that the table it shows lies there, which undoes a whole-image depth scale error (the
-    # benchmark's Gamma noise). None: off, depth is taken as measured.
+    # benchmark's Gamma noise; mrgpd.depth_scale). None: the height the input states, if any
+    # (a recorded scene's camera.json, the simulator's frames).
     table_height: float | None = None
+    # Use a known table height (the one above, else the input's) to calibrate the depth scale.
+    # false (--no-table-prior, the service's table_prior: false): depth is taken as measured.
+    table_prior: bool = True
+    # Range scales (measured / true range) outside this are reported with a warning, not applied.
+    depth_scale_range: list = field(default_factory=lambda: [0.9, 1.1])
     # m, RANSAC inlier distance of the table plane (its smallest band): the planner's, the
     # geometric segmenter's and the observed judge's.
     table_distance: float = 0.005
@@ -216,11 +222,15 @@ class CandidatesConfig:
     contact_thresh: float = 0.003     # m, contact zone depth behind each finger's first contact
     seed: int = 0
     min_samples_per_object: int = 60  # the pipeline shares num_samples among objects, at least this each
-    # The depth camera's range error as a fraction of the range (one scale per view, as the
-    # benchmark's Gamma noise, sd 3 %: 5 % is 1.6 sd; see mrgpd.candidates.depth_tolerance). Among each target's
-    # depth_tolerance_top_k best-scored candidates, those that survive the scene shifted that far
-    # along the line of sight either way are chosen first. 0: off.
-    depth_tolerance: float = 0.05
+    # The depth camera's range scale error d, a fraction of the range (one scale per view, as the
+    # benchmark's Gamma noise, sd 3 %; see mrgpd.candidates.depth_tolerance). Among each target's
+    # depth_tolerance_top_k best-scored candidates, those whose pose, backed off along its
+    # approach where need be, stays free and holds its target with the scene scaled about the
+    # camera anywhere in [1 - d, 1 + d] are chosen first. 0: off.
+    depth_tolerance: float = 0.03
+    # The same after the depth scale was calibrated against a known table (mrgpd.depth_scale):
+    # what the one-scale model leaves (the benchmark's correlated noise of 5 mm, 1 % at 0.6 m).
+    depth_tolerance_calibrated: float = 0.01
     depth_tolerance_top_k: int = 32
 
 
@@ -497,7 +507,8 @@ _POSITIVE = {
     "train_scorer": {"batch_size", "lr", "holdout_every"},
 }
 _FRACTIONS = {"gp_rate", "success_min_gap_frac", "table_min_fraction", "score_thresh", "mask_thresh", "nms_thresh",
-              "min_exclusive_fraction", "iou_i", "iou_j", "depth_tolerance"}
+              "min_exclusive_fraction", "iou_i", "iou_j", "depth_tolerance",
+              "depth_tolerance_calibrated"}
 
 
 def validate(cfg: "Config", source: str) -> None:
@@ -529,6 +540,12 @@ def validate(cfg: "Config", source: str) -> None:
     if cfg.train_scorer.label not in TRAINING_LABELS:
         raise InputError(f"{source}: train_scorer.label: expected one of {', '.join(TRAINING_LABELS)}, "
                          f"got {cfg.train_scorer.label!r}")
+    scales = cfg.perception.depth_scale_range
+    if not (isinstance(scales, list) and len(scales) == 2
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in scales)
+            and 0 < scales[0] <= 1 <= scales[1]):
+        raise InputError(f"{source}: perception.depth_scale_range: expected [low, high] with 0 < low <= 1 <= high, "
+                         f"got {scales!r}")
     lo, hi = cfg.perception.workspace_min, cfg.perception.workspace_max
     if not all(a < b for a, b in zip(lo, hi)):
         raise InputError(f"{source}: perception.workspace_min {lo} must lie below workspace_max {hi} on every axis")

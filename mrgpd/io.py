@@ -177,6 +177,19 @@ def parse_camera(d: dict, source: str) -> tuple[CameraIntrinsics, float, np.ndar
     return intr, depth_scale, T
 
 
+def parse_table_height(d: dict, source: str, has_extrinsics: bool) -> float | None:
+    """camera.json's optional `table_height` (world z of the table top, m), or None. It needs
+    T_world_camera: the world it is a height in."""
+    if d.get("table_height") is None:
+        return None
+    if not has_extrinsics:
+        raise InputError(f"{source}: field 'table_height' needs 'T_world_camera' (the world frame it is a height in)")
+    height = finite_number(d["table_height"], f"{source}: field 'table_height'")
+    if abs(height) > 10.0:
+        raise InputError(f"{source}: field 'table_height' {height:g} m is no tabletop's height (|z| <= 10 m)")
+    return height
+
+
 def decode_depth(depth_raw: np.ndarray, depth_scale: float, source: str) -> np.ndarray:
     """A 16-bit depth image (depth_scale units per metre), or a float one in metres, to metres
     (float32), validating its unit and content. Float NaN, inf and negative values are no reading (0)."""
@@ -377,6 +390,7 @@ def build_frame(bgr: np.ndarray, depth_raw: np.ndarray, camera: dict, names: dic
     (file paths for a scene folder, request fields for the service).
     """
     intr, depth_scale, T_world_camera = parse_camera(camera, names["camera"])
+    table_height = parse_table_height(camera, names["camera"], T_world_camera is not None)
     color = _decode_color(bgr, names["color"])
     depth_m = decode_depth(depth_raw, depth_scale, names["depth"])
     world_from_support = T_world_camera is None
@@ -403,7 +417,7 @@ def build_frame(bgr: np.ndarray, depth_raw: np.ndarray, camera: dict, names: dic
         # plane is perception's work, not a reader's.
         T_world_camera = None
     return RGBDFrame(color, depth_m, intr, T_world_camera, instances, objects or [], name=name,
-                     world_from_support=world_from_support)
+                     world_from_support=world_from_support, table_height=table_height)
 
 
 def decode_png(data: bytes, source: str, max_pixels: int | None = None) -> np.ndarray:
@@ -470,6 +484,8 @@ def write_scene(path: str | Path, frame: RGBDFrame, depth_scale: float = 1000.0)
     atomic_write_bytes(root / "depth.png", _encode_png(depth_raw, root / "depth.png"))
     cam = dict(frame.intrinsics.to_dict(), depth_scale=float(depth_scale),
                T_world_camera=np.asarray(frame.T_world_camera).tolist())
+    if frame.table_height is not None:
+        cam["table_height"] = float(frame.table_height)
     atomic_write_bytes(root / "camera.json", json.dumps(cam, indent=1).encode())
     if frame.instances is not None:
         atomic_write_bytes(root / "instances.png",

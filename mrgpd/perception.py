@@ -13,7 +13,6 @@ from scipy.spatial import cKDTree
 from .config import PerceptionConfig
 from .errors import InputError
 from .geometry import deproject, transform_points, voxel_downsample
-from .support_plane import find_support_plane
 from .types import InstanceMasks, ObjectCloud, RGBDFrame
 
 
@@ -137,48 +136,13 @@ def points_to_cloud(points: np.ndarray, viewpoint: np.ndarray, cfg: PerceptionCo
     return ObjectCloud(instance_id, label, points, normals, pix, 1.0, frame)
 
 
-TABLE_SCALE_SEED = 0          # the table fit below is seeded, so a frame always gives the same cloud
-TABLE_SCALE_BAND = 0.06       # m, points this close to the known table height are fitted
-TABLE_SCALE_LIMITS = (0.8, 1.25)
-
-
-def depth_scale_from_table(points_world: np.ndarray, camera_world: np.ndarray, table_height: float,
-                           distance: float = 0.005) -> float:
-    """The factor g by which measured depth exceeds true depth, from a table known to lie at
-    world z = `table_height` (metres); 1.0 when no table is found.
-
-    A depth scale error moves every point along its ray from the camera: p_measured = c +
-    g (p_true - c), so a table point gives g = (z_measured - c_z) / (table_height - c_z).
-    The table is the support plane (`support_plane.find_support_plane`, up = world +z, only the
-    points near that height); g is the median over its inliers. Factors outside
-    TABLE_SCALE_LIMITS are refused (returns 1.0).
-    """
-    c_z = float(camera_world[2])
-    if abs(table_height - c_z) < 1e-3:
-        return 1.0
-    near = points_world[np.abs(points_world[:, 2] - table_height) < TABLE_SCALE_BAND]
-    if len(near) < 100:
-        return 1.0
-    support = find_support_plane(near, np.random.default_rng(TABLE_SCALE_SEED), distance, 0.2,
-                                 camera_world, np.array([0.0, 0.0, 1.0]))
-    if not support.found:
-        return 1.0
-    inliers = near[support.inliers]
-    g = float(np.median((inliers[:, 2] - c_z) / (table_height - c_z)))
-    lo, hi = TABLE_SCALE_LIMITS
-    return g if lo <= g <= hi else 1.0
-
-
 def scene_cloud(frame: RGBDFrame, cfg: PerceptionConfig) -> ObjectCloud:
     """The observed scene in the world frame: deprojected, workspace-cropped (world box
     cfg.workspace_min/max), voxel-filtered, normals towards the camera, pixel indices kept.
-    With cfg.table_height set, depth is first rescaled so the table lies at that height."""
+    The depth is taken as it is: a calibrated frame is mrgpd.depth_scale's."""
     points_camera, pixel_index = depth_to_points(frame)
     points_world = transform_points(frame.T_world_camera, points_camera)
     camera_world = np.asarray(frame.T_world_camera)[:3, 3]
-    if cfg.table_height is not None:
-        g = depth_scale_from_table(points_world, camera_world, cfg.table_height)
-        points_world = camera_world + (points_world - camera_world) / g
     return points_to_cloud(points_world, camera_world, cfg, "world", pixel_index, crop=True)
 
 

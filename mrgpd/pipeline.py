@@ -19,6 +19,7 @@ import numpy as np
 from .candidates import CandidateSampler
 from .candidates.generate import support_rng
 from .config import Config, load_config, parse_workspace
+from .depth_scale import NOT_KNOWN, DepthScale, calibrate_frame
 from .descriptors import GraspImageDescriber
 from .errors import InputError
 from .geometry import invert, rigid_transform
@@ -74,7 +75,9 @@ class PipelineResult:
     seconds.  table_plane: (4,) the plane every hand was kept above (world frame: the support
     plane, or where that was refused the floor through the lowest points), or None.  support: the
     scene's support plane (mrgpd.support_plane, world frame), the one every stage used; None with
-    table removal off.  num_samples: the samples drawn over all objects.
+    table removal off.  num_samples: the samples drawn over all objects.  depth_scale: the view's
+    range scale, measured against a known table and divided out of the depth before planning
+    (mrgpd.depth_scale; NOT_KNOWN where no table height was known).
     """
 
     grasps: GraspSet
@@ -89,6 +92,7 @@ class PipelineResult:
     table_plane: np.ndarray | None = None
     num_samples: int = 0
     support: SupportPlane | None = None
+    depth_scale: DepthScale = NOT_KNOWN
 
     def segmenter_masks(self) -> InstanceMasks | None:
         """The segmenter's own masks, without the unexplained clusters added after it."""
@@ -177,14 +181,16 @@ class GraspPipeline:
     def _grasp_objects(self, scene: ObjectCloud, objects: list[ObjectCloud], masks: InstanceMasks | None,
                        timer: StageTimer, seed: int, camera_world: np.ndarray,
                        approach_viewpoint: np.ndarray | None, support: SupportPlane | None = None,
-                       up: np.ndarray | None = None, workspace=None) -> tuple[GraspSet, np.ndarray, GraspSet, dict]:
+                       up: np.ndarray | None = None, workspace=None,
+                       depth_tolerance: float | None = None) -> tuple[GraspSet, np.ndarray, GraspSet, dict]:
         """Candidates on each object, screening (or nearest-object assignment), images and scores
         of the survivors, then the best per target, depth-tolerant ones first; each stage timed by
         `timer`. `camera_world` (3,) is where the view was taken from (occlusion channels);
         `approach_viewpoint` limits approach directions to a cone around the line of sight and is
         where range errors run along (None: any approach, no depth-tolerance check). `support`: the
         scene's support plane (None: found here, with `up`). Grasps centred outside the `workspace`
-        box (world frame) are dropped. Returns (best, its depth-tolerant flags, candidates,
+        box (world frame) are dropped. `depth_tolerance`: the range scale error the best are checked
+        against (default candidates.depth_tolerance). Returns (best, its depth-tolerant flags, candidates,
         {"table_plane", "num_samples", "support"})."""
         counts: dict = {}
         with timer("candidates"):
@@ -209,19 +215,21 @@ class GraspPipeline:
             cands = cands.with_scores(scores)
 
         with timer("screening"):
-            best, best_tolerant = self.selector.select(cands, objects, geometry.collider, approach_viewpoint)
+            best, best_tolerant = self.selector.select(cands, objects, geometry.collider, approach_viewpoint,
+                                                       depth_tolerance)
         found = {"table_plane": geometry.table_plane, "num_samples": counts.get("samples", 0),
                  "support": geometry.support}
         return best, best_tolerant, cands.sorted_by_score(), found
 
     @_in_torch_threads
     def run(self, frame: RGBDFrame, target=None, seed: int | None = None, masks: InstanceMasks | None = None,
-            exclude: np.ndarray | None = None, workspace=None) -> PipelineResult:
+            exclude: np.ndarray | None = None, workspace=None, table_prior: bool = True) -> PipelineResult:
         """Grasps for an RGB-D frame (world frame). `target`: a class name or an ordered list of them.
         `masks`: instance masks another segmenter made for this frame (SAM, a labelling tool, ...),
         used instead of ours; screening and targets as for ours (a target names their labels).
         `exclude`: (H,W) bool, pixels that are never targets (they stay obstacles). `workspace`: the
-        target box [xmin, ymin, zmin, xmax, ymax, zmax] (world, m) for this frame (None: cfg's)."""
+        target box [xmin, ymin, zmin, xmax, ymax, zmax] (world, m) for this frame (None: cfg's).
+        `table_prior` False withholds a known table height for this frame (as perception.table_prior)."""
         if masks is None:
             self._check_target(target)
         elif masks.masks.shape[1:] != frame.shape:
@@ -231,6 +239,8 @@ class GraspPipeline:
         frame = frame_in_world(frame)  # a frame read without extrinsics gets its world frame here
         segment = self.segmenter.segment if masks is None else (lambda _frame: masks)
         timer = StageTimer()
+        with timer("cloud"):  # before anything reads the depth: every stage sees the calibrated one
+            frame, depth_scale = calibrate_frame(frame, self.cfg.perception, table_prior)
         if self.cfg.runtime.threads > 1:
             # The scene cloud needs no masks: it is made (numpy and Open3D, mostly one core) while
             # the Mask R-CNN runs; "cloud" is then what is left of it after the masks, plus the crops.
@@ -249,21 +259,27 @@ class GraspPipeline:
         num_found = len(masks)
         camera_world = np.asarray(frame.T_world_camera)[:3, 3]
         with timer("cloud"):
-            support = scene_support(scene.points, self.cfg, seed, camera_world)
+            # One support plane per frame: the one its world frame was made from, where it was.
+            support = frame.world_support if self.cfg.candidates.table_remove else None
+            if support is None:
+                support = scene_support(scene.points, self.cfg, seed, camera_world,
+                                        depth_scale.table_height if depth_scale.applied else None)
             if self.cfg.segmentation.unexplained_clusters and self.cfg.segmentation.kind != "geometric":
                 masks = add_unexplained_clusters(masks, scene, self.cfg.segmentation,
                                                  self.cfg.perception.table_distance, frame.shape, seed, support,
                                                  self.gripper.max_width)
             objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
             objects = restrict_targets(objects, workspace, exclude, frame.shape, self.cfg.perception.min_object_points)
-        best, tolerant, cands, found = self._grasp_objects(scene, objects, masks, timer, seed, camera_world,
-                                                           camera_world, support, UP_WORLD, workspace)
+        c = self.cfg.candidates
+        best, tolerant, cands, found = self._grasp_objects(
+            scene, objects, masks, timer, seed, camera_world, camera_world, support, UP_WORLD, workspace,
+            c.depth_tolerance_calibrated if depth_scale.applied else c.depth_tolerance)
         if target is not None and not isinstance(target, str):
             order = _order_by_targets(best, tolerant, objects, list(target))
             best, tolerant = best[order], tolerant[order]
         timer.finish()
         return PipelineResult(best, cands, objects, masks, scene, timer.wall, tolerant, len(masks) - num_found,
-                              timer.cpu, **found)
+                              timer.cpu, depth_scale=depth_scale, **found)
 
     @_in_torch_threads
     def run_cloud(self, points: np.ndarray, T_world_camera: np.ndarray | None = None, target=None,
@@ -314,16 +330,17 @@ class GraspPipeline:
 UP_WORLD = np.array([0.0, 0.0, 1.0])
 
 
-def scene_support(points_world: np.ndarray, cfg: Config, seed: int, camera_world: np.ndarray) -> SupportPlane | None:
+def scene_support(points_world: np.ndarray, cfg: Config, seed: int, camera_world: np.ndarray,
+                  table_height: float | None = None) -> SupportPlane | None:
     """The support plane of a world-frame scene cloud (K,3), found once per frame and shared by
-    every stage: up is world +z, cfg.perception's table settings (table_height used when set),
-    RANSAC draws from the candidates' support stream of `seed`. None with
-    cfg.candidates.table_remove off."""
+    every stage: up is world +z, cfg.perception's table settings, only points near `table_height`
+    (world z, m) where the depth was calibrated against it (mrgpd.depth_scale), RANSAC draws from
+    the candidates' support stream of `seed`. None with cfg.candidates.table_remove off."""
     if not cfg.candidates.table_remove:
         return None
     p = cfg.perception
     return find_support_plane(points_world, support_rng(seed), p.table_distance, p.table_min_fraction,
-                              camera_world, UP_WORLD, p.table_height)
+                              camera_world, UP_WORLD, table_height)
 
 
 def restrict_targets(objects: list[ObjectCloud], workspace, exclude: np.ndarray | None,

@@ -81,6 +81,9 @@ OPENAPI = {
             "frame": {"type": "string", "enum": ["world", "camera"],
                       "description": "default world (camera for format graspnet)"},
             "all": {"type": "boolean", "default": False},
+            "table_prior": {"type": "boolean", "default": True,
+                            "description": "false: withhold a stated table height (camera's table_height, "
+                                           "perception.table_height); depth taken as measured"},
             "pose": {"type": "string", "enum": list(POSE_KINDS),
                      "description": "the hand frame of each pose: grasp (default), flange (moveit's default), "
                                     "tcp, gpd, graspnet"},
@@ -135,6 +138,7 @@ class GraspRequest:
     camera: dict | None = None           # the camera.json object
     instances_png: bytes | None = None
     labels: dict | None = None           # {instance id: class} of instances_png
+    table_prior: bool = True             # false: no depth calibration against a stated table height
 
 
 def parse_request(body, max_pixels: int) -> GraspRequest:
@@ -161,12 +165,14 @@ def parse_request(body, max_pixels: int) -> GraspRequest:
                                    (isinstance(target, list) and target and
                                     all(isinstance(t, str) and t.strip() for t in target))):
         raise RequestError(422, "field 'target': expected a class name or a non-empty list of class names")
-    all_grasps = body.get("all", False)
+    all_grasps, table_prior = body.get("all", False), body.get("table_prior", True)
     if not isinstance(all_grasps, bool):
         raise RequestError(422, "field 'all': expected true or false")
+    if not isinstance(table_prior, bool):
+        raise RequestError(422, "field 'table_prior': expected true or false")
     try:
         form = dict(frame_out=frame_out, fmt=fmt, pose=pose, all_grasps=all_grasps, target=target,
-                    workspace=parse_workspace(body.get("workspace"), "field 'workspace'"))
+                    workspace=parse_workspace(body.get("workspace"), "field 'workspace'"), table_prior=table_prior)
         if "points" in body:
             # The checks the CLI and GraspPipeline.run_cloud make, named after the request's fields.
             points = io.finite_points(body["points"], "field 'points'", MAX_POINTS)
@@ -184,7 +190,8 @@ def parse_request(body, max_pixels: int) -> GraspRequest:
         # Pixel budget from the PNG headers before anything is decoded.
         io.check_image_budget(color, "field 'color_png'", max_pixels)
         io.check_image_budget(depth, "field 'depth_png'", max_pixels)
-        io.parse_camera(body["camera"], "field 'camera'")  # a bad camera need not wait for the lock
+        _, _, T_camera = io.parse_camera(body["camera"], "field 'camera'")  # a bad camera need not wait for the lock
+        io.parse_table_height(body["camera"], "field 'camera'", T_camera is not None)
         instances = labels = None
         if "instances" in body:
             instances = _b64(body, "instances")
@@ -259,7 +266,8 @@ class GraspService:
                     masks = io.instance_masks_from_png(io.decode_png(req.instances_png, "field 'instances'",
                                                                      max_pixels),
                                                        req.labels, frame.shape, "field 'instances'")
-                result = self.pipeline.run(frame, req.target, masks=masks, workspace=req.workspace)
+                result = self.pipeline.run(frame, req.target, masks=masks, workspace=req.workspace,
+                                           table_prior=req.table_prior)
             return self._document(result, frame.T_world_camera, req)
         except InputError as e:
             raise RequestError(422, str(e)) from None

@@ -270,13 +270,17 @@ WORLD_FRAME_VOXEL = 0.003      # m, the depth is thinned to one point per voxel 
 OBJECT_MAX_HEIGHT = 0.3        # m, points this far above the plane at most are taken for objects
 
 
-def world_frame_from_support(depth_m: np.ndarray, intrinsics, source: str = "camera.json") -> np.ndarray:
-    """T_world_camera (4,4) for a depth image (H,W) metres with no extrinsics, from its support plane.
+def world_frame_from_support(depth_m: np.ndarray, intrinsics, source: str = "camera.json"
+                             ) -> tuple[np.ndarray, SupportPlane]:
+    """(T_world_camera (4,4), the support plane in the world frame) for a depth image (H,W)
+    metres with no extrinsics, from its support plane.
 
     World z is the plane's normal (towards the camera), the plane is z = 0, the origin lies on
     the plane under the centroid of the points above it (the objects; the plane's inliers'
     centroid when nothing stands on it), and world x is the camera's x axis projected onto the
-    plane. Raises InputError naming `source` when no support plane can be trusted.
+    plane. The plane returned is that fit, in the world frame (z = 0), without its inliers (they
+    index the fitted points, not a scene cloud). Raises InputError naming `source` when no support
+    plane can be trusted.
     """
     points, _ = deproject(depth_m, intrinsics)
     points, _, _ = voxel_downsample(points, WORLD_FRAME_VOXEL)
@@ -297,13 +301,14 @@ def world_frame_from_support(depth_m: np.ndarray, intrinsics, source: str = "cam
     T_camera_world = np.eye(4)
     T_camera_world[:3, :3] = np.stack([x, np.cross(n, x), n], axis=1)
     T_camera_world[:3, 3] = origin
-    return invert(T_camera_world)
+    return invert(T_camera_world), replace(support.transformed(invert(T_camera_world)), inliers=None)
 
 
 def frame_in_world(frame):
     """The RGBDFrame with its T_world_camera; one read without extrinsics (world_from_support)
-    gets the world frame of `world_frame_from_support` (InputError when no plane can be trusted)."""
+    gets the world frame of `world_frame_from_support` and its support plane (`world_support`;
+    InputError when no plane can be trusted)."""
     if frame.T_world_camera is not None:
         return frame
-    T = world_frame_from_support(frame.depth_m, frame.intrinsics, f"{frame.name or 'frame'}: camera.json")
-    return replace(frame, T_world_camera=T)
+    T, support = world_frame_from_support(frame.depth_m, frame.intrinsics, f"{frame.name or 'frame'}: camera.json")
+    return replace(frame, T_world_camera=T, world_support=support)

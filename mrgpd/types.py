@@ -43,6 +43,11 @@ class RGBDFrame:
     world_from_support: True where the input had no T_world_camera and the world frame is made
     from the support plane (z up, origin on the plane under the objects): T_world_camera is None
     until `support_plane.frame_in_world` makes it (the pipeline does, first thing).
+    table_height: world z (m) of the table top where the input states it (a recorded scene's
+    camera.json, the simulator), else None; the depth scale is calibrated against it
+    (mrgpd.depth_scale).
+    world_support: where the world frame was made from the support plane, that plane's finding
+    (a mrgpd.support_plane.SupportPlane, world frame: z = 0), which every stage then uses.
     """
 
     color: np.ndarray
@@ -53,6 +58,8 @@ class RGBDFrame:
     objects: list[ObjectInfo] = field(default_factory=list)
     name: str = ""
     world_from_support: bool = False
+    table_height: float | None = None
+    world_support: object | None = field(default=None, repr=False)
 
     @property
     def shape(self) -> tuple[int, int]:

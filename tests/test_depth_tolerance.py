@@ -1,10 +1,10 @@
-"""Depth tolerance: which grasps survive a range error along the camera's line of sight."""
+"""Depth tolerance: which grasps survive a range scale error about the camera, executed as planned."""
 import dataclasses
 
 import numpy as np
 
 from mrgpd.candidates import SceneCollider, depth_tolerant, tolerant_among_best
-from mrgpd.candidates.depth_tolerance import sideways_view_shift
+from mrgpd.candidates.depth_tolerance import range_scale_offsets
 from mrgpd.config import CandidatesConfig
 from mrgpd.geometry import make_transform
 from mrgpd.gripper import GripperGeometry
@@ -33,12 +33,23 @@ def two_grasps():
     return GraspSet(poses, [0.03, 0.01], [0.9, 0.8], [1, 1])
 
 
-def test_sideways_shift_is_the_line_of_sight_across_the_approach():
+# A camera level with the grasps' centres (z = 3 cm), 0.52 m away along -x: the line of sight
+# through them is horizontal, so a range scale error moves them across the approach only.
+CAMERA_LEVEL = np.array([-0.6 * np.sin(np.radians(60)), 0.0, 0.03])
+
+
+def test_range_scale_offsets_run_along_the_line_of_sight_both_ways_in_finger_steps():
     grasps = two_grasps()
-    shift = sideways_view_shift(grasps.poses, CAMERA, 0.03)
-    # Approach is -z: the shift is the horizontal part of 3 % of the 0.6 m line of sight.
-    np.testing.assert_allclose(shift[:, 2], 0.0, atol=1e-12)
-    np.testing.assert_allclose(shift[:, 0], 0.03 * 0.6 * np.sin(np.radians(60)), rtol=0.01)
+    offsets = range_scale_offsets(grasps.poses, CAMERA, 0.03, GRIPPER.finger_thickness)
+    ray = grasps.poses[0, :3, 3] - CAMERA                                      # (0.52, 0, -0.27)
+    np.testing.assert_allclose(offsets[0], 0.0)                                # the pose itself (g = 1)
+    np.testing.assert_allclose(np.abs(offsets[:, 0]).max(axis=0), 0.03 * np.abs(ray), rtol=1e-9)
+    # 3 % of 0.586 m is 1.76 cm: two steps of at most a finger's 1 cm each way, and g = 1.
+    assert len(offsets) == 1 + 2 * 2
+    np.testing.assert_allclose(offsets[2, 0], 0.03 * ray, rtol=1e-9)           # the scene 3 % farther
+    np.testing.assert_allclose(offsets[4, 0], -0.03 * ray, rtol=1e-9)          # ... and 3 % nearer
+    along_ray = np.sort(offsets[:, 0] @ ray / np.linalg.norm(ray))
+    assert np.all(np.diff(along_ray) <= GRIPPER.finger_thickness + 1e-12)
 
 
 def test_grasp_whose_fingers_would_slide_off_is_not_tolerant_one_across_it_is():
@@ -48,17 +59,47 @@ def test_grasp_whose_fingers_would_slide_off_is_not_tolerant_one_across_it_is():
     grasps = two_grasps()
     cfg = CandidatesConfig()
     # Without a range error both are good grasps: a free approach, the box between the fingers.
-    exact = depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, dataclasses.replace(cfg, depth_tolerance=0.0))
+    exact, _ = depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg, 0.0)
     np.testing.assert_array_equal(exact, [True, True])
     # At 3 %: moved 1.6 cm along its 2 cm finger height, the first leaves the 1 cm box outside
     # its closing region; the second only moves the box along its 8 cm opening.
-    np.testing.assert_array_equal(depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg), [False, True])
+    tolerant, _ = depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg, 0.03)
+    np.testing.assert_array_equal(tolerant, [False, True])
     # Only a target's top_k best-scored grasps are checked; off (0) or no viewpoint: none.
-    top1 = tolerant_among_best(grasps, objects, collider, CAMERA, GRIPPER, dataclasses.replace(cfg, depth_tolerance_top_k=1))
+    top1, _ = tolerant_among_best(grasps, objects, collider, CAMERA, GRIPPER, dataclasses.replace(cfg, depth_tolerance_top_k=1))
     np.testing.assert_array_equal(top1, [False, False])
-    np.testing.assert_array_equal(tolerant_among_best(grasps, objects, collider, CAMERA, GRIPPER, cfg), [False, True])
-    assert not tolerant_among_best(grasps, objects, collider, None, GRIPPER, cfg).any()
-    assert tolerant_among_best(GraspSet.empty(), objects, collider, CAMERA, GRIPPER, cfg).shape == (0,)
+    np.testing.assert_array_equal(tolerant_among_best(grasps, objects, collider, CAMERA, GRIPPER, cfg)[0], [False, True])
+    assert not tolerant_among_best(grasps, objects, collider, None, GRIPPER, cfg)[0].any()
+    assert not tolerant_among_best(grasps, objects, collider, CAMERA, GRIPPER, cfg, 0.0)[0].any()
+    assert tolerant_among_best(GraspSet.empty(), objects, collider, CAMERA, GRIPPER, cfg)[0].shape == (0,)
+
+
+def test_a_hand_pushed_onto_the_object_is_backed_off_until_a_nearer_scene_spares_its_palm():
+    """A top-down hand over an 8 cm tall box with its palm 5 mm above the top (the hand search's
+    push to contact leaves it near): a scene 3 % nearer along the 0.57 m line of sight comes 7 mm
+    up the approach, into the palm. Backed off by half that shift (3.6 mm) the palm clears the top
+    at every scale and the closing region still holds the box: that back-off is the grasp given."""
+    xs, ys, zs = np.arange(-0.005, 0.0051, 0.002), np.arange(-0.015, 0.0151, 0.002), np.arange(0.0, 0.0801, 0.002)
+    points = np.stack(np.meshgrid(xs, ys, zs, indexing="ij"), -1).reshape(-1, 3)
+    collider = SceneCollider(points, TABLE)
+    objects = [ObjectCloud(1, "box", points, None, np.full(len(points), -1))]
+    palm_bottom = GRIPPER.finger_depth / 2                      # above the grasp centre, along -approach
+    poses = two_grasps()[1:].poses.copy()
+    poses[0, 2, 3] = 0.08 + collider.point_radius + 0.005 - palm_bottom
+    grasps = GraspSet(poses, [0.01], [0.9], [1])
+    cfg = CandidatesConfig()
+    assert collider.approach_free(grasps.poses, GRIPPER, cfg.approach_distance)[0]   # free as seen
+    along = 0.03 * abs((grasps.poses[0, :3, 3] - CAMERA) @ grasps.poses[0, :3, 2])
+    tolerant, backoff = depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg, 0.03)
+    assert tolerant[0]
+    np.testing.assert_allclose(backoff[0], along / 2, rtol=1e-9)
+    assert along > 0.005 > along / 2                           # the pose itself would not have done
+    # The selector gives the backed-off pose.
+    from mrgpd.screening import GraspSelector
+    from mrgpd.config import ScreeningConfig
+    best, flags = GraspSelector(ScreeningConfig(), cfg, GRIPPER).select(grasps, objects, collider, CAMERA, 0.03)
+    assert flags[0]
+    np.testing.assert_allclose(best.poses[0, :3, 3], grasps.poses[0, :3, 3] - backoff[0] * grasps.poses[0, :3, 2])
 
 
 def test_grasp_that_a_shift_pushes_into_a_neighbour_is_not_tolerant():
@@ -71,8 +112,8 @@ def test_grasp_that_a_shift_pushes_into_a_neighbour_is_not_tolerant():
     objects = [ObjectCloud(1, "box", box, None, np.full(len(box), -1))]
     grasps = two_grasps()[1:]
     cfg = CandidatesConfig()
-    assert depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, dataclasses.replace(cfg, depth_tolerance=0.0))[0]
-    assert not depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg)[0]
+    assert depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg, 0.0)[0][0]
+    assert not depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg, 0.03)[0][0]
 
 
 def test_checking_in_rank_blocks_chooses_what_checking_all_would():
@@ -97,8 +138,8 @@ def test_checking_in_rank_blocks_chooses_what_checking_all_would():
         ids.append(iid)
     grasps = GraspSet(np.stack(poses), np.full(80, 0.03), rng.uniform(0, 1, 80), ids)
     cfg = CandidatesConfig(depth_tolerance=0.03, depth_tolerance_top_k=40)
-    blockwise = tolerant_among_best(grasps, objects, collider, CAMERA, GRIPPER, cfg)
-    full = depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg)
+    blockwise, _ = tolerant_among_best(grasps, objects, collider, CAMERA, GRIPPER, cfg)
+    full, _ = depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg, 0.03)
     assert full.any() and (~full).any() and not (blockwise & ~full).any()
     a, fa = select_best_per_target(grasps, prefer=blockwise)
     b, fb = select_best_per_target(grasps, prefer=full)
@@ -107,7 +148,8 @@ def test_checking_in_rank_blocks_chooses_what_checking_all_would():
 
 
 def test_a_wall_between_the_checked_ends_is_found_by_the_finger_thickness_steps():
-    """At 4 % the scene moves up to 2.08 cm along x (0.04 x 0.52 m across the approach), checked
+    """At 4 % the scene moves up to 2.08 cm along x (0.04 x 0.52 m, the camera level with the
+    grasp: all across the approach), checked
     in ceil(2.08 / 1.0) = 3 steps: 0.69, 1.39, 2.08 cm each way. The open +x finger spans
     x in [4, 5] cm (4 cm half opening, 1 cm thick) and each point is a 1.5 mm ball. A 4 mm wall
     at x in [5.3, 5.7] cm is clear of the finger unmoved (5.15) and at the far end (moved to
@@ -116,7 +158,7 @@ def test_a_wall_between_the_checked_ends_is_found_by_the_finger_thickness_steps(
     box = thin_box()
     cfg = dataclasses.replace(CandidatesConfig(), depth_tolerance=0.04)
     grasps = two_grasps()[1:]                       # closing along x, across the 1 cm side
-    shift = sideways_view_shift(grasps.poses, CAMERA, 0.04)[0]
+    shift = range_scale_offsets(grasps.poses, CAMERA_LEVEL, 0.04, GRIPPER.finger_thickness).max(axis=0)[0]
     np.testing.assert_allclose(shift, [0.04 * 0.6 * np.sin(np.radians(60)), 0.0, 0.0], atol=1e-12)
     objects = [ObjectCloud(1, "box", box, None, np.full(len(box), -1))]
     ys, zs = np.arange(-0.015, 0.0151, 0.002), np.arange(0.0, 0.0401, 0.002)
@@ -129,4 +171,4 @@ def test_a_wall_between_the_checked_ends_is_found_by_the_finger_thickness_steps(
         # Unmoved and at both ends of the shift the hand comes in freely...
         assert collider.approach_free(ends, GRIPPER, cfg.approach_distance).all()
         # ...so only the steps between can tell the near wall from the far one.
-        assert depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg)[0] == tolerant
+        assert depth_tolerant(grasps, objects, collider, CAMERA_LEVEL, GRIPPER, cfg, 0.04)[0][0] == tolerant

@@ -269,3 +269,26 @@ def test_too_many_given_instances_is_refused_not_allocated():
     with pytest.raises(InputError, match="MB of masks"):
         io.instance_masks_from_png(ids, None, (480, 640), "instances")
     assert len(io.instance_masks_from_png(ids % 5, None, (480, 640), "instances")) == 4
+
+
+def test_detect_reports_the_depth_scale_and_no_table_prior_withholds_it(tmp_path, capsys):
+    """A scene whose camera.json states its table: detect calibrates and says so; with
+    --no-table-prior it plans on the depth as measured; a height with no table at it warns."""
+    import shutil
+
+    scene = tmp_path / "scene"
+    shutil.copytree(FIXTURE, scene)
+    cam = json.loads((FIXTURE / "camera.json").read_text())
+    (scene / "camera.json").write_text(json.dumps(dict(cam, table_height=0.0)))
+    base = ["detect", str(scene)] + [a for s in FAST for a in ("--set", s)]
+    assert main(base + ["--json", str(tmp_path / "on.json")]) == 0
+    on = json.loads((tmp_path / "on.json").read_text())["depth_scale"]
+    assert on["applied"] and on["source"] == "scene" and 0.9 < on["estimate"] < 1.1
+    assert main(base + ["--json", str(tmp_path / "off.json"), "--no-table-prior"]) == 0
+    off = json.loads((tmp_path / "off.json").read_text())
+    assert off["depth_scale"]["source"] == "none" and off["config"]["perception"]["table_prior"] is False
+    capsys.readouterr()
+    assert main(base + ["--json", str(tmp_path / "far.json"), "--set", "perception.table_height=0.15"]) == 0
+    far = json.loads((tmp_path / "far.json").read_text())["depth_scale"]
+    assert far["source"] == "config" and not far["applied"] and far["warning"]
+    assert "no table found near z = 0.15" in capsys.readouterr().err

@@ -12,7 +12,7 @@ LAYERS = [
     ["service", "eval", "graspdata"],
     ["pipeline", "results"],
     ["segmentation", "candidates", "descriptors", "scoring", "screening", "sim", "perception", "vis", "vis3d",
-     "support_plane"],
+     "support_plane", "depth_scale"],
     ["types", "geometry", "config", "io", "gripper", "errors", "parallel", "torch_utils", "formats", "progress"],
 ]
 RANK = {name: i for i, layer in enumerate(LAYERS) for name in layer}

@@ -148,21 +148,6 @@ def test_ransac_finds_a_known_plane_among_outliers():
     assert fit_plane_ransac(line, 0.005, np.random.default_rng(0)) is None   # collinear: no plane
 
 
-def test_known_table_height_undoes_a_depth_scale_error():
-    f = table_frame()
-    scaled = RGBDFrame(f.color, f.depth_m * np.float32(1.03), f.intrinsics, f.T_world_camera, f.instances)
-    box = dict(voxel_size=0.0, workspace_min=[-1.0, -1.0, -0.1])  # keep a table that appears low
-    off = scene_cloud(scaled, PerceptionConfig(**box))
-    assert np.median(off.points[:, 2]) < -0.01  # 3 % deeper: the table appears 1.5 cm low
-    on = scene_cloud(scaled, PerceptionConfig(**box, table_height=0.0))
-    table = on.points[:, 2] < 0.01
-    np.testing.assert_allclose(on.points[table, 2], 0.0, atol=1e-4)
-    np.testing.assert_allclose(on.points[~table, 2], 0.04, atol=2e-4)  # the block is back at 4 cm
-    # No table near the given height: depth is left as measured.
-    far = scene_cloud(scaled, PerceptionConfig(**box, table_height=0.2))
-    np.testing.assert_allclose(far.points, off.points)
-
-
 def test_default_crop_keeps_a_table_seen_low_through_a_depth_scale_error():
     # The benchmark's Gamma noise scales depth by a few per cent: 5 % deeper puts this table
     # 2.5 cm low. The planner checks every hand against that table, so the crop must keep it.

@@ -14,6 +14,7 @@ import pytest
 from mrgpd import io
 from mrgpd.config import load_config, with_values
 from mrgpd.service import MAX_BODY_BYTES, GraspService, make_server
+from mrgpd.types import poses_from_json
 
 FIXTURE = Path(__file__).parent / "fixtures" / "scene_packed"
 
@@ -63,6 +64,29 @@ def test_valid_scene_request(url):
     assert status == 200, doc
     assert doc["frame"] == "camera" and len(doc["grasps"]) >= 3
     assert {"instance_id", "label", "position", "quaternion_xyzw", "width", "score"} <= set(doc["grasps"][0])
+
+
+def test_a_stated_table_height_calibrates_the_depth_unless_withheld(url):
+    """The shipped scene's camera.json with the simulator's table height added: the answer says
+    what was measured; `table_prior: false` withholds it; a bad value is a 422 naming it."""
+    camera = dict(json.loads((FIXTURE / "camera.json").read_text()), table_height=0.0)
+    status, doc = request(url, "/v1/grasps", scene_body(camera=camera))
+    assert status == 200, doc
+    scale = doc["depth_scale"]
+    assert scale["applied"] and scale["source"] == "scene" and scale["table_height"] == 0.0
+    assert 0.9 < scale["estimate"] < 1.1 and scale["inliers"] > 1000 and scale["residual_m"] < 0.005
+    g = doc["grasps"][0]
+    assert {"depth_tolerant", "pregrasp", "approach_distance"} <= set(g)
+    pre, pos = np.array(g["pregrasp"]["position"]), np.array(g["position"])
+    assert np.linalg.norm(pre - pos) == pytest.approx(g["approach_distance"], abs=1e-9)
+    status, off = request(url, "/v1/grasps", scene_body(camera=camera, table_prior=False))
+    assert status == 200 and off["depth_scale"]["source"] == "none" and not off["depth_scale"]["applied"]
+    status, plain = request(url, "/v1/grasps", scene_body())          # no height stated: none used
+    assert status == 200 and plain["depth_scale"]["estimate"] is None
+    for bad, words in (({"table_prior": "no"}, "table_prior"), ({"camera": dict(camera, table_height="low")},
+                                                                   "table_height")):
+        status, doc = request(url, "/v1/grasps", scene_body(**bad))
+        assert status == 422 and words in error_of(doc)
 
 
 @pytest.mark.parametrize("body, status, words", [
@@ -187,8 +211,12 @@ def test_valid_points_request_in_world_and_camera_frames_and_all(url):
     cam = np.array([g["position"] for g in camera["grasps"]])
     assert len(cam) > len(positions)
     in_world = cam @ T[:3, :3].T + T[:3, 3]
-    for p in positions:  # each chosen grasp is among all the candidates, seen from the camera
-        assert np.linalg.norm(in_world - p, axis=1).min() < 1e-6
+    approach = T[:3, :3] @ poses_from_json(camera["grasps"])[:, :3, 2].T                          # (3,N) world
+    for p in positions:  # each chosen grasp is one of the candidates, seen from the camera, backed
+        # off along its approach where the depth-tolerance check needed it (at most the 3 % shift)
+        back = np.einsum("ni,in->n", in_world - p, approach)
+        off_axis = np.linalg.norm(in_world - p - back[:, None] * approach.T, axis=1)
+        assert np.any((off_axis < 1e-6) & (back > -1e-6) & (back < 0.03))
     # A point cloud has no classes: a target is refused.
     status, doc = request(url, "/v1/grasps", {"points": points[:100].tolist(), "target": "mug"})
     assert status == 422 and "target" in error_of(doc)

@@ -221,7 +221,8 @@ def test_every_depth_format_and_intrinsics_file_reads_to_the_same_points(tmp_pat
 def test_camera_json_without_extrinsics_puts_the_table_at_z0():
     T = look_at(np.array([0.05, -0.3, 0.5]), np.zeros(3), up=(0.0, 0.0, 1.0))
     depth = _box_depth(T)
-    T_made = world_frame_from_support(depth, INTR)
+    T_made, support = world_frame_from_support(depth, INTR)
+    assert support.found and np.allclose(support.plane, [0.0, 0.0, 1.0, 0.0], atol=1e-9)   # that fit, in the world
     pts, _ = deproject(depth, INTR)
     true_z = transform_points(T, pts)[:, 2]
     made = transform_points(T_made, pts)
@@ -250,3 +251,27 @@ def test_support_plane_found_on_every_real_frame(shared_file):
         assert s.found, (p.name, s.reason)
         # The frames' world was made by fitting the table (z = 0): the plane found is that table.
         assert s.plane[2] > 0.99 and abs(s.plane[3]) < 0.01, (p.name, s.plane)
+
+
+def test_a_world_made_from_the_support_plane_keeps_that_plane_for_planning(tmp_path):
+    """One support plane per frame: where the world frame is made from the plane (no
+    T_world_camera), the planner's plane is that same fit (z = 0 exactly), not a second one."""
+    import shutil
+
+    from mrgpd.config import load_config
+    from mrgpd.pipeline import GraspPipeline
+    from mrgpd.support_plane import frame_in_world
+
+    fixture = Path(__file__).parent / "fixtures" / "scene_packed"
+    scene = tmp_path / "scene"
+    shutil.copytree(fixture, scene)
+    cam = json.loads((fixture / "camera.json").read_text())
+    (scene / "camera.json").write_text(json.dumps({k: v for k, v in cam.items() if k != "T_world_camera"}))
+    frame = frame_in_world(io.read_scene(scene))
+    made = frame.world_support
+    assert made.found and np.allclose(made.plane, [0.0, 0.0, 1.0, 0.0], atol=1e-12)
+    cfg = load_config(None, ["segmentation.kind=oracle", "scoring.kind=antipodal", "candidates.num_samples=120",
+                             "runtime.threads=1"])
+    result = GraspPipeline(cfg).run(frame)
+    assert result.support is made and len(result.grasps) >= 3
+    assert result.depth_scale.source == "none"        # its world is its plane: nothing to calibrate against

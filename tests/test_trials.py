@@ -54,17 +54,17 @@ def check_rates_are_the_counts(summary, attempts):
 
 
 def test_two_rounds_same_attempts_with_one_and_two_worker_processes(tmp_path):
-    """Seed 11, one object per round: round 0 slips once, then succeeds; round 1 succeeds (3
-    attempts, 2 successes).
+    """Seed 11, one object per round: each round succeeds at its first attempt (2 attempts, 2
+    successes; before the scale-robust choice round 0 slipped once first).
     The two-worker run goes through the process pool (spawned workers, each its own pipeline)."""
     one, a1 = run_trials(tmp_path, "w1", objects=1, seed=11, workers=1)
     two, a2 = run_trials(tmp_path, "w2", objects=1, seed=11, workers=2)
-    assert [r["round"] for r in a1] == [0, 0, 1]
-    assert [r["reason"] for r in a1] == ["slipped", "success", "success"]
+    assert [r["round"] for r in a1] == [0, 1]
+    assert [r["reason"] for r in a1] == ["success", "success"]
     assert without_timing(a1) == without_timing(a2)
     assert {k: v for k, v in one.items() if not measured(k)} == {k: v for k, v in two.items() if not measured(k)}
     check_rates_are_the_counts(one, a1)
-    assert one["success_rate"] == pytest.approx(2 / 3) and one["declutter_rate"] == 1.0
+    assert one["success_rate"] == 1.0 and one["declutter_rate"] == 1.0
     check_the_records_and_the_report(one, a1, tmp_path / "w1.json")
 
 

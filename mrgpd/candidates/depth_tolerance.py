@@ -1,23 +1,26 @@
-"""Which grasps survive the depth camera's range error.
+"""Which grasps survive the depth camera's range scale error, executed as planned.
 
-A depth camera's range error is largely one scale over the whole image (the benchmark's
-"gamma" noise draws one factor per view, standard deviation about 3 %): every point lies
-along its viewing ray at (s - 1) times its range from where it was seen. Seen from the
-hand, the true scene is then shifted along the line of sight through the grasp by up to
-`fraction` x range either way (about 1.8 cm at 0.6 m for 3 %).
+A depth camera's range error is largely one scale over the whole image (mrgpd.depth_scale's
+model; the benchmark's "gamma" noise draws one factor per view, sd about 3 %): the true
+scene is the observed one scaled about the camera centre c by some g in [1 - d, 1 + d].
+Seen from a hand at position p, that is (to first order: the scene's own growth by g over
+the hand's 10 cm is under 3 mm at d = 3 %) the hand moved to c + g (p - c), a shift of
+(g - 1)(p - c) along the line of sight through the grasp: about 1.8 cm either way at 0.6 m
+for 3 %, along the approach as well as across it.
 
-The part of that shift along the approach is taken up by the executor's guarded approach
-(it stops at the first contact and aims past the planned pose). The part across the
-approach moves the object sideways in the hand: along the finger height (2 cm on the
-Panda) it leaves the fingers on an edge, and along the closing direction a finger may
-come down on the object. So a grasp is *tolerant* when, with the hand shifted by that
-sideways part by any amount up to it either way, (1) the open hand still comes in along its approach without
-touching the observed scene or the table, and (2) its closing region, fully open, still
-holds `min_points_closing` points of its target.
+A motion planner moves the hand to the pose exactly, with no contact to stop it. So a grasp
+is *tolerant* when, for every scale in [1 - d, 1 + d] (in steps no longer than a finger's
+thickness, so no obstacle thinner than a finger lies unseen between two checked positions),
+(1) the open hand comes in along its approach and reaches the pose without touching the
+observed scene or the table, and (2) its closing region, fully open, still holds
+`min_points_closing` points of its target. The hand search pushes each hand forward to the
+first contact, so a scene that is nearer than measured would meet the palm or the fingertips:
+where the pose itself fails, it is backed off along its approach by half and then all of the
+largest shift's part along the approach, and the first back-off that passes is the grasp
+given (`backoff`).
 
 The check is for the few best-scored candidates of each target (`tolerant_among_best`),
-batched over all of them: shifted copies of each, in steps no longer than a finger's
-thickness out to the full error either way, through the FCL collider.
+batched over all of them through the FCL collider.
 """
 from __future__ import annotations
 
@@ -28,18 +31,22 @@ from ..config import CandidatesConfig
 from ..gripper import GripperGeometry
 from ..parallel import map_in_threads, split_ranges
 from ..types import GraspSet, ObjectCloud
-from .collision import SceneCollider
+from .collision import SceneCollider, boxes_below_plane
 from .local_frame import ball_pairs_unordered
 
 
-def sideways_view_shift(poses: np.ndarray, viewpoint: np.ndarray, fraction: float) -> np.ndarray:
-    """(N,3) the part across each grasp's approach of `fraction` x range along the line of
-    sight from `viewpoint` (3,) to the grasp centre; poses (N,4,4), all in one frame, metres."""
+def range_scale_offsets(poses: np.ndarray, viewpoint: np.ndarray, fraction: float, step: float) -> np.ndarray:
+    """(K,N,3) the shifts (g - 1)(p - c) of each grasp centre p (poses (N,4,4)) for range scales g
+    about `viewpoint` c (3,) from 1 - `fraction` to 1 + `fraction`, g = 1 included, each grasp's
+    in steps no longer than `step` metres (the shorter lists padded with their last, full shift,
+    so that a verdict does not depend on the batch it came in). All in one frame, metres."""
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
-    ray = poses[:, :3, 3] - np.asarray(viewpoint, dtype=np.float64).reshape(1, 3)   # range x unit ray
-    approach = poses[:, :3, 2]
-    along = np.einsum("ij,ij->i", ray, approach)[:, None] * approach
-    return fraction * (ray - along)
+    shift = fraction * (poses[:, :3, 3] - np.asarray(viewpoint, dtype=np.float64).reshape(1, 3))
+    steps = np.maximum(1, np.ceil(np.linalg.norm(shift, axis=1) / step)).astype(np.int64)
+    k = np.arange(1, int(steps.max()) + 1)[:, None]
+    factors = np.minimum(k, steps[None]) / steps[None]                                     # (S,N) in (0, 1]
+    factors = np.concatenate([np.zeros((1, len(poses))), factors, -factors])
+    return factors[:, :, None] * shift[None]
 
 
 def closing_region_counts(poses: np.ndarray, points: np.ndarray, gripper: GripperGeometry,
@@ -68,59 +75,70 @@ def closing_region_counts(poses: np.ndarray, points: np.ndarray, gripper: Grippe
     return counts
 
 
-def depth_tolerant(grasps: GraspSet, objects: list[ObjectCloud], collider: SceneCollider, viewpoint: np.ndarray,
-                   gripper: GripperGeometry, cfg: CandidatesConfig) -> np.ndarray:
-    """(N,) True where each grasp passes both tests of the module docstring at every range error
-    up to cfg.depth_tolerance either way, its target being the object cloud with its instance id
-    (a grasp whose target is not among `objects` is not tolerant). All inputs in one frame
-    (metres); viewpoint: (3,) the camera position.
+BACKOFF_LEVELS = 2   # back-offs tried after the pose itself: half and all of the shift along the approach
 
-    The shifts are checked in steps of at most a finger's thickness, so that no obstacle
-    thinner than a finger lies between two checked positions unseen."""
+
+def depth_tolerant(grasps: GraspSet, objects: list[ObjectCloud], collider: SceneCollider, viewpoint: np.ndarray,
+                   gripper: GripperGeometry, cfg: CandidatesConfig, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """((N,) bool, (N,) m): whether each grasp, at its pose or backed off along its approach,
+    passes both tests of the module docstring at every range scale in [1 - fraction, 1 + fraction]
+    about `viewpoint` (3,), its target being the object cloud with its instance id (a grasp whose
+    target is not among `objects` is not tolerant); and the back-off (m) that passed (0 where none
+    did). All inputs in one frame, metres."""
     n = len(grasps)
+    tolerant, backoff = np.zeros(n, bool), np.zeros(n)
     if n == 0:
-        return np.zeros(0, bool)
-    shift = sideways_view_shift(grasps.poses, viewpoint, cfg.depth_tolerance)
-    # Each grasp's own steps (so that its verdict does not depend on the batch it came in),
-    # the shorter lists padded with their last, full shift.
-    steps = np.maximum(1, np.ceil(np.linalg.norm(shift, axis=1) / gripper.finger_thickness)).astype(np.int64)
-    k = np.arange(1, int(steps.max()) + 1)[:, None]
-    factors = np.minimum(k, steps[None]) / steps[None]                                     # (S,N) in (0, 1]
-    offsets = np.concatenate([factors, -factors])[:, :, None] * shift[None]                # (K,N,3), K = 2S
+        return tolerant, backoff
+    poses = np.asarray(grasps.poses, dtype=np.float64)
+    offsets = range_scale_offsets(poses, viewpoint, fraction, gripper.finger_thickness)  # (K,N,3)
     K = len(offsets)
-    held = np.zeros(n, bool)
-    for obj in objects:
-        rows = np.flatnonzero(grasps.instance_ids == obj.instance_id)
-        if len(rows) == 0 or len(obj.points) == 0:
-            continue
-        counts = closing_region_counts(grasps.poses[rows], np.asarray(obj.points, np.float64), gripper,
-                                       offsets[:, rows])
-        held[rows] = (counts >= cfg.min_points_closing).all(axis=0)
-    # The collision check, the costly part, only for the grasps that still hold their target.
-    rows = np.flatnonzero(held)
-    if len(rows):
-        shifted = np.tile(grasps.poses[rows], (K, 1, 1))                                   # copy k at rows k*R..
-        shifted[:, :3, 3] += offsets[:, rows].reshape(-1, 3)
-        free = collider.approach_free(shifted, gripper, cfg.approach_distance).reshape(K, len(rows))
-        held[rows] = free.all(axis=0)
-    return held
+    # The largest shift's part along the approach (towards the palm when the scene is nearer).
+    along = np.abs(np.einsum("knj,nj->kn", offsets, poses[:, :3, 2])).max(axis=0)
+    points = {o.instance_id: np.asarray(o.points, np.float64) for o in objects if len(o.points)}
+    for level in range(BACKOFF_LEVELS + 1):
+        rows = np.flatnonzero(~tolerant & np.isin(grasps.instance_ids, list(points)))
+        if level > 0:
+            rows = rows[along[rows] > 0]
+        if len(rows) == 0:
+            break
+        b = along[rows] * level / BACKOFF_LEVELS
+        moved = poses[rows].copy()
+        moved[:, :3, 3] -= b[:, None] * moved[:, :3, 2]
+        held = np.zeros(len(rows), bool)
+        for iid, pts in points.items():
+            sel = np.flatnonzero(grasps.instance_ids[rows] == iid)
+            if len(sel):
+                counts = closing_region_counts(moved[sel], pts, gripper, offsets[:, rows[sel]])
+                held[sel] = (counts >= cfg.min_points_closing).all(axis=0)
+        # The collision check, the costly part, only for the grasps that still hold their target.
+        sel = np.flatnonzero(held)
+        if len(sel):
+            shifted = np.tile(moved[sel], (K, 1, 1))                                       # copy k at rows k*R..
+            shifted[:, :3, 3] += offsets[:, rows[sel]].reshape(-1, 3)
+            free = collider.approach_free(shifted, gripper, cfg.approach_distance).reshape(K, len(sel))
+            held[sel] = free.all(axis=0)
+        tolerant[rows[held]] = True
+        backoff[rows[held]] = b[held]
+    return tolerant, backoff
 
 
 def tolerant_among_best(grasps: GraspSet, objects: list[ObjectCloud], collider: SceneCollider,
                         viewpoint: np.ndarray | None, gripper: GripperGeometry, cfg: CandidatesConfig,
-                        threads: int = 1) -> np.ndarray:
-    """(N,) True for depth-tolerant grasps among each target's cfg.depth_tolerance_top_k
+                        fraction: float | None = None, threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """((N,) bool, (N,) m): depth-tolerant grasps among each target's cfg.depth_tolerance_top_k
     best-scored ones, such that the best-scored tolerant grasp of every target that has one is
-    marked; all False when cfg.depth_tolerance is 0 or there is no viewpoint.
+    marked, and each one's back-off along its approach; all False when the range scale error
+    `fraction` (default cfg.depth_tolerance) is 0 or there is no viewpoint.
 
     A target's grasps are checked best first in widening rank blocks (4, 12, top_k), stopping
     at the first block that holds a tolerant one: the grasp chosen is the one a check of all
     top_k would choose, at a fraction of its cost. Grasps left unchecked are False. `threads`
     parts of a block are checked side by side (each verdict depends on its grasp alone)."""
     n = len(grasps)
-    out = np.zeros(n, bool)
-    if n == 0 or cfg.depth_tolerance <= 0.0 or viewpoint is None:
-        return out
+    out, backoff = np.zeros(n, bool), np.zeros(n)
+    fraction = cfg.depth_tolerance if fraction is None else fraction
+    if n == 0 or fraction <= 0.0 or viewpoint is None:
+        return out, backoff
     order = np.lexsort((-grasps.scores, grasps.instance_ids))   # by target, best first within each
     ids_sorted = grasps.instance_ids[order]
     first = np.r_[0, np.flatnonzero(np.diff(ids_sorted)) + 1]
@@ -134,10 +152,42 @@ def tolerant_among_best(grasps: GraspSet, objects: list[ObjectCloud], collider: 
             rows = order[block]
             parts = split_ranges(len(rows), threads, min_part=8)
             verdicts = map_in_threads(lambda j: depth_tolerant(grasps[rows[parts[j][0]:parts[j][1]]], objects, collider,
-                                                               viewpoint, gripper, cfg), len(parts), threads)
-            out[rows] = np.concatenate(verdicts)
+                                                               viewpoint, gripper, cfg, fraction), len(parts), threads)
+            out[rows] = np.concatenate([v[0] for v in verdicts])
+            backoff[rows] = np.concatenate([v[1] for v in verdicts])
             found = np.zeros(len(first), bool)
             found[target_of[block][out[rows]]] = True
             open_target &= ~found
         lo = hi
-    return out
+    return out, backoff
+
+
+def clear_of_table(grasps: GraspSet, table_plane: np.ndarray | None, viewpoint: np.ndarray | None,
+                   gripper: GripperGeometry, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """((N,) bool, (N,) m): whether each grasp's open hand, at its pose or backed off along its
+    approach (as `depth_tolerant` backs off), stays above `table_plane` (4,) at every range scale
+    in [1 - fraction, 1 + fraction] about `viewpoint`; and the back-off that does. The table part
+    of the tolerance test alone, a half-space test cheap enough for every candidate: the fallback
+    for a target none of whose best grasps is tolerant, so that no hand given goes into the table.
+    All True (no back-off) without a plane, a viewpoint or a fraction."""
+    n = len(grasps)
+    clear, backoff = np.zeros(n, bool), np.zeros(n)
+    if n == 0 or table_plane is None or viewpoint is None or fraction <= 0.0:
+        return np.ones(n, bool), backoff
+    poses = np.asarray(grasps.poses, dtype=np.float64)
+    offsets = range_scale_offsets(poses, viewpoint, fraction, gripper.finger_thickness)   # (K,N,3)
+    along = np.abs(np.einsum("knj,nj->kn", offsets, poses[:, :3, 2])).max(axis=0)
+    for level in range(BACKOFF_LEVELS + 1):
+        rows = np.flatnonzero(~clear)
+        if len(rows) == 0:
+            break
+        b = along[rows] * level / BACKOFF_LEVELS
+        moved = poses[rows].copy()
+        moved[:, :3, 3] -= b[:, None] * moved[:, :3, 2]
+        shifted = moved[None].repeat(len(offsets), axis=0)
+        shifted[:, :, :3, 3] += offsets[:, rows]
+        below = boxes_below_plane(shifted.reshape(-1, 4, 4), gripper, table_plane).reshape(len(offsets), len(rows))
+        ok = ~below.any(axis=0)
+        clear[rows[ok]] = True
+        backoff[rows[ok]] = b[ok]
+    return clear, backoff

@@ -14,10 +14,13 @@ from ..gripper import GripperGeometry
 
 
 def add_pipeline_arguments(p) -> None:
-    """--segmenter and --no-screening: the stage choices detect, evaluate, sim-trials and demo share."""
+    """--segmenter, --no-screening, --no-table-prior: the stage choices detect, evaluate, sim-trials and demo share."""
     p.add_argument("--segmenter", choices=("maskrcnn", "oracle", "geometric"), default=None,
                    help="segmentation.kind for this run (default from the config: maskrcnn)")
     p.add_argument("--no-screening", action="store_true", help="assign grasps to the nearest object instead")
+    p.add_argument("--no-table-prior", action="store_true",
+                   help="withhold a stated table height (camera.json's, the simulator's, perception.table_height): "
+                        "depth is taken as measured, not calibrated against the table (perception.table_prior=false)")
     p.add_argument("--workspace", default=None, metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
                    help="world-frame box (m) grasp targets must lie in; points outside stay obstacles "
                         "(perception.workspace)")
@@ -50,12 +53,14 @@ def apply_gripper_argument(args, cfg: Config) -> Config:
 
 
 def apply_pipeline_arguments(args, cfg: Config) -> Config:
-    """`cfg` with --segmenter, --no-screening, --gripper and --workspace applied."""
+    """`cfg` with --segmenter, --no-screening, --no-table-prior, --gripper and --workspace applied."""
     values: dict = {}
     if args.segmenter:
         values["segmentation.kind"] = args.segmenter
     if args.no_screening:
         values["screening.enabled"] = False
+    if getattr(args, "no_table_prior", False):
+        values["perception.table_prior"] = False
     cfg = apply_gripper_argument(args, cfg)
     if getattr(args, "workspace", None):
         values["perception.workspace"] = parse_workspace(args.workspace, "--workspace")

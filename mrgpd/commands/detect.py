@@ -102,9 +102,9 @@ def run(args, cfg) -> int:
         pipeline = GraspPipeline(cfg)
         result = pipeline.run(frame, target, masks=masks_in, exclude=exclude)
         T_world_camera = frame.T_world_camera
-    warning = None if result.support is None else result.support.warning()
-    if warning:
-        print(f"{path}: {warning}", file=sys.stderr)
+    for warning in (None if result.support is None else result.support.warning(), result.depth_scale.warning):
+        if warning:
+            print(f"{path}: {warning}", file=sys.stderr)
     doc = output_document(result, T_world_camera, frame_out, args.all, args.out_format, pose, pipeline.gripper, cfg)
     if args.out_format == "graspnet":
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -250,7 +250,8 @@ def _grasp_scene(path, frame, cfg: Config, pipeline, tally: _Tally, vis_dir) -> 
            "grasps": len(result.grasps),
            "ground_truth": (["meshes"] if frame.objects else []) + (["instances"] if frame.instances is not None
                                                                     else []) or ["observation"],
-           "support_plane": None if result.support is None else result.support.to_json()}
+           "support_plane": None if result.support is None else result.support.to_json(),
+           "depth_scale": result.depth_scale.to_json()}
     tally.truth_kinds["meshes" if frame.objects else "instances" if frame.instances is not None
                       else "observation_only"] += 1
     if frame.instances is not None:

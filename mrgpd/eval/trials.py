@@ -113,7 +113,8 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
             rec = {"round": round_index, "seed": seed, "attempt": k, "objects_placed": num_placed,
                    "objects_left": len(world.objects()), "planning_time_s": planning_time,
                    "stage_times_s": {k_: round(float(v), 4) for k_, v in result.timing_s.items()},
-                   "depth_noise_scale": world.last_depth_scale}
+                   "depth_noise_scale": world.last_depth_scale,
+                   "depth_scale": None if result.result is None else result.result.depth_scale.to_json()}
             if len(grasps) == 0:
                 rec.update(success=False, reason="no_grasp", instance_id=0, label="", score=None, width=None,
                            labels_left=sorted(o.label for o in world.objects()),

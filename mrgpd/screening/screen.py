@@ -156,18 +156,22 @@ def select_best_per_target(grasps: GraspSet, keep: np.ndarray | None = None,
                            prefer: np.ndarray | None = None) -> tuple[GraspSet, np.ndarray]:
     """The best kept grasp of each instance id, best first, and whether each was a preferred one.
 
-    keep: (N,) bool, the grasps that may be chosen (None: all). prefer: (N,) bool, grasps chosen
-    before any other of their target and, across targets, ranked first (the depth-tolerant ones;
-    None: none); then by score. Returns (GraspSet, (T,) bool)."""
+    keep: (N,) bool, the grasps that may be chosen (None: all). prefer: (N,) bool or int, grasps
+    chosen before any other of their target and, across targets, ranked first (the depth-tolerant
+    ones; an int ranks tiers, higher first; None: none); then by score. Returns (GraspSet, (T,)
+    prefer of each, as given)."""
     n = len(grasps)
-    prefer = np.zeros(n, bool) if prefer is None else np.asarray(prefer, bool)
+    prefer = np.zeros(n, bool) if prefer is None else np.asarray(prefer)
+    if prefer.dtype != bool:
+        prefer = prefer.astype(np.int64)
     if keep is not None:
         keep = np.asarray(keep, bool)
         grasps, prefer = grasps[keep], prefer[keep]
     if len(grasps) == 0:
-        return grasps, np.zeros(0, bool)
-    order = np.lexsort((-grasps.scores, ~prefer))
+        return grasps, np.zeros(0, prefer.dtype)
+    rank = -prefer.astype(np.int64)
+    order = np.lexsort((-grasps.scores, rank))
     _, first = np.unique(grasps.instance_ids[order], return_index=True)
     best = order[first]
-    best = best[np.lexsort((-grasps.scores[best], ~prefer[best]))]
+    best = best[np.lexsort((-grasps.scores[best], rank[best]))]
     return grasps[best], prefer[best]

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..candidates.collision import SceneCollider
-from ..candidates.depth_tolerance import tolerant_among_best
+from ..candidates.depth_tolerance import clear_of_table, tolerant_among_best
 from ..config import CandidatesConfig, ScreeningConfig
 from ..gripper import GripperGeometry
 from ..types import GraspSet, InstanceMasks, ObjectCloud
@@ -33,9 +33,21 @@ class GraspSelector:
         return assign_nearest_object(grasps, objects)  # the ablation, and clouds without masks
 
     def select(self, scored: GraspSet, objects: list[ObjectCloud], collider: SceneCollider,
-               viewpoint: np.ndarray | None) -> tuple[GraspSet, np.ndarray]:
+               viewpoint: np.ndarray | None, fraction: float | None = None) -> tuple[GraspSet, np.ndarray]:
         """(best grasp per target, best first; (T,) bool: depth-tolerant) from scored candidates.
-        `viewpoint`: where range errors run along (None: no depth-tolerance check)."""
-        tolerant = tolerant_among_best(scored, objects, collider, viewpoint, self.gripper, self.candidates,
-                                       threads=self.threads)
-        return select_best_per_target(scored, prefer=tolerant)
+        `viewpoint`: where range errors run along (None: no depth-tolerance check); `fraction`:
+        the range scale error checked either way (default candidates.depth_tolerance). Each target's
+        grasp is its best tolerant one, else its best one whose hand clears the table at every
+        scale checked, else its best; given at the pose that passed (backed off along its approach
+        where it had to be)."""
+        fraction = self.candidates.depth_tolerance if fraction is None else fraction
+        tolerant, backoff = tolerant_among_best(scored, objects, collider, viewpoint, self.gripper, self.candidates,
+                                                fraction, threads=self.threads)
+        clear, clear_backoff = clear_of_table(scored, collider.table_plane, viewpoint, self.gripper, fraction)
+        backoff = np.where(tolerant, backoff, np.where(clear, clear_backoff, 0.0))
+        if np.any(backoff > 0):
+            poses = scored.poses.copy()
+            poses[:, :3, 3] -= backoff[:, None] * poses[:, :3, 2]
+            scored = GraspSet(poses, scored.widths, scored.scores, scored.instance_ids, scored.frame)
+        best, tier = select_best_per_target(scored, prefer=np.where(tolerant, 2, clear.astype(np.int64)))
+        return best, tier == 2

@@ -29,7 +29,8 @@ def render_scene(world: World, seed: int, index: int, scene_type: str, num_objec
     """Scene `index` of a recording with base `seed`, rendered on `world` (reset with the scene's own
     seed, so the frame does not depend on what the world held before). With a `randomizer`
     (mrgpd.sim.randomize.SceneRandomizer), dressed and rendered with random looks and camera.
-    Returns (RGBDFrame, what sim.json records beyond the scene's settings: {} or the draws)."""
+    Returns (RGBDFrame, what sim.json records beyond the scene's settings: the view's drawn depth
+    scale (camera.noise gamma; 1.0 otherwise) and any randomised draws)."""
     s = scene_seed(seed, index)
     world.rng = np.random.default_rng(s)
     if randomizer is not None and randomizer.r.arrangement == "mixed":
@@ -37,9 +38,10 @@ def render_scene(world: World, seed: int, index: int, scene_type: str, num_objec
     else:
         world.reset_scene(scene_type, num_objects, split)
     if randomizer is None:
-        return world.render(), {}
+        frame = world.render()
+        return frame, {"depth_noise_scale": world.last_depth_scale}
     frame, drawn = randomizer.render(world, s)
-    return frame, {"render": drawn, "arrangement": randomizer.r.arrangement}
+    return frame, {"render": drawn, "arrangement": randomizer.r.arrangement, "depth_noise_scale": world.last_depth_scale}
 
 
 def _finished_scene(path: Path, settings: dict) -> bool:

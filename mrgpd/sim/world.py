@@ -36,6 +36,7 @@ _TABLE_THICK = 0.02
 # GIGA's table top lies at z = finger_depth = 0.05 in its workspace frame (src/vgn/simulation.py,
 # ClutterRemovalSim.reset: table_height = gripper.finger_depth); ours is at z = 0.
 _GIGA_TABLE_HEIGHT = 0.05
+TABLE_TOP_Z = 0.0      # m, world z of our table top (every scene, every protocol)
 AZIMUTH_DRAWS = ("attempt", "round", "fixed")
 
 
@@ -389,9 +390,10 @@ class World:
         self.last_depth_scale = 1.0
         if noise:
             depth, self.last_depth_scale = apply_depth_noise(depth, self.cfg.camera, self.rng)
+        # The simulator knows its table (top at z = 0) and states it, as a calibrated cell would.
         return RGBDFrame(color=color, depth_m=depth, intrinsics=self.camera.intrinsics,
                          T_world_camera=np.asarray(T_world_camera, dtype=np.float64), instances=instances,
-                         objects=self.objects())
+                         objects=self.objects(), table_height=TABLE_TOP_Z)
 
     # ---- grasps -------------------------------------------------------------------
     def execute_grasp(self, T_world_grasp: np.ndarray, width: float) -> Outcome:
