@@ -107,7 +107,8 @@ def _read_image(path: Path, flags: int, max_pixels: int | None = None) -> np.nda
     return img
 
 
-def _read_json(path: Path, limit: int = MAX_JSON_BYTES):
+def read_json(path: Path, limit: int = MAX_JSON_BYTES):
+    """A JSON file's content, read size-bounded; InputError naming the file when it is not JSON."""
     data = read_bytes_limited(path, limit, "JSON file")
     try:
         return json.loads(data)
@@ -322,7 +323,7 @@ def read_rgbd_files(color: str | Path, depth: str | Path, intrinsics: str | Path
     file (`parse_intrinsics`), without a scene folder. `depth_scale`: units per metre of a
     16-bit depth, overriding the intrinsics file's."""
     color, depth, intrinsics = Path(color), Path(depth), Path(intrinsics)
-    camera = parse_intrinsics(_read_json(intrinsics), str(intrinsics), depth_scale)
+    camera = parse_intrinsics(read_json(intrinsics), str(intrinsics), depth_scale)
     bgr = _read_image(color, cv2.IMREAD_UNCHANGED, max_pixels)
     depth_raw = read_depth_file(depth, max_pixels)
     names = {"color": str(color), "depth": str(depth), "camera": str(intrinsics), "instances": "", "scene": str(color)}
@@ -441,11 +442,11 @@ def read_scene(path: str | Path, max_pixels: int | None = None) -> RGBDFrame:
         raise InputError(f"{root}: expected a scene folder (color.png, depth.png, camera.json)")
     cam_path, color_path, depth_path = root / "camera.json", root / "color.png", scene_depth_path(root)
     inst_path, obj_path = root / "instances.png", root / "objects.json"
-    camera = _read_json(cam_path)
+    camera = read_json(cam_path)
     bgr = _read_image(color_path, cv2.IMREAD_UNCHANGED, max_pixels)
     depth_raw = read_depth_file(depth_path, max_pixels)
     instances = _read_image(inst_path, cv2.IMREAD_UNCHANGED, max_pixels) if inst_path.exists() else None
-    objects = parse_objects(_read_json(obj_path), str(obj_path)) if obj_path.exists() else []
+    objects = parse_objects(read_json(obj_path), str(obj_path)) if obj_path.exists() else []
     names = {"color": str(color_path), "depth": str(depth_path), "camera": str(cam_path),
              "instances": str(inst_path), "scene": str(root)}
     return build_frame(bgr, depth_raw, camera, names, instances, objects, name=root.name)
@@ -562,7 +563,7 @@ def read_instance_masks(path: str | Path, labels_path: str | Path | None, shape:
     """`detect --masks-in instances.png [--labels labels.json]`: another segmenter's masks."""
     p = Path(path)
     ids = _read_image(p, cv2.IMREAD_UNCHANGED)
-    labels = parse_labels(_read_json(Path(labels_path)), str(labels_path)) if labels_path else None
+    labels = parse_labels(read_json(Path(labels_path)), str(labels_path)) if labels_path else None
     return instance_masks_from_png(ids, labels, shape, str(p))
 
 

@@ -142,3 +142,31 @@ def test_evaluate_segmentation_only(tmp_path):
     assert main(["evaluate", str(FIXTURE.parent), str(FIXTURE), "--json", str(out), "--segmentation-only",
                  "--set", "segmentation.kind=oracle"]) == 0
     assert json.loads(out.read_text())["scenes"] == 2
+
+
+def test_hand_contacts_say_what_the_open_hand_goes_into_and_how_deep():
+    """Known geometry: a 2 cm cube of instance 7 at the origin on the table. A top-down hand 5 mm
+    too low reaches into the table by 5 mm; one whose left finger is centred on the cube's
+    face goes into the cube (a finger's depth saturates at half its 1 cm thickness plus the point
+    radius, 6.5 mm); one well above touches nothing."""
+    from mrgpd.config import Config
+    from mrgpd.eval.ground_truth import TABLE_PLANE_WORLD, GraspJudge
+    from mrgpd.geometry import make_transform
+    from mrgpd.gripper import GripperGeometry
+
+    g = np.arange(-0.01, 0.0101, 0.002)
+    cube = np.stack(np.meshgrid(g, g, g + 0.01, indexing="ij"), -1).reshape(-1, 3)
+    gripper = GripperGeometry.load("panda")
+    judge = GraspJudge(cube, np.tile([0.0, 0.0, 1.0], (len(cube), 1)), gripper, Config(), TABLE_PLANE_WORLD,
+                       instance_ids=np.full(len(cube), 7))
+    down = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])     # approach -z, closing y
+    low = make_transform(down, [0.0, 0.2, gripper.finger_depth / 2 - 0.005])  # fingertips 5 mm under z = 0
+    offset = gripper.max_width / 2 + gripper.finger_thickness / 2             # a finger's centre, along y
+    into = make_transform(down, [0.0, offset, 0.03])
+    above = make_transform(down, [0.0, 0.0, 0.2])
+    table, cube_hit, free = judge.hand_contacts(np.stack([low, into, above]))
+    assert table["table"] == pytest.approx(0.005, abs=1e-9) and table["points"] == {}
+    assert set(cube_hit["points"]) == {7} and cube_hit["table"] == 0.0
+    assert cube_hit["points"][7] == pytest.approx(gripper.finger_thickness / 2 + judge.collider.point_radius, abs=2e-3)
+    assert free == {"table": 0.0, "points": {}, "index": free["index"]} and len(free["index"]) == 0
+    assert list(judge.collision_free(np.stack([low, into, above]))) == [False, False, True]

@@ -276,7 +276,7 @@ def test_oversized_json_is_refused_unread(tmp_path):
     with open(p, "wb") as f:
         f.truncate(io.MAX_JSON_BYTES + 1)  # sparse: no disk used
     with pytest.raises(InputError, match="over the .*-byte limit"):
-        io._read_json(p)
+        io.read_json(p)
 
 
 def test_deeply_nested_objects_json(tmp_path, capsys):

@@ -13,7 +13,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..candidates.antipodal import AntipodalResult, antipodal_test
-from ..candidates.collision import SceneCollider
+from ..candidates.collision import SceneCollider, hand_boxes, lowest_box_heights
 from ..config import Config
 from ..errors import InputError
 from ..gripper import GripperGeometry
@@ -90,14 +90,16 @@ class GraspJudge:
     """
 
     def __init__(self, points: np.ndarray, normals: np.ndarray, gripper: GripperGeometry, cfg: Config,
-                 table_plane: np.ndarray | None = None, workers: int = 1) -> None:
+                 table_plane: np.ndarray | None = None, workers: int = 1,
+                 instance_ids: np.ndarray | None = None) -> None:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+        ids = np.zeros(len(points), np.int64) if instance_ids is None else np.asarray(instance_ids, np.int64)
         if table_plane is not None:
             table_plane = np.asarray(table_plane, dtype=np.float64).reshape(4)
             keep = points @ table_plane[:3] + table_plane[3] > TRUE_TABLE_DISTANCE
-            points, normals = points[keep], normals[keep]
-        self.points, self.normals, self.table_plane = points, normals, table_plane
+            points, normals, ids = points[keep], normals[keep], ids[keep]
+        self.points, self.normals, self.table_plane, self.instance_ids = points, normals, table_plane, ids
         self.gripper, self.cfg, self.workers = gripper, cfg, workers
         self.tree = cKDTree(points) if len(points) else None
         self.collider = SceneCollider(points, table_plane, cfg.candidates.point_radius, TRUE_TABLE_DISTANCE)
@@ -108,7 +110,8 @@ class GraspJudge:
         """The judge of a scene's `SurfaceSamples` (world frame): its objects' surfaces, and the
         table as the plane (default z = 0) rather than its grid of samples."""
         objects = truth.instance_ids > 0
-        return cls(truth.points[objects], truth.normals[objects], gripper, cfg, table_plane, workers)
+        return cls(truth.points[objects], truth.normals[objects], gripper, cfg, table_plane, workers,
+                   truth.instance_ids[objects])
 
     @staticmethod
     def _poses(grasps) -> np.ndarray:
@@ -121,6 +124,35 @@ class GraspJudge:
         if len(poses) == 0:
             return np.zeros(0, bool)
         return self.collider.collision_free(poses, self.gripper)
+
+    def hand_contacts(self, grasps) -> list[dict]:
+        """What the fully open hand at each grasp (a few: it loops over them) goes into: per grasp
+        {"table": m below the table plane of its lowest box (0 if none), "points": {instance id:
+        deepest penetration (m) of that instance's surface samples, each a ball of point_radius,
+        into a box}, "index": (K,) the samples that touch}."""
+        poses = self._poses(grasps)
+        out = []
+        if len(poses) == 0:
+            return out
+        centres, half = hand_boxes(poses, self.gripper)
+        r = self.collider.point_radius
+        low = (lowest_box_heights(poses, self.gripper, self.table_plane) if self.table_plane is not None
+               else np.zeros((len(poses), 3)))
+        for n in range(len(poses)):
+            depth = np.zeros(len(self.points))
+            for b in range(3):
+                idx = np.asarray(self.tree.query_ball_point(centres[n, b], float(np.linalg.norm(half[b])) + r)
+                                 if self.tree is not None else [], dtype=np.int64)
+                if len(idx) == 0:
+                    continue
+                local = np.abs((self.points[idx] - centres[n, b]) @ poses[n, :3, :3])
+                pen = np.min(half[b] + r - local, axis=1)            # > 0: the ball reaches into the box
+                depth[idx] = np.maximum(depth[idx], pen)
+            touch = np.flatnonzero(depth > 0)
+            per_instance = {int(i): float(depth[touch][self.instance_ids[touch] == i].max())
+                            for i in np.unique(self.instance_ids[touch])}
+            out.append({"table": float(max(0.0, -low[n].min())), "points": per_instance, "index": touch})
+        return out
 
     def antipodal_test(self, grasps, friction_deg: float | None = None) -> AntipodalResult:
         """GPD's antipodal test on the true surfaces (friction cone default cfg.candidates.friction_deg)."""

@@ -22,6 +22,7 @@ classes). Each scene says which ground truth it had; nothing is counted that it 
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -31,7 +32,7 @@ from ..candidates.antipodal import antipodal_test
 from ..candidates.collision import SceneCollider, boxes_below_plane
 from ..config import Config
 from ..errors import InputError
-from ..geometry import transform_points, voxel_downsample
+from ..geometry import invert, project, transform_points, voxel_downsample
 from ..perception import depth_to_points, estimate_normals
 from ..segmentation.geometric import cluster_cloud
 from ..segmentation.metrics import evaluate_segmentation, greedy_match, mask_iou
@@ -146,6 +147,63 @@ def timing_summary(timings: dict[str, list[float]]) -> dict:
     return {k: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))} for k, v in timings.items()}
 
 
+SEEN_DEPTH = 0.005      # m, a true surface sample at most this far behind the view's surface was seen
+
+
+def visible(points_world: np.ndarray, frame, depth_noise_scale: float) -> np.ndarray:
+    """(N,) bool: which world points the camera saw (z-buffer test against the frame's depth with
+    its drawn range scale divided out): inside the image, and not behind the seen surface."""
+    if len(points_world) == 0:
+        return np.zeros(0, bool)
+    pc = transform_points(invert(frame.T_world_camera), points_world)
+    uv = project(pc, frame.intrinsics)
+    u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+    H, W = frame.depth_m.shape
+    inside = (pc[:, 2] > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    seen = np.zeros(len(pc), bool)
+    d = frame.depth_m[v[inside], u[inside]] / depth_noise_scale
+    seen[inside] = (d > 0) & (pc[inside, 2] <= d + SEEN_DEPTH)
+    return seen
+
+
+def chosen_collisions(judge, result, frame, rows, depth_noise_scale: float = 1.0) -> list[dict]:
+    """For the chosen grasps `rows` that collide with the true scene: what the open hand goes into
+    and how deep (m: into a box along its thinnest axis, so a finger's saturates at half its
+    thickness plus the point radius, 6.5 mm on the Panda). `target` is the true instance the
+    planner's target cloud mostly lies on; `seen` whether the camera saw any touched true surface
+    (`visible`, with the view's drawn depth scale) or the hand goes into the table."""
+    if len(rows) == 0:
+        return []
+    grasps = result.grasps[rows]
+    contacts = judge.hand_contacts(grasps)
+    clouds = {o.instance_id: o for o in result.objects}
+    out = []
+    for k, c in enumerate(contacts):
+        target = 0
+        cloud = clouds.get(int(grasps.instance_ids[k]))
+        if cloud is not None and frame.instances is not None:
+            pix = cloud.pixel_index[cloud.pixel_index >= 0]
+            true_ids = frame.instances.reshape(-1)[pix]
+            if len(true_ids):
+                target = int(np.bincount(true_ids).argmax())
+        seen = bool(visible(judge.points[c["index"]], frame, depth_noise_scale).any())
+        depths = {"table": c["table"],
+                  "target": c["points"].get(target, 0.0),
+                  "neighbour": max([d for i, d in c["points"].items() if i != target], default=0.0)}
+        out.append({"target_instance": target, "depth_m": depths, "seen": seen or c["table"] > 0})
+    return out
+
+
+def collision_summary(collisions: list[dict]) -> dict:
+    """How many colliding chosen grasps go into each kind of thing, and how deep (median, max, mm)."""
+    out = {"grasps": len(collisions), "seen": sum(c["seen"] for c in collisions)}
+    for kind in ("table", "target", "neighbour"):
+        d = [c["depth_m"][kind] for c in collisions if c["depth_m"][kind] > 0]
+        out[kind] = {"grasps": len(d), "median_mm": float(np.median(d) * 1000) if d else None,
+                     "max_mm": float(np.max(d) * 1000) if d else None}
+    return out
+
+
 class _Tally:
     """What the evaluation gathers over its scenes, and the evaluate JSON made of it."""
 
@@ -158,6 +216,7 @@ class _Tally:
         self.aps_mu: list[np.ndarray] = []
         self.chosen_free: list[bool] = []
         self.cand_free: list[float] = []
+        self.collisions: list[dict] = []
         self.observed: dict[str, list[bool]] = {}
         self.timings: dict[str, list[float]] = {}
         self.per_scene: list[dict] = []
@@ -178,19 +237,24 @@ class _Tally:
         for k, v in timing_s.items():
             self.timings.setdefault(k, []).append(v)
 
-    def judge_on_meshes(self, frame, result, gripper, cfg: Config) -> dict:
-        """The chosen grasp and the candidates judged on the true meshes; the scene's record fields."""
+    def judge_on_meshes(self, frame, result, gripper, cfg: Config, depth_noise_scale: float = 1.0) -> dict:
+        """The chosen grasp and the candidates judged on the true meshes; the scene's record fields.
+        `depth_noise_scale`: the view's drawn range scale (sim.json), for what the camera saw."""
         truth = scene_ground_truth(frame.objects, np.random.default_rng(0))
         judge = GraspJudge.of_scene(truth, gripper, cfg)
         best_ok = judge.success(result.grasps[:1])
         self.top1.append(bool(best_ok[0]) if len(best_ok) else False)
         self.aps_mu.append(precision_by_friction(judge, result.candidates))
         self.aps.append(float(np.mean(self.aps_mu[-1])))
+        collisions = []
         if len(result.grasps):
-            self.chosen_free.extend(judge.collision_free(result.grasps).tolist())
+            free = judge.collision_free(result.grasps)
+            self.chosen_free.extend(free.tolist())
+            collisions = chosen_collisions(judge, result, frame, np.flatnonzero(~free), depth_noise_scale)
+            self.collisions.extend(collisions)
         if len(result.candidates):
             self.cand_free.append(float(judge.collision_free(result.candidates).mean()))
-        return {"top1_success": self.top1[-1], "ap": self.aps[-1]}
+        return {"top1_success": self.top1[-1], "ap": self.aps[-1], "chosen_collisions": collisions}
 
     def judge_on_view(self, frame, result, gripper, cfg: Config) -> dict:
         """The chosen grasps judged on the observation (a frame without meshes); the record fields."""
@@ -221,6 +285,7 @@ class _Tally:
                                    if self.aps_mu else None),
                 "collision_free": float(np.mean(self.chosen_free)) if self.chosen_free else None,
                 "collision_free_candidates": float(np.mean(self.cand_free)) if self.cand_free else None,
+                "chosen_collisions": collision_summary(self.collisions),
             },
             # Shares over the chosen grasps; "antipodal" and "all" over those whose antipodality the view can judge.
             "observed": {"chosen_grasps": len(observed.get("one_object", [])),
@@ -257,8 +322,10 @@ def _grasp_scene(path, frame, cfg: Config, pipeline, tally: _Tally, vis_dir) -> 
     if frame.instances is not None:
         masks = result.segmenter_masks()  # the network's masks: the metrics are of the segmenter
         rec.update(tally.add_masks(frame, masks if masks is not None else InstanceMasks.empty(*frame.depth_m.shape)))
-    judged = tally.judge_on_meshes if frame.objects else tally.judge_on_view
-    rec.update(judged(frame, result, pipeline.gripper, cfg))
+    if frame.objects:
+        rec.update(tally.judge_on_meshes(frame, result, pipeline.gripper, cfg, _drawn_depth_scale(path)))
+    else:
+        rec.update(tally.judge_on_view(frame, result, pipeline.gripper, cfg))
     tally.per_scene.append(rec)
     if vis_dir is not None:
         name = f"{vis_dir}/{frame.name or len(tally.per_scene)}"
@@ -266,6 +333,18 @@ def _grasp_scene(path, frame, cfg: Config, pipeline, tally: _Tally, vis_dir) -> 
                                                    result.labels()))
         from ..vis3d import write_vis3d  # lazy: trimesh (0.7 s), for --vis only
         write_vis3d(f"{name}.html", result, result.grasps, pipeline.gripper, frame, cfg, title=f"mrgpd: {frame.name}")
+
+
+def _drawn_depth_scale(path) -> float:
+    """The range scale `mrgpd record` drew for a scene's view (sim.json's depth_noise_scale); 1.0
+    where the scene does not say (recorded before it was written, or not simulated)."""
+    sim = Path(path) / "sim.json"
+    try:
+        doc = io.read_json(sim) if sim.is_file() else {}
+    except InputError:
+        return 1.0  # the judge only uses it to tell seen from unseen surfaces
+    value = doc.get("depth_noise_scale", 1.0) if isinstance(doc, dict) else 1.0
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) and 0.5 < value < 2.0 else 1.0
 
 
 def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=None,
