@@ -2,6 +2,7 @@
 import dataclasses
 
 import numpy as np
+import pytest
 
 from mrgpd.candidates import SceneCollider, depth_tolerant, tolerant_among_best
 from mrgpd.candidates.depth_tolerance import range_scale_offsets
@@ -172,3 +173,24 @@ def test_a_wall_between_the_checked_ends_is_found_by_the_finger_thickness_steps(
         assert collider.approach_free(ends, GRIPPER, cfg.approach_distance).all()
         # ...so only the steps between can tell the near wall from the far one.
         assert depth_tolerant(grasps, objects, collider, CAMERA_LEVEL, GRIPPER, cfg, 0.04)[0][0] == tolerant
+
+
+def test_the_table_fallback_backs_a_hand_off_only_while_it_still_holds_its_target():
+    """The top-down hand over the 4 cm box with its fingertips 2 mm above the table: a scene 3 %
+    nearer brings the table about 8 mm up the approach, so only the full back-off clears it, and
+    that is given while the closing region still holds the box; a target it would leave is not."""
+    from mrgpd.candidates.depth_tolerance import clear_of_table
+
+    points = thin_box()
+    objects = [ObjectCloud(1, "box", points, None, np.full(len(points), -1))]
+    poses = two_grasps()[1:].poses.copy()
+    poses[0, 2, 3] = GRIPPER.finger_depth / 2 + 0.002
+    grasps = GraspSet(poses, [0.01], [0.9], [1])
+    along = 0.03 * abs((poses[0, :3, 3] - CAMERA) @ poses[0, :3, 2])
+    cfg = CandidatesConfig()
+    clear, backoff = clear_of_table(grasps, objects, TABLE, CAMERA, GRIPPER, cfg, 0.03)
+    assert clear[0] and backoff[0] == pytest.approx(along, rel=1e-9) and along > 0.006
+    greedy = dataclasses.replace(cfg, min_points_closing=len(points) + 1)    # no back-off holds that many
+    clear, backoff = clear_of_table(grasps, objects, TABLE, CAMERA, GRIPPER, greedy, 0.03)
+    assert not clear[0] and backoff[0] == 0.0
+    assert clear_of_table(grasps, objects, None, CAMERA, GRIPPER, cfg, 0.03)[0].all()   # no table: nothing to clear

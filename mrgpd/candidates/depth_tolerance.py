@@ -162,18 +162,22 @@ def tolerant_among_best(grasps: GraspSet, objects: list[ObjectCloud], collider: 
     return out, backoff
 
 
-def clear_of_table(grasps: GraspSet, table_plane: np.ndarray | None, viewpoint: np.ndarray | None,
-                   gripper: GripperGeometry, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+def clear_of_table(grasps: GraspSet, objects: list[ObjectCloud], table_plane: np.ndarray | None,
+                   viewpoint: np.ndarray | None, gripper: GripperGeometry, cfg: CandidatesConfig,
+                   fraction: float) -> tuple[np.ndarray, np.ndarray]:
     """((N,) bool, (N,) m): whether each grasp's open hand, at its pose or backed off along its
     approach (as `depth_tolerant` backs off), stays above `table_plane` (4,) at every range scale
-    in [1 - fraction, 1 + fraction] about `viewpoint`; and the back-off that does. The table part
-    of the tolerance test alone, a half-space test cheap enough for every candidate: the fallback
-    for a target none of whose best grasps is tolerant, so that no hand given goes into the table.
-    All True (no back-off) without a plane, a viewpoint or a fraction."""
+    in [1 - fraction, 1 + fraction] about `viewpoint` while its closing region, at the pose given,
+    still holds `min_points_closing` points of its target; and the back-off that does. The table
+    part of the tolerance test, a half-space test cheap enough for every candidate: the fallback
+    for a target none of whose best grasps is tolerant, so that no hand given goes into the table
+    and none is backed off its object. All True (no back-off) without a plane, a viewpoint or a
+    fraction."""
     n = len(grasps)
     clear, backoff = np.zeros(n, bool), np.zeros(n)
     if n == 0 or table_plane is None or viewpoint is None or fraction <= 0.0:
         return np.ones(n, bool), backoff
+    points = {o.instance_id: np.asarray(o.points, np.float64) for o in objects if len(o.points)}
     poses = np.asarray(grasps.poses, dtype=np.float64)
     offsets = range_scale_offsets(poses, viewpoint, fraction, gripper.finger_thickness)   # (K,N,3)
     along = np.abs(np.einsum("knj,nj->kn", offsets, poses[:, :3, 2])).max(axis=0)
@@ -188,6 +192,14 @@ def clear_of_table(grasps: GraspSet, table_plane: np.ndarray | None, viewpoint: 
         shifted[:, :, :3, 3] += offsets[:, rows]
         below = boxes_below_plane(shifted.reshape(-1, 4, 4), gripper, table_plane).reshape(len(offsets), len(rows))
         ok = ~below.any(axis=0)
+        if level > 0:  # the pose itself was found holding its target; a backed-off one must still
+            held = np.zeros(len(rows), bool)
+            for iid, pts in points.items():
+                sel = np.flatnonzero(grasps.instance_ids[rows] == iid)
+                if len(sel):
+                    counts = closing_region_counts(moved[sel], pts, gripper, np.zeros((1, len(sel), 3)))
+                    held[sel] = counts[0] >= cfg.min_points_closing
+            ok &= held
         clear[rows[ok]] = True
         backoff[rows[ok]] = b[ok]
     return clear, backoff

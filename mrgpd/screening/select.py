@@ -43,7 +43,8 @@ class GraspSelector:
         fraction = self.candidates.depth_tolerance if fraction is None else fraction
         tolerant, backoff = tolerant_among_best(scored, objects, collider, viewpoint, self.gripper, self.candidates,
                                                 fraction, threads=self.threads)
-        clear, clear_backoff = clear_of_table(scored, collider.table_plane, viewpoint, self.gripper, fraction)
+        clear, clear_backoff = clear_of_table(scored, objects, collider.table_plane, viewpoint, self.gripper,
+                                              self.candidates, fraction)
         backoff = np.where(tolerant, backoff, np.where(clear, clear_backoff, 0.0))
         if np.any(backoff > 0):
             poses = scored.poses.copy()
