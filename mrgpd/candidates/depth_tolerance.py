@@ -75,6 +75,19 @@ def closing_region_counts(poses: np.ndarray, points: np.ndarray, gripper: Grippe
     return counts
 
 
+def holds_target(poses: np.ndarray, target_ids: np.ndarray, points: dict[int, np.ndarray], gripper: GripperGeometry,
+                 offsets: np.ndarray, min_points: int) -> np.ndarray:
+    """(N,) True where the fully open closing region of each pose (N,4,4), moved by each of
+    `offsets` (K,N,3), holds at least `min_points` of its target's points (`points`: instance id
+    -> (M,3); a target not among them holds nothing). All in one frame, metres."""
+    held = np.zeros(len(poses), bool)
+    for iid, pts in points.items():
+        sel = np.flatnonzero(target_ids == iid)
+        if len(sel):
+            held[sel] = (closing_region_counts(poses[sel], pts, gripper, offsets[:, sel]) >= min_points).all(axis=0)
+    return held
+
+
 BACKOFF_LEVELS = 2   # back-offs tried after the pose itself: half and all of the shift along the approach
 
 
@@ -104,12 +117,7 @@ def depth_tolerant(grasps: GraspSet, objects: list[ObjectCloud], collider: Scene
         b = along[rows] * level / BACKOFF_LEVELS
         moved = poses[rows].copy()
         moved[:, :3, 3] -= b[:, None] * moved[:, :3, 2]
-        held = np.zeros(len(rows), bool)
-        for iid, pts in points.items():
-            sel = np.flatnonzero(grasps.instance_ids[rows] == iid)
-            if len(sel):
-                counts = closing_region_counts(moved[sel], pts, gripper, offsets[:, rows[sel]])
-                held[sel] = (counts >= cfg.min_points_closing).all(axis=0)
+        held = holds_target(moved, grasps.instance_ids[rows], points, gripper, offsets[:, rows], cfg.min_points_closing)
         # The collision check, the costly part, only for the grasps that still hold their target.
         sel = np.flatnonzero(held)
         if len(sel):
@@ -193,13 +201,8 @@ def clear_of_table(grasps: GraspSet, objects: list[ObjectCloud], table_plane: np
         below = boxes_below_plane(shifted.reshape(-1, 4, 4), gripper, table_plane).reshape(len(offsets), len(rows))
         ok = ~below.any(axis=0)
         if level > 0:  # the pose itself was found holding its target; a backed-off one must still
-            held = np.zeros(len(rows), bool)
-            for iid, pts in points.items():
-                sel = np.flatnonzero(grasps.instance_ids[rows] == iid)
-                if len(sel):
-                    counts = closing_region_counts(moved[sel], pts, gripper, np.zeros((1, len(sel), 3)))
-                    held[sel] = counts[0] >= cfg.min_points_closing
-            ok &= held
+            ok &= holds_target(moved, grasps.instance_ids[rows], points, gripper, np.zeros((1, len(rows), 3)),
+                               cfg.min_points_closing)
         clear[rows[ok]] = True
         backoff[rows[ok]] = b[ok]
     return clear, backoff
