@@ -34,11 +34,12 @@ def invert(T: np.ndarray) -> np.ndarray:
     return make_transform(Rt, -np.einsum("...ij,...j->...i", Rt, t))
 
 
-def backed_off(T: np.ndarray, distance: float) -> np.ndarray:
+def backed_off(T: np.ndarray, distance) -> np.ndarray:
     """The poses (..., 4, 4) moved `distance` metres back along their own z (a grasp's approach):
-    where a hand starts its straight approach to the grasp, the pre-grasp pose."""
+    where a hand starts its straight approach to the grasp, the pre-grasp pose. `distance`: one
+    number, or one per pose (...,)."""
     out = np.array(T, dtype=np.float64, copy=True)
-    out[..., :3, 3] -= distance * out[..., :3, 2]
+    out[..., :3, 3] -= np.asarray(distance, dtype=np.float64)[..., None] * out[..., :3, 2]
     return out
 
 

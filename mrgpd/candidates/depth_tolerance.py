@@ -28,6 +28,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..config import CandidatesConfig
+from ..geometry import backed_off
 from ..gripper import GripperGeometry
 from ..parallel import map_in_threads, split_ranges
 from ..types import GraspSet, ObjectCloud
@@ -115,8 +116,7 @@ def depth_tolerant(grasps: GraspSet, objects: list[ObjectCloud], collider: Scene
         if len(rows) == 0:
             break
         b = along[rows] * level / BACKOFF_LEVELS
-        moved = poses[rows].copy()
-        moved[:, :3, 3] -= b[:, None] * moved[:, :3, 2]
+        moved = backed_off(poses[rows], b)
         held = holds_target(moved, grasps.instance_ids[rows], points, gripper, offsets[:, rows], cfg.min_points_closing)
         # The collision check, the costly part, only for the grasps that still hold their target.
         sel = np.flatnonzero(held)
@@ -194,8 +194,7 @@ def clear_of_table(grasps: GraspSet, objects: list[ObjectCloud], table_plane: np
         if len(rows) == 0:
             break
         b = along[rows] * level / BACKOFF_LEVELS
-        moved = poses[rows].copy()
-        moved[:, :3, 3] -= b[:, None] * moved[:, :3, 2]
+        moved = backed_off(poses[rows], b)
         shifted = moved[None].repeat(len(offsets), axis=0)
         shifted[:, :, :3, 3] += offsets[:, rows]
         below = boxes_below_plane(shifted.reshape(-1, 4, 4), gripper, table_plane).reshape(len(offsets), len(rows))

@@ -8,6 +8,7 @@ import numpy as np
 from ..candidates.collision import SceneCollider
 from ..candidates.depth_tolerance import clear_of_table, tolerant_among_best
 from ..config import CandidatesConfig, ScreeningConfig
+from ..geometry import backed_off
 from ..gripper import GripperGeometry
 from ..types import GraspSet, InstanceMasks, ObjectCloud
 from .screen import assign_nearest_object, label_points, screen_candidates, select_best_per_target
@@ -47,8 +48,7 @@ class GraspSelector:
                                               self.candidates, fraction)
         backoff = np.where(tolerant, backoff, np.where(clear, clear_backoff, 0.0))
         if np.any(backoff > 0):
-            poses = scored.poses.copy()
-            poses[:, :3, 3] -= backoff[:, None] * poses[:, :3, 2]
-            scored = GraspSet(poses, scored.widths, scored.scores, scored.instance_ids, scored.frame)
+            scored = GraspSet(backed_off(scored.poses, backoff), scored.widths, scored.scores, scored.instance_ids,
+                              scored.frame)
         best, tier = select_best_per_target(scored, prefer=np.where(tolerant, 2, clear.astype(np.int64)))
         return best, tier == 2
