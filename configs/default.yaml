@@ -173,9 +173,9 @@ segmentation:
   min_exclusive_fraction: 0.5
   rpn_pre_nms_top_n: 500
   rpn_post_nms_top_n: 200
-  box_batch_size_per_image: 256
+  box_batch_size_per_image: 128
   rpn_pre_nms_top_n_train: 1000
-  rpn_post_nms_top_n_train: 1000
+  rpn_post_nms_top_n_train: 300
   rpn_batch_size_per_image: 256
   channels_last: false
   train_cache: ''
@@ -213,6 +213,8 @@ train_seg:
   val_every: 500
   checkpoint_every: 200
   log_every: 10
+  low_res_scale: 1.0
+  full_size_steps: 0
 train_scorer:
   batch_size: 128
   lr: 0.001

@@ -290,12 +290,12 @@ class SegmentationConfig:
     min_exclusive_fraction: float = 0.5  # drop a mask keeping less of its pixels (a duplicate)
     rpn_pre_nms_top_n: int = 500      # proposals per level before NMS, at inference
     rpn_post_nms_top_n: int = 200     # proposals kept after NMS, at inference
-    box_batch_size_per_image: int = 256  # sampled RoIs per training image
+    box_batch_size_per_image: int = 128  # sampled RoIs per training image
     # Training cost (not stored with the weights): RPN proposals before/after NMS per level and
     # image, the anchors sampled for the RPN loss, channels-last memory, and a folder of decoded,
     # resized training images (empty: off) that later epochs and runs read instead of the PNGs.
     rpn_pre_nms_top_n_train: int = 1000
-    rpn_post_nms_top_n_train: int = 1000
+    rpn_post_nms_top_n_train: int = 300
     rpn_batch_size_per_image: int = 256
     channels_last: bool = False
     train_cache: str = ""
@@ -356,6 +356,10 @@ class TrainSegConfig:
     val_every: int = 500              # steps between evaluations
     checkpoint_every: int = 200       # steps between checkpoints (last.pt)
     log_every: int = 10               # steps between log.jsonl lines
+    # Progressive resizing: steps before the final `full_size_steps` of the schedule run at
+    # `low_res_scale` of the input size (1.0: off; mrgpd.segmentation.train.input_scale_at).
+    low_res_scale: float = 1.0
+    full_size_steps: int = 0
 
 
 @dataclass(frozen=True)
@@ -503,12 +507,12 @@ _POSITIVE = {
                      "cluster_voxel", "cluster_density", "backbone_depth", "backbone_width", "fpn_channels",
                      "box_head_size"},
     "runtime": {"threads", "max_image_pixels"},
-    "train_seg": {"batch", "lr", "val_scenes", "val_every", "checkpoint_every", "log_every"},
+    "train_seg": {"batch", "lr", "val_scenes", "val_every", "checkpoint_every", "log_every", "low_res_scale"},
     "train_scorer": {"batch_size", "lr", "holdout_every"},
 }
 _FRACTIONS = {"gp_rate", "success_min_gap_frac", "table_min_fraction", "score_thresh", "mask_thresh", "nms_thresh",
               "min_exclusive_fraction", "iou_i", "iou_j", "depth_tolerance",
-              "depth_tolerance_calibrated"}
+              "depth_tolerance_calibrated", "low_res_scale"}
 
 
 def validate(cfg: "Config", source: str) -> None:

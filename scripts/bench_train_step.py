@@ -5,7 +5,8 @@
         [--workers 0] [--config FILE] [--set segmentation.KEY=VALUE ...]
 
 One step is what `mrgpd train-seg` does per step: the next batch from the data loader,
-forward under `runtime.precision` autocast, backward, gradient clipping, AdamW. Printed: the
+forward under `runtime.precision` autocast (its sparse-backward RoIAlign), backward, gradient
+clipping, fused AdamW (`--input-scale`: progressive resizing's smaller steps). Printed: the
 median and spread of N steps after `--warmup` unmeasured ones, the median wait for data
 within the step, and every setting that changes the cost (input mode, proposal and RoI
 sample counts, weight standardisation, channels-last, the cache, workers, threads).
@@ -33,7 +34,8 @@ from mrgpd.errors import InputError  # noqa: E402
 from mrgpd.segmentation import GENERIC_CLASS  # noqa: E402
 from mrgpd.segmentation.datasets import Augment, SceneFolderSource, SegmentationDataset, collate  # noqa: E402
 from mrgpd.segmentation.maskrcnn import arch_from_config, build_maskrcnn  # noqa: E402
-from mrgpd.segmentation.train import object_set_class_names  # noqa: E402
+from mrgpd.segmentation.roi_align import use_trainable_roi_align  # noqa: E402
+from mrgpd.segmentation.train import make_optimizer, object_set_class_names, set_input_scale  # noqa: E402
 from mrgpd.torch_utils import autocast  # noqa: E402
 
 COST_KEYS = ("input", "depth_normals", "norm", "weight_std", "channels_last", "input_width", "input_height",
@@ -51,6 +53,8 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=0, help="data-loading worker processes")
     ap.add_argument("--config", default=None)
     ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE")
+    ap.add_argument("--input-scale", type=float, default=1.0,
+                    help="train at this fraction of the input size (progressive resizing's low-res steps)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     if args.steps < 1 or args.warmup < 0 or args.batch < 1:
@@ -76,9 +80,11 @@ def main() -> int:
                                              num_workers=args.workers)
         torch.manual_seed(0)
         model = build_maskrcnn(len(classes) + 1, seg)
+        use_trainable_roi_align(model)
+        set_input_scale(model, seg, args.input_scale)
         model.train()
         params = [p for p in model.parameters() if p.requires_grad]
-        opt = torch.optim.AdamW(params, lr=1e-4)
+        opt = make_optimizer(params, cfg)
         step_s, wait_s, losses = [], [], []
         t_prev = time.perf_counter()
         for i, (images, targets) in enumerate(loader):
@@ -99,7 +105,7 @@ def main() -> int:
     result = {
         "median_step_s": statistics.median(step_s), "min_step_s": min(step_s), "max_step_s": max(step_s),
         "median_data_wait_s": statistics.median(wait_s), "steps": args.steps, "warmup": args.warmup,
-        "batch": args.batch, "threads": args.threads, "workers": args.workers,
+        "batch": args.batch, "threads": args.threads, "input_scale": args.input_scale, "workers": args.workers,
         "precision": cfg.runtime.precision, "data": data, "images": len(ds.sources[0]),
         "segmentation": {k: getattr(seg, k) for k in COST_KEYS}, "losses_finite": all(map(lambda x: x == x, losses)),
         "torch": torch.__version__,

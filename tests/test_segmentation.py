@@ -673,3 +673,48 @@ def test_a_resumed_run_trains_as_an_uninterrupted_one(tmp_path):
     a = torch.load(tmp_path / "whole" / "last.pt", weights_only=True)["model"]
     b = torch.load(tmp_path / "split" / "last.pt", weights_only=True)["model"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_time_limit_stops_cleanly_and_the_resumed_run_is_the_uninterrupted_one(tmp_path):
+    """`--time-limit`: the run stops after the step that passes it, checkpoint written and the
+    stop logged; resumed, it ends where an uninterrupted run ends, weights equal."""
+    io.write_scene(tmp_path / "d" / "s0", make_frame(96, 128))
+    cfg = with_values(tiny_cfg(), {"runtime.precision": "fp32", "train_seg.batch": 1, "train_seg.log_every": 1,
+                                   "train_seg.checkpoint_every": 100, "train_seg.warmup": 1})
+
+    def run(name, limit_s=0.0, resume=""):
+        return train_segmentation(TrainOptions(data=[str(tmp_path / "d")], out=str(tmp_path / name), steps=3,
+                                               resume=resume, class_names=CLASSES, time_limit_s=limit_s),
+                                  cfg, progress=False)
+
+    torch.manual_seed(4)
+    whole = run("whole")
+    torch.manual_seed(4)
+    first = run("split", limit_s=1e-9)
+    assert first["step"] == 1 and (tmp_path / "split" / "last.pt").exists()
+    log = [json.loads(x) for x in (tmp_path / "split" / "log.jsonl").read_text().splitlines()]
+    assert log[-1]["stopped"] == "time limit" and log[-1]["step"] == 1
+    split = run("split", resume=str(tmp_path / "split" / "last.pt"))
+    assert split["step"] == whole["step"] == 3
+    a = torch.load(tmp_path / "whole" / "last.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "split" / "last.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_progressive_resizing_schedule_and_network_size():
+    from mrgpd.segmentation.inputs import channel_names
+    from mrgpd.segmentation.train import input_scale_at, set_input_scale
+    cfg = with_values(Config(), {"train_seg.low_res_scale": 0.5, "train_seg.full_size_steps": 100})
+    assert [input_scale_at(s, 1000, cfg) for s in (0, 899, 900, 999)] == [0.5, 0.5, 1.0, 1.0]
+    assert input_scale_at(0, 1000, Config()) == 1.0  # off by default
+    model = build_maskrcnn(3, tiny_cfg().segmentation)
+    seg = tiny_cfg().segmentation
+    set_input_scale(model, seg, 0.5)
+    model.eval()
+    with torch.no_grad():
+        images, _ = model.transform([torch.zeros(len(channel_names(seg.input, seg.depth_normals)), seg.input_height, seg.input_width)])
+    assert images.image_sizes[0] == (round(seg.input_height * 0.5), round(seg.input_width * 0.5))
+    set_input_scale(model, seg, 1.0)
+    with torch.no_grad():
+        images, _ = model.transform([torch.zeros(len(channel_names(seg.input, seg.depth_normals)), seg.input_height, seg.input_width)])
+    assert images.image_sizes[0] == (seg.input_height, seg.input_width)

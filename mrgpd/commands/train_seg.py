@@ -28,6 +28,9 @@ def add_arguments(p) -> None:
     p.add_argument("--export", nargs="?", const="", default=None, metavar="PATH",
                    help="write fp16 weights at the end (default path: mrgpd/weights/maskrcnn_preact50.pt); "
                         "with --resume and --steps 0 (or not above the checkpoint's step), only exports")
+    p.add_argument("--time-limit", type=float, default=0.0, metavar="MIN",
+                   help="stop cleanly (checkpoint written) after the step that passes MIN minutes; "
+                        "--resume continues exactly there")
     p.add_argument("--json", default=None, metavar="OUT", help="write the result summary as JSON")
     add_moved_flags(p, {f"--{k.replace('_', '-')}": f"train_seg.{k}" for k in
                         ("batch", "lr", "warmup", "seed", "val_scenes", "val_every", "checkpoint_every")})
@@ -41,6 +44,8 @@ def run(args, cfg) -> int:
 
     if args.steps < 0 or (args.steps == 0 and not args.resume):
         raise InputError(f"--steps: must be positive (0 only with --resume: export), got {args.steps}")
+    if not (0.0 <= args.time_limit < 1e7):
+        raise InputError(f"--time-limit: minutes, 0 (none) or positive, got {args.time_limit}")
     if args.workers < 0:
         raise InputError(f"--workers: must not be negative, got {args.workers}")
     if not args.resume and not args.data and not args.coco:
@@ -55,7 +60,7 @@ def run(args, cfg) -> int:
         resume=args.resume, val=list(args.val), workers=args.workers,
         export=None if args.export is None else (args.export or str(SHIPPED_WEIGHTS)),
         class_names=[c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else None,
-        adapt=args.adapt,
+        adapt=args.adapt, time_limit_s=60.0 * args.time_limit,
     )
     if args.adapt and not args.resume:
         raise InputError("--adapt: needs --resume (the network to adapt)")

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import threading
 import time
@@ -47,6 +48,7 @@ from .maskrcnn import (WEIGHTS_FORMAT, MaskRCNNSegmenter, arch_from_config, buil
                        maskrcnn_with_weights, save_weights)
 from .metrics import evaluate_segmentation
 from .oracle import OracleSegmenter
+from .roi_align import use_trainable_roi_align
 
 CHECKPOINT_FORMAT = "mrgpd-seg-checkpoint-v1"
 
@@ -64,6 +66,7 @@ class TrainOptions:
     val: list = field(default_factory=list)    # held-out dataset folders
     workers: int = 0                            # data-loading processes
     export: str | None = None                   # write fp16 weights here at the end
+    time_limit_s: float = 0.0                   # stop cleanly after the step that passes this (0: none)
     class_names: list | None = None
     adapt: bool = False                         # resumed network to the config's input and these classes
 
@@ -200,23 +203,44 @@ def validate(model, class_names: list[str], cfg: Config, scenes: list[Path]) -> 
 
 
 class _StopFlag:
-    """Turns SIGTERM into a clean stop (checkpoint, then exit) while training runs."""
+    """While training runs: SIGTERM is a clean stop (checkpoint, then exit); SIGUSR1 asks for
+    every core (`threads` = os.cpu_count(), an idle machine), SIGUSR2 for one (work beside it),
+    taken between steps. Thread counts change the speed, not the data or the schedule."""
 
     def __init__(self) -> None:
         self.stop = False
-        self._old = None
+        self.threads: int | None = None
+        self._old: dict = {}
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGTERM, self._handle)
+            for sig in (signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2):
+                self._old[sig] = signal.signal(sig, self._handle)
         return self
 
     def _handle(self, signum, frame) -> None:
-        self.stop = True
+        if signum == signal.SIGTERM:
+            self.stop = True
+        else:
+            self.threads = (os.cpu_count() or 1) if signum == signal.SIGUSR1 else 1
 
     def __exit__(self, *exc) -> None:
-        if self._old is not None:
-            signal.signal(signal.SIGTERM, self._old)
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def input_scale_at(step: int, total_steps: int, cfg: Config) -> float:
+    """Progressive resizing: the fraction of the input size step `step` (0-based) trains at:
+    `train_seg.low_res_scale` before the schedule's last `full_size_steps`, 1 in them."""
+    ts = cfg.train_seg
+    return 1.0 if step >= total_steps - ts.full_size_steps else float(ts.low_res_scale)
+
+
+def set_input_scale(model, seg, scale: float) -> None:
+    """The network's internal resize to `scale` of `seg.input_width x input_height` (boxes and
+    masks of the targets follow it); 1 is the size it runs at."""
+    model.transform.min_size = (max(32, round(min(seg.input_width, seg.input_height) * scale)),)
+    model.transform.max_size = max(32, round(max(seg.input_width, seg.input_height) * scale))
 
 
 def _network_to_train(opts: TrainOptions, cfg: Config, ck: dict | None, adapting: bool) -> tuple[list[str], dict]:
@@ -251,14 +275,22 @@ def _model_and_optimizer(opts: TrainOptions, cfg: Config, ck: dict | None, adapt
         if ck:  # an adapted network is a new run: its steps, warm-up and schedule count from 0
             model.load_state_dict(adapt_state_dict(model.state_dict(), ck["model"], ck["arch"], arch,
                                                    ck["class_names"], class_names))
+    use_trainable_roi_align(model)
     model.to(device).train()
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.train_seg.lr, weight_decay=cfg.train_seg.weight_decay)
+    opt = make_optimizer(params, cfg)
     if ck and ck.get("optimizer") and not adapting:
         opt.load_state_dict(ck["optimizer"])
     if ck and ck.get("torch_rng") is not None and not adapting:
         torch.set_rng_state(ck["torch_rng"])
     return model, opt, params, start
+
+
+def make_optimizer(params: list, cfg: Config) -> torch.optim.AdamW:
+    """AdamW of `cfg.train_seg`, fused: one kernel over all parameters instead of a dozen
+    element-wise passes each (0.28 -> 0.04 s a step on a 1-thread CPU; the same state, so
+    checkpoints of the unfused optimiser resume into it)."""
+    return torch.optim.AdamW(params, lr=cfg.train_seg.lr, weight_decay=cfg.train_seg.weight_decay, fused=True)
 
 
 def _training_data(opts: TrainOptions, cfg: Config, class_names: list[str], arch: dict, start: int) -> tuple:
@@ -290,6 +322,7 @@ def _train_step(model, opt, params, images, targets, step: int, total_steps: int
     gradient norm before clipping). A non-finite loss stops the run with a RuntimeError."""
     images = [im.to(device) for im in images]
     targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
+    set_input_scale(model, cfg.segmentation, input_scale_at(step, total_steps, cfg))
     with autocast(device, cfg.runtime.precision):
         losses = model(images, targets)
     loss = sum(v.float() for v in losses.values())
@@ -368,6 +401,7 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
                              "time": time.time()})
                         window_t, window_n = now, 0
                     if opts.val and (step % cfg.train_seg.val_every == 0 or step == opts.steps):
+                        set_input_scale(model, cfg.segmentation, 1.0)
                         model.eval()
                         last_val = validate(model, class_names, cfg, val_scenes)
                         model.train()
@@ -375,6 +409,12 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
                         window_t, window_n = time.perf_counter(), 0  # validation time is not step time
                     if step % cfg.train_seg.checkpoint_every == 0:
                         save()
+                    if flag.threads is not None:
+                        torch.set_num_threads(flag.threads)
+                        flag.threads = None
+                    if opts.time_limit_s and time.perf_counter() - t_start > opts.time_limit_s:
+                        log({"step": step, "stopped": "time limit", "time": time.time()})
+                        break
                     if flag.stop:
                         break
             except KeyboardInterrupt:
