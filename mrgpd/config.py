@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import sys
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -320,6 +321,10 @@ class SegmentationConfig:
     # farther than unexplained_margin from every masked object; not for kind "geometric".
     unexplained_clusters: bool = True
     unexplained_margin: float = 0.01  # m
+    # A cluster with at least this share of its points within unexplained_margin + cluster_eps of
+    # one mask's object points is the rest of that object (a mask that stopped short), not a new
+    # one: it joins that mask (whole objects out of detect; docs/RESULTS.md, "Whole objects").
+    unexplained_join_fraction: float = 0.2
     # Clusters within this of one steep plane and wider than the gripper's opening both ways are
     # walls (a bin's sides): obstacles, never targets (geometric.wall_clusters). 0: off.
     wall_thickness: float = 0.01   # m
@@ -512,7 +517,38 @@ _POSITIVE = {
 }
 _FRACTIONS = {"gp_rate", "success_min_gap_frac", "table_min_fraction", "score_thresh", "mask_thresh", "nms_thresh",
               "min_exclusive_fraction", "iou_i", "iou_j", "depth_tolerance",
-              "depth_tolerance_calibrated", "low_res_scale"}
+              "depth_tolerance_calibrated", "low_res_scale", "unexplained_join_fraction"}
+# Upper budgets of the keys that size an allocation or a loop, checked before anything is
+# allocated (a --set typo of 10**9 orientations would ask for gigabytes). Generous: several times
+# the defaults and the published set-ups (GPD, VGN/GIGA, torchvision), never unbounded.
+_BUDGETS = {
+    "camera": {"width": 4096, "height": 4096},        # px of the simulated camera: 4K UHD fits
+    "render": {"texture_size": 1024, "distractors_max": 50},
+    "sim": {"objects": MAX_SCENE_OBJECTS, "settle_max_steps": 100_000, "solver_iterations": 1000,
+            "packed_attempts": 1000, "success_hold_s": 10.0},
+    "perception": {"normal_max_nn": 1000},
+    "candidates": {"num_samples": 100_000, "num_orientations": 64, "num_finger_placements": 64,
+                   "min_samples_per_object": 100_000, "depth_tolerance_top_k": 1000},
+    "descriptors": {"image_size": 128, "shadow_resolution": 32},   # images (C,S,S) per candidate, res^3 cells
+    "scoring": {"batch_size": 4096, "cpu_threads": 256},
+    "segmentation": {"input_width": 2048, "input_height": 2048, "max_detections": 256,
+                     "rpn_pre_nms_top_n": 10_000, "rpn_post_nms_top_n": 10_000, "box_batch_size_per_image": 4096,
+                     "rpn_pre_nms_top_n_train": 10_000, "rpn_post_nms_top_n_train": 10_000,
+                     "rpn_batch_size_per_image": 4096, "mask_head_channels": 1024, "mask_head_layers": 16,
+                     "backbone_depth": 200, "backbone_width": 256, "fpn_channels": 1024, "box_head_size": 4096,
+                     "cluster_density": 1000},
+    "runtime": {"threads": 256, "max_image_pixels": 2 ** 27},   # 2^27: 16 times 4K UHD
+    "train_seg": {"batch": 256, "val_scenes": 100_000},
+    "train_scorer": {"batch_size": 4096},
+}
+# Lower bounds of the positive keys that divide into a count: a z-buffer of 360 / shadow_pixel_deg
+# bins a side, a noise grid image / gp_scale, simulation steps of time_step, waypoints of hand_step,
+# and steps per waypoint of hand_step / hand_speed.
+_FLOORS = {
+    "camera": {"gp_scale": 1.0},
+    "sim": {"time_step": 1e-4, "hand_step": 1e-4, "hand_speed": 1e-3},
+    "descriptors": {"shadow_pixel_deg": 0.1},
+}
 
 
 def validate(cfg: "Config", source: str) -> None:
@@ -539,6 +575,12 @@ def validate(cfg: "Config", source: str) -> None:
                 raise InputError(f"{where}: must not be negative, got {value}")
             if f.name in _FRACTIONS and value > 1:
                 raise InputError(f"{where}: must be a fraction in [0, 1], got {value}")
+            limit = _BUDGETS.get(section.name, {}).get(f.name)
+            if limit is not None and value > limit:
+                raise InputError(f"{where}: must be at most {limit} (its budget), got {value}")
+            floor = _FLOORS.get(section.name, {}).get(f.name)
+            if floor is not None and value < floor:
+                raise InputError(f"{where}: must be at least {floor}, got {value}")
     if cfg.camera.near >= cfg.camera.far:
         raise InputError(f"{source}: camera.near {cfg.camera.near} must be below camera.far {cfg.camera.far}")
     if cfg.train_scorer.label not in TRAINING_LABELS:
@@ -563,7 +605,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if not key.strip() or any(not k for k in key.strip().split(".")):
         raise InputError(f"--set {text!r}: expected KEY=VALUE with a dotted key, e.g. candidates.num_samples=200")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
+        value = load_yaml(raw, f"--set {key.strip()}") if raw.strip() else ""
     except yaml.YAMLError:
         value = raw
     return key.strip().split("."), value
@@ -574,19 +616,84 @@ PROTOCOLS = ("mrgpd", "giga", "strict")  # each but mrgpd a preset: configs/prot
 PROTOCOLS_DIR = Path(__file__).resolve().parent.parent / "configs" / "protocols"
 
 
-def _read_yaml(p: Path) -> dict:
-    """A YAML mapping from a config file, read as data (safe_load) and at most MAX_CONFIG_BYTES."""
+# Bounds of every YAML document read (config files, gripper files, --set values): no anchors or
+# aliases (a few hundred bytes of "billion laughs" aliases expand to gigabytes when walked), at
+# most this many nodes, nested at most this deep (PyYAML composes recursively).
+MAX_YAML_NODES = 100_000
+MAX_YAML_DEPTH = 64
+
+
+class BoundedLoader(yaml.SafeLoader):
+    """yaml.SafeLoader (plain data, no tags that build objects) that refuses anchors and aliases
+    and documents over MAX_YAML_NODES nodes or MAX_YAML_DEPTH levels, with an InputError naming
+    `source`."""
+
+    def __init__(self, stream, source: str) -> None:
+        super().__init__(stream)
+        self.source, self.nodes, self.depth = source, 0, 0
+
+    def _refuse(self, problem: str) -> InputError:
+        mark = self.peek_event().start_mark
+        return InputError(f"{self.source}: {problem} (line {mark.line + 1})")
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent) or getattr(self.peek_event(), "anchor", None) is not None:
+            raise self._refuse("YAML anchors and aliases (&name, *name) are not accepted")
+        self.nodes += 1
+        if self.nodes > MAX_YAML_NODES:
+            raise self._refuse(f"more than {MAX_YAML_NODES} YAML values")
+        self.depth += 1
+        if self.depth > MAX_YAML_DEPTH:
+            raise self._refuse(f"YAML nested more than {MAX_YAML_DEPTH} levels deep")
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self.depth -= 1
+
+
+def load_yaml(text: str | bytes, source: str) -> Any:
+    """One YAML document as plain data, through BoundedLoader. yaml.YAMLError where it does not
+    parse (the caller names it); InputError naming `source` for what the bounds refuse and for an
+    integer over Python's int-string limit (4300 digits)."""
+    loader = BoundedLoader(text, source)
     try:
-        st = p.stat()
-    except OSError:
-        raise InputError(f"{p}: config file not found (or a symbolic link loop)") from None
-    if not p.is_file() or st.st_size > MAX_CONFIG_BYTES:
-        raise InputError(f"{p}: not a config file (a folder, a device, or over {MAX_CONFIG_BYTES} bytes)")
+        return loader.get_single_data()
+    except (InputError, yaml.YAMLError):
+        raise
+    except ValueError:  # int('123...') over sys.get_int_max_str_digits()
+        raise InputError(f"{source}: a YAML integer of more than {sys.get_int_max_str_digits()} digits") from None
+    except RecursionError:
+        raise InputError(f"{source}: YAML nested too deeply") from None
+    finally:
+        loader.dispose()
+
+
+def read_yaml_file(p: str | Path, what: str = "config file", limit: int = MAX_CONFIG_BYTES) -> dict:
+    """The YAML mapping in the file `p` (empty: {}), read as data: a regular file of at most
+    `limit` bytes (mrgpd.io.read_bytes_limited: no FIFO, device or folder), through
+    BoundedLoader. Anything else is a one-line InputError naming the file."""
+    from .io import read_bytes_limited  # lazy: mrgpd.io imports this module (and loads OpenCV)
+
+    p = Path(p)
+    data = read_bytes_limited(p, limit, what)
     try:
-        with open(p, "rb") as f:
-            return yaml.safe_load(f.read(MAX_CONFIG_BYTES)) or {}
+        d = load_yaml(data, str(p))
     except yaml.YAMLError as e:
-        raise InputError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise InputError(f"{p}: not valid YAML ({problem}{where})") from None
+    if d is None:
+        return {}
+    if not isinstance(d, dict):
+        raise InputError(f"{p}: expected a YAML mapping (key: value lines) in the {what}, got a "
+                         f"{'list' if isinstance(d, list) else type(d).__name__}")
+    return d
+
+
+def _read_yaml(p: Path) -> dict:
+    """A YAML mapping from a config file (read_yaml_file: bounded, read as data)."""
+    return read_yaml_file(p, "config file")
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pybullet_data
-import yaml
 
+from .config import read_yaml_file
 from .errors import InputError
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -23,6 +23,10 @@ POSE_KINDS = ("grasp", "flange", "tcp", "gpd", "graspnet")
 # Gripper-file fields that are not positive numbers.
 _FRAME_FIELDS = ("flange_xyz", "flange_rpy", "tcp_xyz", "tcp_rpy")
 _NON_NUMERIC = ("name", "joint_names", "collision_meshes") + _FRAME_FIELDS
+# Upper bounds of the positive fields: a size (m) over MAX_HAND_SIZE is no parallel-jaw hand (most
+# likely a file in millimetres, which would clamp every width); the others in their own units.
+MAX_HAND_SIZE = 1.0
+_MAXIMA = {"mass_kg": 100.0, "finger_force_n": 10_000.0, "finger_friction": 10.0}
 # (approach, closing, approach x closing) = (z, y, -x) of ours: GPD's (approach, binormal, axis)
 # and graspnetAPI's (x, y, z) axes.
 _R_GRASP_APPROACH_FIRST = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
@@ -75,8 +79,10 @@ def _collision_meshes(d, path: Path) -> CollisionMeshes:
             raise InputError(f"{where}.{part}: expected {{file: MESH, position: [x, y, z]}}")
         pos = e["position"]
         if (not isinstance(pos, list) or len(pos) != 3
-                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pos)):
-            raise InputError(f"{where}.{part}.position: expected three numbers (m), got {pos!r}")
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) <= MAX_HAND_SIZE
+                           for v in pos)):
+            raise InputError(f"{where}.{part}.position: expected three numbers (m, within "
+                             f"{MAX_HAND_SIZE:g} m), got {pos!r}")
         mesh = _mesh_path(e["file"], path.parent)
         if mesh.suffix.lower() != ".obj" or not mesh.is_file():
             raise InputError(f"{where}.{part}.file: {mesh} is not an existing .obj mesh")
@@ -120,8 +126,10 @@ class GripperGeometry:
         path = gripper_path(name_or_path)
         if not path.exists():
             raise InputError(f"{path}: gripper file not found")
-        with open(path) as f:
-            d = yaml.safe_load(f) or {}
+        # Bounded and read as data: a regular file of at most 1 MiB, no YAML aliases (config.read_yaml_file).
+        d = read_yaml_file(path, "gripper file")
+        if not isinstance(d, dict):
+            raise InputError(f"{path}: expected a mapping of gripper fields, got {type(d).__name__}")
         fields = cls.__dataclass_fields__
         unknown = set(d) - set(fields)
         if unknown:
@@ -133,11 +141,19 @@ class GripperGeometry:
         except TypeError as e:
             raise InputError(f"{path}: {e}") from None
         g = _checked_frames(g, path)
+        if not isinstance(g.name, str) or not g.name:
+            raise InputError(f"{path}: field 'name' must be a non-empty string, got {g.name!r}")
         for k, v in asdict(g).items():
             if k in _NON_NUMERIC or (k == "palm_width" and v is None):
                 continue
-            if not (isinstance(v, (int, float)) and v > 0):
-                raise InputError(f"{path}: field '{k}' must be a positive number, got {v!r}")
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 < v < float("inf")):
+                raise InputError(f"{path}: field '{k}' must be a finite positive number, got {v!r}")
+            limit = _MAXIMA.get(k, MAX_HAND_SIZE)
+            if v > limit:
+                unit = "" if k in _MAXIMA else " m (sizes are in metres, not millimetres)"
+                raise InputError(f"{path}: field '{k}' must be at most {limit:g}{unit}, got {v!r}")
+        if g.min_width >= g.max_width:
+            raise InputError(f"{path}: field 'min_width' {g.min_width:g} must be below max_width {g.max_width:g}")
         if abs(g.base_to_grasp_center - g.finger_depth / 2) > 1e-6:
             raise InputError(f"{path}: base_to_grasp_center must equal finger_depth / 2")
         return g
@@ -212,9 +228,13 @@ def _checked_frames(g: GripperGeometry, path: Path) -> GripperGeometry:
         v = getattr(g, k)
         if v is None and k.endswith("_xyz"):
             continue
+        # An origin (m) within MAX_HAND_SIZE of the grasp frame; angles (rad) any finite number.
+        bound = MAX_HAND_SIZE if k.endswith("_xyz") else float("inf")
         if (not isinstance(v, (list, tuple)) or len(v) != 3
-                or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and np.isfinite(a) for a in v)):
-            raise InputError(f"{path}: field '{k}' must be a list of 3 numbers, got {v!r}")
+                or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and np.isfinite(a)
+                           and abs(a) <= bound for a in v)):
+            unit = f" (m, within {MAX_HAND_SIZE:g} m)" if k.endswith("_xyz") else " (rad)"
+            raise InputError(f"{path}: field '{k}' must be a list of 3 finite numbers{unit}, got {v!r}")
         fixed[k] = tuple(float(a) for a in v)
     names = g.joint_names
     if (not isinstance(names, (list, tuple)) or len(names) not in (1, 2)

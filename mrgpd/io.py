@@ -12,7 +12,9 @@ import json
 import os
 import stat
 import struct
+import sys
 import uuid
+from io import BytesIO
 from pathlib import Path
 
 import cv2
@@ -41,38 +43,83 @@ def _default_max_pixels() -> int:
     return RuntimeConfig.max_image_pixels
 
 
+def _not_readable(path, what: str, e: OSError) -> InputError:
+    """The one-line InputError of an OSError met opening or reading `path`."""
+    if isinstance(e, FileNotFoundError):
+        return InputError(f"{path}: file not found")
+    if e.errno == errno.ELOOP:
+        return InputError(f"{path}: symbolic link loop (the link points back at itself)")
+    if e.errno == errno.ENAMETOOLONG:
+        return InputError(f"{path}: file name too long")
+    if e.errno == errno.ENXIO:  # open() of a socket, or of a FIFO's write end
+        return InputError(f"{path}: not a regular file (a socket or pipe), expected a {what}")
+    return InputError(f"{path}: cannot read {what} ({e.strerror})")
+
+
+def _check_mode(st: os.stat_result, path, what: str) -> None:
+    if stat.S_ISDIR(st.st_mode):
+        raise InputError(f"{path}: is a folder, expected a {what}")
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"{path}: not a regular file (a device or pipe), expected a {what}")
+
+
 def check_file(path: Path, what: str = "file") -> os.stat_result:
     """stat() a file we are about to read: missing, a symlink loop, a folder or a device
     (e.g. /dev/zero) are one-line InputErrors naming the path."""
     try:
         st = os.stat(path)
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found") from None
     except OSError as e:
-        if e.errno == errno.ELOOP:
-            raise InputError(f"{path}: symbolic link loop (the link points back at itself)") from None
-        raise InputError(f"{path}: cannot read {what} ({e.strerror})") from None
-    if stat.S_ISDIR(st.st_mode):
-        raise InputError(f"{path}: is a folder, expected a {what}")
-    if not stat.S_ISREG(st.st_mode):
-        raise InputError(f"{path}: not a regular file (a device or pipe), expected a {what}")
+        raise _not_readable(path, what, e) from None
+    _check_mode(st, path, what)
     return st
 
 
-def read_bytes_limited(path: str | Path, limit: int, what: str = "file") -> bytes:
-    """The bytes of a regular file of at most `limit` bytes (check_file's errors, or 'over N bytes')."""
+def confined_path(path: str | Path, roots, what: str = "file") -> Path:
+    """`path` with every symbolic link resolved, refused (one-line InputError) unless it lies
+    inside one of the folders `roots` (each resolved too): a link out of them counts as outside."""
     path = Path(path)
-    st = check_file(path, what)
-    if st.st_size > limit:
-        raise InputError(f"{path}: {what} is {st.st_size} bytes, over the {limit}-byte limit")
+    real = Path(os.path.realpath(path))
+    for root in [roots] if isinstance(roots, (str, Path)) else roots:
+        if real.is_relative_to(os.path.realpath(root)):
+            return real
+    names = " or ".join(str(r) for r in ([roots] if isinstance(roots, (str, Path)) else roots))
+    raise InputError(f"{path}: {what} lies outside {names}")
+
+
+def read_bytes_limited(path: str | Path, limit: int, what: str = "file", within=None) -> bytes:
+    """The bytes of a regular file of at most `limit` bytes: the one place files are opened for
+    reading. Refused with a one-line InputError naming the path: missing, a folder, a FIFO,
+    device or socket, over `limit` bytes, or (with `within`, a folder or a list of folders) a
+    path outside `within`, symbolic links resolved."""
+    path = Path(path)
+    target = confined_path(path, within, what) if within is not None else path
+    check_file(target, what)  # a device is refused before open(), which can act on one (a tape rewinds)
+    # O_NONBLOCK: a FIFO swapped in after the stat() opens at once instead of waiting for a writer.
+    # O_NOFOLLOW on a confined path, already resolved: a link swapped in since cannot lead out.
+    flags = os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC | (os.O_NOFOLLOW if within is not None else 0)
     try:
-        with open(path, "rb") as f:
-            data = f.read(limit + 1)
+        fd = os.open(target, flags)
     except OSError as e:
-        raise InputError(f"{path}: cannot read {what} ({e.strerror})") from None
-    if len(data) > limit:  # grew while we read it
+        raise _not_readable(path, what, e) from None
+    try:
+        st = os.fstat(fd)  # what was opened, not what the path named a moment ago
+        _check_mode(st, path, what)
+        if st.st_size > limit:
+            raise InputError(f"{path}: {what} is {st.st_size} bytes, over the {limit}-byte limit")
+        chunks, size = [], 0
+        while size <= limit:  # read at most limit + 1 bytes, whatever fstat() said
+            chunk = os.read(fd, min(limit + 1 - size, 1 << 24))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+    except OSError as e:
+        raise _not_readable(path, what, e) from None
+    finally:
+        os.close(fd)
+    if size > limit:  # grew while we read it
         raise InputError(f"{path}: {what} is over the {limit}-byte limit")
-    return data
+    return b"".join(chunks)
 
 
 def png_header(data: bytes, source: str) -> tuple[int, int, int, int]:
@@ -118,6 +165,9 @@ def read_json(path: Path, limit: int = MAX_JSON_BYTES):
         raise InputError(f"{path}: not valid JSON (not UTF-8 text)") from None
     except RecursionError:
         raise InputError(f"{path}: JSON nested too deeply") from None
+    except ValueError:  # Python's limit on int('123...'), which guards against quadratic parsing
+        raise InputError(f"{path}: not valid JSON (an integer of more than {sys.get_int_max_str_digits()} "
+                         "digits)") from None
 
 
 def _matrix(value, where: str) -> np.ndarray:
@@ -152,7 +202,12 @@ def finite_points(value, where: str, max_points: int | None = None) -> np.ndarra
 def check_cloud_scale(points_camera: np.ndarray, where: str) -> None:
     """A camera-frame cloud (N,3) must be in metres: a tabletop camera sees things within 10 m
     (the depth images' plausibility check, for clouds). A cloud in millimetres would otherwise
-    give no objects, silently."""
+    give no objects, silently. A coordinate beyond MAX_RANGE_M is corrupt data, not a measurement."""
+    far = np.abs(points_camera).max(axis=1)
+    if len(far) and far.max() > MAX_RANGE_M:
+        i = int(np.argmax(far))
+        raise InputError(f"{where}: point {i} at {far[i]:.3g} m from the camera is beyond any depth camera's range "
+                         f"({MAX_RANGE_M:g} m); is the cloud corrupt, or not in metres?")
     median = float(np.median(np.linalg.norm(points_camera, axis=1)))
     extent = float(np.linalg.norm(points_camera.max(axis=0) - points_camera.min(axis=0)))
     if median > 10.0:
@@ -163,12 +218,28 @@ def check_cloud_scale(points_camera: np.ndarray, where: str) -> None:
                          "metres, camera frame)")
 
 
+# Focal lengths (px) within these multiples of the image's larger side: 0.05 is a 170-degree view,
+# 100 a 0.6-degree one; outside, the file's numbers are in another unit or corrupt.
+FOCAL_RANGE = (0.05, 100.0)
+
+
+def check_intrinsics_sense(intr: CameraIntrinsics, source: str) -> None:
+    """A one-line InputError naming `source` for focal lengths no camera has (1e300, 1e-300 px)."""
+    size = max(intr.width, intr.height)
+    for key in ("fx", "fy"):
+        f = getattr(intr, key)
+        if not FOCAL_RANGE[0] * size <= f <= FOCAL_RANGE[1] * size:
+            raise InputError(f"{source}: field '{key}' {f:g} px is implausible for a {intr.width}x{intr.height} "
+                             f"image (expected {FOCAL_RANGE[0]:g} to {FOCAL_RANGE[1]:g} times {size} px)")
+
+
 def parse_camera(d: dict, source: str) -> tuple[CameraIntrinsics, float, np.ndarray | None]:
     """camera.json content to (intrinsics, depth_scale, T_world_camera); errors name `source` and the field.
     T_world_camera is None where camera.json has none (the world is then made from the support plane)."""
     if not isinstance(d, dict):
         raise InputError(f"{source}: expected a JSON object")
     intr = CameraIntrinsics.from_dict(d, source)
+    check_intrinsics_sense(intr, source)
     if "depth_scale" not in d:
         raise InputError(f"{source}: missing field 'depth_scale'")
     depth_scale = finite_number(d["depth_scale"], f"{source}: field 'depth_scale'", positive=True)
@@ -191,9 +262,15 @@ def parse_table_height(d: dict, source: str, has_extrinsics: bool) -> float | No
     return height
 
 
+# m: no depth camera measures farther; a depth beyond is no reading (a sensor's "no return" code, or
+# corrupt data), and a cloud point beyond an error. Bounded values keep squares finite in float32.
+MAX_RANGE_M = 1000.0
+
+
 def decode_depth(depth_raw: np.ndarray, depth_scale: float, source: str) -> np.ndarray:
     """A 16-bit depth image (depth_scale units per metre), or a float one in metres, to metres
-    (float32), validating its unit and content. Float NaN, inf and negative values are no reading (0)."""
+    (float32), validating its unit and content. Float NaN, inf and negative values, and values
+    beyond MAX_RANGE_M, are no reading (0)."""
     if depth_raw.dtype in (np.float32, np.float64):
         return decode_float_depth(depth_raw, source)
     if depth_raw.dtype != np.uint16:
@@ -203,6 +280,7 @@ def decode_depth(depth_raw: np.ndarray, depth_scale: float, source: str) -> np.n
     if not np.any(depth_raw):
         raise InputError(f"{source}: depth image is all zeros (no readings)")
     depth_m = depth_raw.astype(np.float32) / np.float32(depth_scale)
+    depth_m[~(depth_m <= MAX_RANGE_M)] = 0.0  # as decode_float_depth: beyond any camera's range is no reading
     valid = depth_m[depth_m > 0]
     median = float(np.median(valid))
     # A tabletop camera sees things between a few cm and a few metres; outside that
@@ -214,13 +292,15 @@ def decode_depth(depth_raw: np.ndarray, depth_scale: float, source: str) -> np.n
 
 
 def decode_float_depth(depth: np.ndarray, source: str) -> np.ndarray:
-    """A float depth image (H,W) or (H,W,1) in metres to float32 metres, 0 = no reading."""
+    """A float depth image (H,W) or (H,W,1) in metres to float32 metres, 0 = no reading (NaN, inf,
+    values <= 0 or beyond MAX_RANGE_M)."""
     if depth.ndim == 3 and depth.shape[2] == 1:
         depth = depth[:, :, 0]
     if depth.ndim != 2:
         raise InputError(f"{source}: depth must be single-channel, got shape {depth.shape}")
-    depth_m = np.asarray(depth, dtype=np.float32)
-    depth_m = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, np.float32(0.0)).astype(np.float32)
+    with np.errstate(over="ignore"):  # float64 past float32's range turns inf: no reading, as below
+        depth_m = np.asarray(depth, dtype=np.float32)
+    depth_m = np.where((depth_m > 0) & (depth_m <= MAX_RANGE_M), depth_m, np.float32(0.0)).astype(np.float32)
     if not np.any(depth_m):
         raise InputError(f"{source}: depth image has no valid readings")
     median = float(np.median(depth_m[depth_m > 0]))
@@ -239,17 +319,18 @@ def read_depth_file(path: str | Path, max_pixels: int | None = None) -> np.ndarr
     runtime.max_image_pixels): a .png by its header, a .npy or .exr by its size on disk, both
     before decoding."""
     p = Path(path)
-    if not p.exists():
-        raise InputError(f"{p}: file not found")
     suffix = p.suffix.lower()
     max_pixels = _default_max_pixels() if max_pixels is None else max_pixels
-    if suffix in (".npy", ".exr") and p.stat().st_size > 8 * max_pixels + (1 << 16):
-        raise InputError(f"{p}: {p.stat().st_size} bytes is more than a depth image of {max_pixels} pixels "
-                         "(runtime.max_image_pixels)")
+    if suffix in (".npy", ".exr"):
+        st = check_file(p, "depth file")
+        if st.st_size > 8 * max_pixels + (1 << 16):
+            raise InputError(f"{p}: {st.st_size} bytes is more than a depth image of {max_pixels} pixels "
+                             "(runtime.max_image_pixels)")
+        data = read_bytes_limited(p, 8 * max_pixels + (1 << 16), "depth file")
     if suffix == ".npy":
         try:
-            a = np.load(p, allow_pickle=False)
-        except (ValueError, OSError) as e:
+            a = np.load(BytesIO(data), allow_pickle=False)
+        except (ValueError, OSError, EOFError) as e:
             raise InputError(f"{p}: not a readable .npy array ({e})") from None
         if not isinstance(a, np.ndarray) or a.dtype not in (np.float32, np.float64, np.uint16):
             raise InputError(f"{p}: expected a float32/float64 (metres) or uint16 depth array, got "
@@ -258,7 +339,7 @@ def read_depth_file(path: str | Path, max_pixels: int | None = None) -> np.ndarr
     if suffix == ".exr":
         os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
         try:
-            img = cv2.imread(str(p), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
         except cv2.error:
             img = None
         if img is None:
@@ -283,25 +364,21 @@ def parse_intrinsics(d, source: str, depth_scale: float | None = None) -> dict:
         raise InputError(f"{source}: expected a JSON object")
     if "intrinsic_matrix" in d:
         m = d["intrinsic_matrix"]
-        try:
-            K = np.asarray(m, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError):
-            raise InputError(f"{source}: field 'intrinsic_matrix' is not 9 numbers") from None
-        if K.shape != (9,):
-            raise InputError(f"{source}: field 'intrinsic_matrix' must hold 9 numbers (3x3, column-major)")
-        K = K.reshape(3, 3).T  # Open3D writes it column-major
+        # 9 numbers, flat as Open3D writes them or 3 rows of 3; numpy would take "540" or true for one
+        flat = [v for row in m for v in (row if isinstance(row, (list, tuple)) else [row])] \
+            if isinstance(m, (list, tuple)) else None
+        if flat is None or len(flat) != 9 or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in flat):
+            raise InputError(f"{source}: field 'intrinsic_matrix' must hold 9 finite numbers (3x3, column-major)")
+        K = np.asarray(flat, dtype=np.float64).reshape(3, 3).T  # Open3D writes it column-major
+        check_camera_matrix(K, f"{source}: field 'intrinsic_matrix'")
         out = {"width": d.get("width"), "height": d.get("height"), "fx": K[0, 0], "fy": K[1, 1],
                "cx": K[0, 2], "cy": K[1, 2]}
     elif "ppx" in d or "ppy" in d:
         out = {"width": d.get("width"), "height": d.get("height"), "fx": d.get("fx"), "fy": d.get("fy"),
                "cx": d.get("ppx"), "cy": d.get("ppy")}
         if "depth_scale" in d:
-            try:
-                mpu = float(d["depth_scale"])
-            except (TypeError, ValueError):
-                raise InputError(f"{source}: field 'depth_scale' is not a number") from None
-            if not np.isfinite(mpu) or mpu <= 0:
-                raise InputError(f"{source}: field 'depth_scale' must be positive, got {d['depth_scale']!r}")
+            mpu = finite_number(d["depth_scale"], f"{source}: field 'depth_scale'", positive=True)
             out["depth_scale"] = 1.0 / mpu
     elif "fx" in d and "cx" in d:
         out = dict(d)
@@ -314,7 +391,24 @@ def parse_intrinsics(d, source: str, depth_scale: float | None = None) -> dict:
     if depth_scale is not None:
         out["depth_scale"] = float(depth_scale)
     out.setdefault("depth_scale", 1000.0)
+    parse_camera(out, source)  # every field checked now, whichever style the file was in
     return out
+
+
+# The largest skew |K[0,1]| / fx taken as none: CameraIntrinsics has no skew, and this much moves a
+# point at the edge of a 1000-px-high image by under half a pixel.
+MAX_SKEW = 1e-3
+
+
+def check_camera_matrix(K: np.ndarray, where: str) -> None:
+    """A pinhole camera matrix: zeros below the diagonal, K[2,2] = 1 and a negligible skew (one
+    line naming `where` otherwise; a row-major matrix read column-major fails here)."""
+    if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or abs(K[2, 2] - 1.0) > 1e-9:
+        raise InputError(f"{where}: not a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] (column-major); "
+                         f"rows {K[1].tolist()} and {K[2].tolist()}")
+    if abs(K[0, 1]) > MAX_SKEW * abs(K[0, 0]):
+        raise InputError(f"{where}: skew {K[0, 1]:g} is more than {MAX_SKEW:g} of fx {K[0, 0]:g}; "
+                         "skewed cameras are not supported")
 
 
 def read_rgbd_files(color: str | Path, depth: str | Path, intrinsics: str | Path,
@@ -370,6 +464,45 @@ def parse_objects(data, source: str) -> list[ObjectInfo]:
     if len(set(ids)) != len(ids):
         raise InputError(f"{source}: duplicate instance_id values")
     return objects
+
+
+# Where objects.json's meshes may lie: relative entries name files in the repository's meshes/
+# (as mrgpd.sim.objects.MESHES_DIR; not imported, it loads PyBullet); absolute ones what
+# `mrgpd record` writes, pybullet_data's random_urdfs, or files in the dataset's own folder.
+MESHES_DIR = Path(__file__).resolve().parent.parent / "meshes"
+
+
+def mesh_roots(dataset: Path) -> list[Path]:
+    """The folders an objects.json of a scene in `dataset` may name meshes in."""
+    import pybullet_data  # lazy: for its path only, and only where a scene names meshes
+
+    return [Path(dataset), MESHES_DIR, Path(pybullet_data.getDataPath())]
+
+
+def check_mesh_paths(objects: list[ObjectInfo], dataset: Path, source: str) -> None:
+    """Refuse (one-line InputError naming `source` and the object) a `mesh` that resolves,
+    symbolic links followed, outside `mesh_roots(dataset)`, or names something other than a
+    regular file: evaluation reads it later. A missing mesh is left to what needs it."""
+    if not objects:
+        return
+    roots = mesh_roots(dataset)
+    for i, o in enumerate(objects):
+        ref = Path(o.mesh)
+        path = ref if ref.is_absolute() else MESHES_DIR / ref
+        where = f"{source}: objects[{i}]: field 'mesh' {o.mesh!r}"
+        try:
+            real = Path(os.path.realpath(path))
+        except OSError:
+            raise InputError(f"{where}: not a usable path") from None
+        if not any(real.is_relative_to(os.path.realpath(r)) for r in roots):
+            raise InputError(f"{where}: lies outside the dataset folder {dataset}, meshes/ and pybullet_data "
+                             "(refused: a scene names meshes only there)")
+        try:
+            st = os.stat(real)
+        except OSError:
+            continue
+        if not stat.S_ISREG(st.st_mode):
+            raise InputError(f"{where}: not a regular file (a folder, device or pipe)")
 
 
 def _decode_color(bgr: np.ndarray, source: str) -> np.ndarray:
@@ -447,19 +580,57 @@ def read_scene(path: str | Path, max_pixels: int | None = None) -> RGBDFrame:
     depth_raw = read_depth_file(depth_path, max_pixels)
     instances = _read_image(inst_path, cv2.IMREAD_UNCHANGED, max_pixels) if inst_path.exists() else None
     objects = parse_objects(read_json(obj_path), str(obj_path)) if obj_path.exists() else []
+    check_mesh_paths(objects, root.parent, str(obj_path))
     names = {"color": str(color_path), "depth": str(depth_path), "camera": str(cam_path),
              "instances": str(inst_path), "scene": str(root)}
     return build_frame(bgr, depth_raw, camera, names, instances, objects, name=root.name)
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to `path` through a temporary file and a rename: readers never see half a file."""
+def check_replaceable(path: str | Path, what: str = "output") -> os.stat_result | None:
+    """lstat() an output about to be written: None when nothing is there, its stat when it is a
+    regular file; a one-line InputError when it is a symbolic link (writing would replace the
+    link, and through it the user meant the target), a folder, a device, FIFO or socket (as root,
+    `--json /dev/stdout` would replace the device node), or the name is too long."""
     path = Path(path)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the umask applies, unlike mkstemp's 0600
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        if e.errno == errno.ENAMETOOLONG:
+            raise InputError(f"{path}: {what} name too long (at most 255 bytes a name)") from None
+        if e.errno == errno.ENOTDIR:
+            raise InputError(f"{path}: cannot write the {what}: a parent of it is a file, not a folder") from None
+        raise InputError(f"{path}: cannot write the {what} ({e.strerror})") from None
+    if stat.S_ISLNK(st.st_mode):
+        raise InputError(f"{path}: is a symbolic link; refusing to replace it (give the path it points to)")
+    if stat.S_ISDIR(st.st_mode):
+        raise InputError(f"{path}: is a folder; give a file path")
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"{path}: exists and is not a regular file (a device, FIFO or socket); refusing to "
+                         "replace it")
+    return st
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write `data` to `path` through a temporary file and a rename: readers never see half a
+    file, and a crash leaves the old one. Only a regular file (or nothing) is replaced: a
+    symbolic link, device or FIFO there is a one-line InputError (`check_replaceable`)."""
+    path = Path(path)
+    check_replaceable(path)
+    # The temporary name is bounded: a long output name must not make it over the 255-byte limit.
+    tmp = path.parent / f".{path.name[:64]}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
+    try:
+        # O_EXCL|O_NOFOLLOW: never through a link or onto a file someone else put there; the
+        # umask applies, unlike mkstemp's 0600.
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666)
+    except OSError as e:
+        raise InputError(f"{path}: cannot write ({e.strerror})") from None
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+            f.flush()
+            os.fsync(f.fileno())  # the data is on disk before the rename makes it the file
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -636,9 +807,14 @@ def _read_pcd(p: Path, data: bytes) -> tuple[np.ndarray, np.ndarray | None, np.n
     Reads x y z, normal_x normal_y normal_z, packed rgb/rgba or r g b; other fields are skipped."""
     lines, body = _split_header(data, b"DATA", p, "PCD")
     header = {t[0].upper(): t[1:] for t in lines}
+    if len(header) != len(lines):  # a second FIELDS or POINTS line: which one holds is anyone's guess
+        twice = sorted({t[0].upper() for t in lines if sum(u[0].upper() == t[0].upper() for u in lines) > 1})
+        raise InputError(f"{p}: PCD header repeats the {', '.join(twice)} line")
     fields = header.get("FIELDS")
     if not fields:
         raise InputError(f"{p}: PCD header has no FIELDS line")
+    if len(set(fields)) != len(fields):
+        raise InputError(f"{p}: PCD FIELDS name a field twice ({' '.join(fields)})")
     nf = len(fields)
     try:
         sizes = [int(s) for s in header.get("SIZE", [])]
@@ -655,8 +831,10 @@ def _read_pcd(p: Path, data: bytes) -> tuple[np.ndarray, np.ndarray | None, np.n
     for name, size, typ in zip(fields, sizes, types):
         if (typ, size) not in _PCD_DTYPES:
             raise InputError(f"{p}: PCD field '{name}' has unsupported TYPE {typ} with SIZE {size}")
-    if n < 0 or min(counts) < 1:
-        raise InputError(f"{p}: PCD header has a negative POINTS or a COUNT below 1")
+    if n < 0 or width < 0 or height < 0 or min(counts) < 1:
+        raise InputError(f"{p}: PCD header has a negative POINTS, WIDTH or HEIGHT, or a COUNT below 1")
+    if n > len(body):  # each point takes a byte at least: a count no file of this size holds
+        raise InputError(f"{p}: PCD header says {n} points, more than its {len(body)} bytes of data can hold")
     mode = header["DATA"][0].lower() if header["DATA"] else ""
     if mode == "binary_compressed":
         raise InputError(f"{p}: PCD 'DATA binary_compressed' (LZF) is not supported; re-save it as "
@@ -722,16 +900,27 @@ def _read_ply(p: Path, data: bytes) -> tuple[np.ndarray, np.ndarray | None, np.n
     for t in lines:
         try:
             if t[0] == "element":
-                elements.append((t[1], int(t[2]), []))
+                count = int(t[2])
+                if not 0 <= count <= len(body):  # each item takes a byte at least
+                    raise InputError(f"{p}: PLY element '{t[1]}' has count {count}: negative, or more items "
+                                     f"than its {len(body)} bytes of data can hold")
+                if any(e[0] == t[1] for e in elements):
+                    raise InputError(f"{p}: PLY header has two '{t[1]}' elements")
+                elements.append((t[1], count, []))
             elif t[0] == "property":
                 if not elements:
                     raise InputError(f"{p}: PLY 'property' line before any 'element'")
                 if t[1] == "list":
-                    elements[-1][2].append((t[4], None))
+                    prop = (t[4], None)
                 elif t[1] in _PLY_DTYPES:
-                    elements[-1][2].append((t[2], _PLY_DTYPES[t[1]]))
+                    prop = (t[2], _PLY_DTYPES[t[1]])
                 else:
                     raise InputError(f"{p}: PLY property '{t[2]}' has unknown type '{t[1]}'")
+                if any(q[0] == prop[0] for q in elements[-1][2]):
+                    raise InputError(f"{p}: PLY element '{elements[-1][0]}' has two '{prop[0]}' properties")
+                elements[-1][2].append(prop)
+        except InputError:  # an InputError is a ValueError: keep its own message
+            raise
         except (IndexError, ValueError):
             raise InputError(f"{p}: malformed PLY header line {' '.join(t)!r}") from None
     names = [e[0] for e in elements]

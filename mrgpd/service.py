@@ -10,13 +10,22 @@ Stdlib `http.server` keeps the dependency list short; one lock serialises pipeli
 runs (the models are shared, and two cores gain nothing from running two at once). Behind
 the running request at most MAX_WAITING wait; more are answered 503 with a Retry-After of the
 queue's expected wait, so a client's latency is bounded instead of growing with the load.
+A POST is admitted (a place in that queue and its Content-Length of the in-flight body
+budget) from its headers, before its body is read, and bodies are parsed one at a time, so
+memory stays bounded too. Every read has a deadline (request head, body at a minimum rate),
+and a connection still waiting for its request head gives way to a new one when all are
+open, so trickling clients cannot lock out /v1/health, which never waits on the pipeline.
 """
 from __future__ import annotations
 
 import base64
 import binascii
+import gc
+import io as _io
+import itertools
 import json
 import math
+import socket
 import sys
 import threading
 import time
@@ -39,6 +48,7 @@ from .results import output_document
 from .support_plane import frame_in_world
 
 MAX_BODY_BYTES = 32 * 1024 * 1024
+MAX_BODY_BYTES_IN_FLIGHT = 2 * MAX_BODY_BYTES  # admitted bodies (read, parsed or waiting) at once; more get 503
 MAX_WAITING = 4            # requests waiting behind the running one; more get 503 with Retry-After
 MAX_POINTS = 2_000_000
 
@@ -59,12 +69,14 @@ OPENAPI = {
             "responses": {"200": {"description": "the detect JSON (docs/FORMATS.md)",
                                   "content": {"application/json": {"schema": {
                                       "$ref": "#/components/schemas/DetectResult"}}}},
-                          "400": {"description": "malformed request"},
+                          "400": {"description": "malformed request (not JSON, a bad Content-Length)"},
+                          "405": {"description": "method not allowed (see Allow)"},
                           "411": {"description": "Content-Length missing"},
                           "413": {"description": "request too large"},
                           "415": {"description": "not application/json"},
                           "422": {"description": "well-formed but invalid content"},
-                          "503": {"description": "busy (queue full: see Retry-After) or too many connections open"}}}},
+                          "503": {"description": "busy (queue or in-flight body budget full: see Retry-After) "
+                                                 "or too many connections open"}}}},
     },
     "components": {"schemas": {
         "GraspRequest": {"type": "object", "properties": {
@@ -175,6 +187,7 @@ def parse_request(body, max_pixels: int) -> GraspRequest:
                     workspace=parse_workspace(body.get("workspace"), "field 'workspace'"), table_prior=table_prior)
         if "points" in body:
             # The checks the CLI and GraspPipeline.run_cloud make, named after the request's fields.
+            _json_number_rows(body["points"], "field 'points'")
             points = io.finite_points(body["points"], "field 'points'", MAX_POINTS)
             io.check_cloud_scale(points, "field 'points'")
             T = rigid_transform(body.get("T_world_camera", np.eye(4)), "field 'T_world_camera'")
@@ -203,60 +216,148 @@ def parse_request(body, max_pixels: int) -> GraspRequest:
         raise RequestError(422, str(e)) from None
 
 
+def _json_number_rows(value, where: str) -> None:
+    """Rows of JSON numbers only: numpy (io.finite_points) would plan on "1" as 1.0. Rows that
+    are not lists, and true/false, are left to finite_points' own messages."""
+    if not isinstance(value, list) or not set(map(type, value)) <= {list}:
+        return
+    other = set(map(type, itertools.chain.from_iterable(value))) - {int, float, bool}
+    if other:
+        names = sorted({str: "strings", type(None): "null", list: "arrays", dict: "objects"}.get(t, t.__name__)
+                       for t in other)
+        raise RequestError(422, f"{where}: expected numbers [[x,y,z], ...], got {', '.join(names)}")
+
+
+_HUGE = object()  # json.loads' stand-in for an integer no float holds
+
+
+def _holds(value, marker) -> bool:
+    stack = [value]
+    while stack:
+        v = stack.pop()
+        if v is marker:
+            return True
+        if isinstance(v, list):
+            stack.extend(v)
+        elif isinstance(v, dict):
+            stack.extend(v.values())
+    return False
+
+
+def _loads(text: str):
+    """json.loads, where an integer that no float holds is a 400 naming its field: Python refuses
+    over 4,300 digits with a ValueError, and float() of a shorter one raises OverflowError deep
+    in a field's check."""
+    huge: list[int] = []
+
+    def as_int(digits: str):
+        if len(digits) <= 400:
+            value = int(digits)
+            if abs(value) <= sys.float_info.max:
+                return value
+        huge.append(len(digits.lstrip("-")))
+        return _HUGE
+
+    body = json.loads(text, parse_int=as_int)
+    if huge:  # rare: only then look for where it was
+        key = next((k for k, v in body.items() if _holds(v, _HUGE)), None) if isinstance(body, dict) else None
+        raise RequestError(400, f"{f'field {key!r}' if key is not None else 'body'}: an integer of {huge[0]} "
+                                "digits, beyond any number a field takes")
+    return body
+
+
 _FIELD_NAMES = {"color": "field 'color_png'", "depth": "field 'depth_png'", "camera": "field 'camera'",
                 "instances": "field 'instances'", "scene": "request"}
 
 
 class GraspService:
     """Holds the pipeline (models loaded once) and answers requests: `handle(body)` checks the
-    body (`parse_request`), then `answer` runs the pipeline on it under the lock."""
+    body (`parse_request`), then `answer` runs the pipeline on it under the lock. The HTTP
+    handler takes the steps itself: `admitted(n)` from the headers, `parse_body` of the text
+    read, `run` of the request."""
 
-    def __init__(self, cfg: Config, pipeline=None, max_waiting: int = MAX_WAITING) -> None:
+    def __init__(self, cfg: Config, pipeline=None, max_waiting: int = MAX_WAITING,
+                 max_body_bytes_in_flight: int = MAX_BODY_BYTES_IN_FLIGHT) -> None:
         self.cfg = cfg
         self.pipeline = pipeline or GraspPipeline(cfg)
         self.lock = threading.Lock()            # one pipeline run at a time
         self.max_waiting = max_waiting
-        self._admitted = 0                      # requests running or waiting for the lock
+        self.max_body_bytes_in_flight = max_body_bytes_in_flight
+        self._admitted = 0                      # requests admitted: reading, parsing, waiting or running
+        self._body_bytes = 0                    # their Content-Lengths
         self._admission = threading.Lock()
-        self._last_run_s = 1.0                  # how long the last answer took: the Retry-After estimate
+        self._parse_lock = threading.Lock()     # one body's JSON objects (up to ~20x its bytes) at a time
+        self._last_run_s = 1.0                  # how long the last run took: the Retry-After estimate
 
     def handle(self, body) -> dict:
         return self.answer(parse_request(body, self.cfg.runtime.max_image_pixels))
 
     @contextmanager
-    def _admitted_request(self):
-        """A place in the bounded queue: beyond one running and `max_waiting` waiting requests, a
-        503 with Retry-After (the queue's expected wait), so latency stays bounded."""
+    def admitted(self, body_bytes: int = 0):
+        """A place in the bounded queue and `body_bytes` of the in-flight body budget, held until
+        the answer: beyond one running and `max_waiting` other requests, or past the budget, a 503
+        with Retry-After (the queue's expected wait), so latency and memory stay bounded."""
         with self._admission:
-            if self._admitted > self.max_waiting:
-                wait = max(1, math.ceil(self._admitted * self._last_run_s))
-                raise RequestError(503, f"busy: {self._admitted} requests running or waiting; retry in {wait} s",
-                                   retry_after_s=wait)
+            full = self._admitted > self.max_waiting
+            if full or self._body_bytes + body_bytes > self.max_body_bytes_in_flight:
+                wait = max(1, math.ceil(max(1, self._admitted) * self._last_run_s))
+                what = (f"{self._admitted} requests running or waiting" if full else
+                        f"{self._body_bytes} bytes of request bodies in flight, {body_bytes} more over the "
+                        f"budget of {self.max_body_bytes_in_flight}")
+                raise RequestError(503, f"busy: {what}; retry in {wait} s", retry_after_s=wait)
             self._admitted += 1
-            place = self._admitted  # 1: runs at once; k: waits for k - 1 runs
-        t = time.perf_counter()
+            self._body_bytes += body_bytes
         try:
             yield
         finally:
             with self._admission:
                 self._admitted -= 1
-                self._last_run_s = (time.perf_counter() - t) / place
+                self._body_bytes -= body_bytes
+
+    def parse_body(self, text: str) -> GraspRequest:
+        """The checked request of a body's text (400: not JSON; 422: a bad field). One body at a
+        time: its JSON objects are many times its size, and are gone once this returns."""
+        collecting = gc.isenabled()
+        with self._parse_lock:
+            # JSON makes no cycles: the collector's passes over millions of new lists (a second
+            # of a 32 MiB body's parse, holding the GIL that /v1/health needs) find nothing.
+            gc.disable()
+            try:
+                req, error = self._parse_text(text), None
+            except RequestError as e:  # a fresh one: the traceback's frames would keep the JSON objects
+                req, error = None, RequestError(e.status, str(e), e.retry_after_s)
+            finally:
+                if collecting:
+                    gc.enable()
+        if error is not None:
+            raise error
+        return req
+
+    def _parse_text(self, text: str) -> GraspRequest:
+        try:
+            body = _loads(text)
+        except json.JSONDecodeError:
+            raise RequestError(400, "body is not valid JSON") from None
+        except RecursionError:
+            raise RequestError(400, "body is JSON nested too deeply") from None
+        return parse_request(body, self.cfg.runtime.max_image_pixels)
 
     def answer(self, req: GraspRequest) -> dict:
         """The response document of a checked request; a scene the pipeline refuses is a 422."""
-        with self._admitted_request():
-            return self._answer(req)
+        with self.admitted():
+            return self.run(req)
 
-    def _answer(self, req: GraspRequest) -> dict:
+    def run(self, req: GraspRequest) -> dict:
+        """`answer` for a request already admitted."""
         try:
             if req.points_camera is not None:
-                with self.lock:
+                with self.lock, self._timed():
                     result = self.pipeline.run_cloud(req.points_camera, req.T_world_camera, target=req.target,
                                                      workspace=req.workspace)
                 return self._document(result, req.T_world_camera, req)
             max_pixels = self.cfg.runtime.max_image_pixels
             # Decoding under the lock: concurrent requests never hold more than one request's images.
-            with self.lock:
+            with self.lock, self._timed():
                 bgr = io.decode_png(req.color_png, "field 'color_png'", max_pixels)
                 depth_raw = io.decode_png(req.depth_png, "field 'depth_png'", max_pixels)
                 frame = frame_in_world(io.build_frame(bgr, depth_raw, req.camera, _FIELD_NAMES))
@@ -272,6 +373,14 @@ class GraspService:
         except InputError as e:
             raise RequestError(422, str(e)) from None
 
+    @contextmanager
+    def _timed(self):
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self._last_run_s = time.perf_counter() - t
+
     def _document(self, result, T_world_camera, req: GraspRequest) -> dict:
         doc = output_document(result, T_world_camera, req.frame_out, req.all_grasps, req.fmt, req.pose,
                               self.pipeline.gripper, self.cfg)
@@ -284,71 +393,167 @@ class GraspService:
 
 
 READ_TIMEOUT_S = 30.0      # a client that sends nothing for this long is dropped (slowloris)
-MAX_CONNECTIONS = 64       # connections served at once; more are answered 503 and closed
+HEAD_TIMEOUT_S = 30.0      # the request line and headers must be in this long after the connection opens
+BODY_TIMEOUT_S = 30.0      # the body must be in this long after the headers, plus its size at
+MIN_BODY_RATE = 1 << 20    # this many bytes per second: a trickled body is dropped, not only a silent one
+MAX_CONNECTIONS = 64       # connections open at once; beyond, one still waiting for its head is dropped, or 503
+ROUTES = {"/v1/health": ("GET", "HEAD"), "/openapi.json": ("GET", "HEAD"), "/v1/grasps": ("POST",)}
 
 
-def make_handler(service: GraspService, read_timeout: float = READ_TIMEOUT_S):
+class _DeadlineReader(_io.RawIOBase):
+    """A connection's reads, each waiting at most `idle_s` and never past `deadline` (monotonic
+    seconds), which the handler sets per phase: a per-byte timeout alone lets a client that
+    sends a byte now and then hold the connection for ever."""
+
+    def __init__(self, sock, idle_s: float) -> None:
+        self.sock, self.idle_s, self.deadline = sock, idle_s, math.inf
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        left = self.deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError("deadline passed")
+        self.sock.settimeout(min(self.idle_s, left))
+        return self.sock.recv_into(b)
+
+
+def _short(text: str, n: int = 120) -> str:
+    return text if len(text) <= n else text[:n] + "..."
+
+
+def make_handler(service: GraspService, read_timeout: float = READ_TIMEOUT_S, head_timeout: float = HEAD_TIMEOUT_S,
+                 body_timeout: float = BODY_TIMEOUT_S, min_body_rate: float = MIN_BODY_RATE):
     class Handler(BaseHTTPRequestHandler):
         server_version = "mrgpd/1"
-        timeout = read_timeout  # socket timeout of every read and write on the connection
+        timeout = read_timeout  # socket timeout of every write (and, at most, of every read)
 
         def log_message(self, fmt, *args):  # quiet by default; errors still reach the client
             pass
 
-        def _send(self, status: int, doc: dict, body: bool = True, retry_after_s: int | None = None) -> None:
+        def setup(self) -> None:
+            super().setup()
+            self.rfile.close()  # replaced: reads against the phase's deadline
+            self.reader = _DeadlineReader(self.connection, read_timeout)
+            self.rfile = _io.BufferedReader(self.reader)
+
+        def handle_one_request(self) -> None:
+            """BaseHTTPRequestHandler's, with a deadline on the request head, and every method
+            answered by `_dispatch` (JSON) instead of http.server's HTML 501."""
+            self.server.awaiting_head(self.request)
+            self.reader.deadline = time.monotonic() + head_timeout
+            self.command = self.request_version = self.requestline = ""
+            try:
+                self.raw_requestline = self.rfile.readline(65537)
+                if len(self.raw_requestline) > 65536:
+                    self.send_error(414, "request line over 65536 bytes")
+                    return
+                if not self.raw_requestline.endswith(b"\n"):  # closed (or dropped) before a whole line
+                    self.close_connection = True
+                    return
+                if not self.parse_request():  # its refusals go through send_error: JSON
+                    return
+                if not self.server.request_started(self.request):  # dropped for a new connection meanwhile
+                    self.close_connection = True
+                    return
+                self._dispatch()
+                self.wfile.flush()
+            except (ConnectionError, TimeoutError):  # the client went away, stalled or trickled: nothing to answer
+                self.close_connection = True
+
+        def send_error(self, code, message=None, explain=None) -> None:
+            # http.server's own refusals (bad request line, headers too long or too many) in JSON too,
+            # always after a status line (http.server writes none for what it took for HTTP/0.9)
+            self.close_connection = True
+            self.request_version = "HTTP/1.0"
+            self._send(code, {"error": message or self.responses.get(code, ("refused",))[0]})
+
+        def _send(self, status: int, doc: dict, retry_after_s: int | None = None, headers: dict | None = None) -> None:
             data = json.dumps(doc).encode()
+            self.connection.settimeout(read_timeout)  # a read may have left it shorter
             self.send_response(status)
             self.send_header("Content-Type", "application/json")
             if retry_after_s is not None:
                 self.send_header("Retry-After", str(retry_after_s))
+            for k, v in (headers or {}).items():
+                self.send_header(k, v)
             self.send_header("Content-Length", str(len(data)))
             self.end_headers()
-            if body:
+            if self.command != "HEAD":
                 self.wfile.write(data)
 
-        def _get(self, body: bool) -> None:
-            if self.path == "/v1/health":
-                self._send(200, {"status": "ok"}, body)
-            elif self.path == "/openapi.json":
-                self._send(200, OPENAPI, body)
+        def _dispatch(self) -> None:
+            """Any method on any path: 404 for an unknown path, 405 with Allow for a method the
+            path does not take. Health and OpenAPI take no lock and no admission."""
+            allowed = ROUTES.get(self.path)
+            if allowed is None:
+                self.close_connection = True  # a body, if any, is not read
+                self._send(404, {"error": f"no such path {_short(self.path)}"})
+            elif self.command not in allowed:
+                self.close_connection = True
+                self._send(405, {"error": f"method {_short(self.command, 20)} not allowed on {self.path}; "
+                                          f"allowed: {', '.join(allowed)}"}, headers={"Allow": ", ".join(allowed)})
+            elif self.command == "POST":
+                self._post()
             else:
-                self._send(404, {"error": f"no such path {self.path}"}, body)
+                self._send(200, {"status": "ok"} if self.path == "/v1/health" else OPENAPI)
 
-        def do_GET(self):
-            self._get(True)
+        def _body_length(self) -> int:
+            """The checked Content-Length, before anything of the body is read."""
+            if not self.headers.get("Content-Type", "").startswith("application/json"):
+                raise RequestError(415, "Content-Type must be application/json")
+            if "Transfer-Encoding" in self.headers:
+                raise RequestError(411, "Content-Length is required (Transfer-Encoding is not accepted)")
+            values = self.headers.get_all("Content-Length") or []
+            if not values:
+                raise RequestError(411, "Content-Length is required")
+            length = values[0].strip()
+            if len(set(values)) > 1 or not (length.isascii() and length.isdigit()):
+                raise RequestError(400, f"Content-Length is invalid: expected one whole number of bytes, got "
+                                        f"{_short(', '.join(values), 40)!r}")
+            n = int(length) if len(length) <= 18 else MAX_BODY_BYTES + 1  # int() of 4,300 digits raises
+            if n > MAX_BODY_BYTES:
+                raise RequestError(413, f"request body of {_short(length, 20)} bytes is over the limit of "
+                                        f"{MAX_BODY_BYTES} bytes")
+            return n
 
-        def do_HEAD(self):
-            self._get(False)
-
-        def do_POST(self):
+        def _read_text(self, n: int) -> str | None:
+            """The body's n bytes as text, read against its deadline; None when the client closed first."""
+            self.reader.deadline = time.monotonic() + body_timeout + n / min_body_rate
+            raw = bytearray(n)  # no more than the admitted bytes, allocated once
+            view, got = memoryview(raw), 0
+            while got < n:
+                k = self.rfile.readinto(view[got:])
+                if not k:
+                    return None
+                got += k
+            view.release()
             try:
-                if self.path != "/v1/grasps":
-                    raise RequestError(404, f"no such path {self.path}")
-                ctype = self.headers.get("Content-Type", "")
-                if not ctype.startswith("application/json"):
-                    raise RequestError(415, "Content-Type must be application/json")
-                length = self.headers.get("Content-Length")
-                if length is None:
-                    raise RequestError(411, "Content-Length is required")
-                try:
-                    n = int(length)
-                except ValueError:
-                    raise RequestError(400, "Content-Length is not a number") from None
-                if n < 0 or n > MAX_BODY_BYTES:
-                    self.close_connection = True  # don't read a body we refuse
-                    raise RequestError(413, f"request body over {MAX_BODY_BYTES} bytes")
-                raw = self.rfile.read(n)
-                if len(raw) < n:  # the client closed the connection half way
+                return raw.decode("utf-8")
+            except UnicodeDecodeError:
+                raise RequestError(400, "body is not valid JSON (not UTF-8)") from None
+
+        def _answer_body(self, n: int) -> dict | None:
+            """The answer to the admitted body of n bytes; None when the client closed first."""
+            text = self._read_text(n)
+            if text is None:
+                return None
+            req = service.parse_body(text)
+            del text  # the request holds what the pipeline needs
+            return service.run(req)
+
+        def _post(self) -> None:
+            try:
+                n = self._body_length()
+                with service.admitted(n):  # a 503 here comes before the body is read
+                    doc = self._answer_body(n)
+                if doc is None:  # the client closed the connection half way
                     self.close_connection = True
                     return
-                try:
-                    body = json.loads(raw)
-                except (json.JSONDecodeError, UnicodeDecodeError):
-                    raise RequestError(400, "body is not valid JSON") from None
-                except RecursionError:
-                    raise RequestError(400, "body is JSON nested too deeply") from None
-                self._send(200, service.handle(body))
+                self._send(200, doc)
             except RequestError as e:
+                self.close_connection = True  # the body may be unread
                 self._send(e.status, {"error": str(e)}, retry_after_s=e.retry_after_s)
             except (ConnectionError, TimeoutError):  # the client went away or stalled: nothing to answer
                 self.close_connection = True
@@ -358,42 +563,70 @@ def make_handler(service: GraspService, read_timeout: float = READ_TIMEOUT_S):
                       f"{traceback.format_exc()}", file=sys.stderr, flush=True)
                 self._send(500, {"error": f"internal error (reference {ref} in the server log)"})
 
-        def do_PUT(self):
-            self._send(405, {"error": "method not allowed"})
-
-        do_DELETE = do_PUT
-
     return Handler
 
 
 class PlannerServer(ThreadingHTTPServer):
-    """ThreadingHTTPServer with a bound on the connections served at once and no traceback
-    printed when a client disconnects or times out."""
+    """ThreadingHTTPServer with a bound on the connections open at once, and no traceback printed
+    when a client disconnects or times out. When all are open, a new connection takes the place
+    of the one that has waited longest for its request head (an idle or trickling client): only
+    when every connection has a request in progress is the new one answered 503."""
 
     daemon_threads = True
+    request_queue_size = 128  # socketserver's 5 would hold further connections back ~1 s in the kernel
 
     def __init__(self, *args, max_connections: int = MAX_CONNECTIONS, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.slots = threading.BoundedSemaphore(max_connections)
+        self.max_connections = max_connections
+        self._open: dict = {}  # socket: monotonic time it began waiting for a request head; None: in a request
+        self._open_lock = threading.Lock()
 
     def process_request(self, request, client_address):
-        if not self.slots.acquire(blocking=False):
-            try:  # answer at once (no thread) and close
-                request.settimeout(1.0)
-                body = b'{"error": "too many connections open"}'
-                request.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
-                                b"Content-Length: %d\r\nConnection: close\r\n\r\n%s" % (len(body), body))
-            except OSError:
-                pass
-            self.shutdown_request(request)
-            return
+        with self._open_lock:
+            if len(self._open) >= self.max_connections:
+                waiting = [s for s, t in self._open.items() if t is not None]
+                if not waiting:
+                    self._refuse(request)
+                    return
+                oldest = min(waiting, key=self._open.__getitem__)
+                del self._open[oldest]  # its thread sees the connection end and exits
+                try:
+                    oldest.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+            self._open[request] = time.monotonic()
         super().process_request(request, client_address)
+
+    def _refuse(self, request) -> None:
+        try:  # answer at once (no thread) and close
+            request.settimeout(1.0)
+            body = b'{"error": "too many connections open, each with a request in progress"}'
+            request.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\nRetry-After: 1\r\n"
+                            b"Content-Length: %d\r\nConnection: close\r\n\r\n%s" % (len(body), body))
+        except OSError:
+            pass
+        self.shutdown_request(request)
+
+    def awaiting_head(self, request) -> None:
+        with self._open_lock:
+            if self._open.get(request) is None and request in self._open:
+                self._open[request] = time.monotonic()
+
+    def request_started(self, request) -> bool:
+        """Marks the connection as in a request (no longer to be dropped for a new one); False
+        when it was dropped already."""
+        with self._open_lock:
+            if request not in self._open:
+                return False
+            self._open[request] = None
+            return True
 
     def process_request_thread(self, request, client_address):
         try:
             super().process_request_thread(request, client_address)
         finally:
-            self.slots.release()
+            with self._open_lock:
+                self._open.pop(request, None)
 
     def handle_error(self, request, client_address):
         exc = sys.exc_info()[1]
@@ -403,7 +636,11 @@ class PlannerServer(ThreadingHTTPServer):
 
 
 def make_server(service: GraspService, host: str = "127.0.0.1", port: int = 8080,
-                max_connections: int = MAX_CONNECTIONS, read_timeout: float = READ_TIMEOUT_S) -> ThreadingHTTPServer:
-    """The service's HTTP server: a client silent for `read_timeout` seconds is dropped, and at
-    most `max_connections` are served at once (more get a 503)."""
-    return PlannerServer((host, port), make_handler(service, read_timeout), max_connections=max_connections)
+                max_connections: int = MAX_CONNECTIONS, read_timeout: float = READ_TIMEOUT_S,
+                head_timeout: float = HEAD_TIMEOUT_S, body_timeout: float = BODY_TIMEOUT_S,
+                min_body_rate: float = MIN_BODY_RATE) -> ThreadingHTTPServer:
+    """The service's HTTP server: a client silent for `read_timeout` seconds, whose request head
+    is not in `head_timeout` after connecting, or whose body is not in `body_timeout` plus its
+    size at `min_body_rate` bytes/s, is dropped; at most `max_connections` are open at once."""
+    handler = make_handler(service, read_timeout, head_timeout, body_timeout, min_body_rate)
+    return PlannerServer((host, port), handler, max_connections=max_connections)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import http.client
 import json
+import select
 import socket
 import threading
 import time
@@ -153,8 +154,11 @@ def test_half_sent_requests_time_out_without_tracebacks(addr, capfd):
             socks.append(s)
     assert healthy(addr)
     t = time.perf_counter()
-    for s in socks:  # the server drops each after its 1 s read timeout
-        assert s.recv(1) == b""
+    for s in socks:  # the server drops each after its 1 s read timeout, or (beyond the queue) answers 503 at once
+        first = s.recv(65536)
+        assert first == b"" or first.startswith(b"HTTP/1.0 503 ") and b"busy" in first
+        while first:
+            first = s.recv(65536)
         s.close()
     assert time.perf_counter() - t < 10
     assert healthy(addr)
@@ -162,39 +166,276 @@ def test_half_sent_requests_time_out_without_tracebacks(addr, capfd):
     assert "Traceback" not in err
 
 
-def test_connection_cap_answers_503_then_recovers(service):
-    server = _serve(service, max_connections=3, read_timeout=1.0)
+def test_connection_cap_drops_the_longest_idle_then_answers_503_when_all_are_busy(service):
+    """All connections open and idle: a new one takes the place of the one idle longest. All with
+    a request in progress (here: bodies still coming): a 503 with Retry-After, then recovery."""
+    server = _serve(service, max_connections=3, read_timeout=5.0)
     try:
         idle = [socket.create_connection(server.server_address, timeout=10) for _ in range(3)]
         time.sleep(0.2)
-        status, doc = call(server.server_address, "GET", "/v1/health")
-        assert status == 503 and "too many" in doc["error"]
+        assert healthy(server.server_address)
+        assert idle[0].recv(1) == b""  # the oldest was dropped for it
         for s in idle:
             s.close()
-        time.sleep(1.5)
+        uploads = [post_head(server.server_address, 100) for _ in range(3)]
+        time.sleep(0.2)
+        conn = http.client.HTTPConnection(*server.server_address, timeout=10)
+        conn.request("GET", "/v1/health")
+        r = conn.getresponse()
+        assert r.status == 503 and int(r.getheader("Retry-After")) >= 1 and "too many" in json.loads(r.read())["error"]
+        conn.close()
+        for s in uploads:
+            s.close()
+        time.sleep(0.3)
         assert healthy(server.server_address)
     finally:
         server.shutdown()
         server.server_close()
 
 
-class _Failing:
-    """A service whose handler fails inside: the 500 must not carry the exception's text."""
+def post_head(addr, length, extra: bytes = b"") -> socket.socket:
+    """A socket that has sent a POST's head promising `length` bytes of body, and none of it."""
+    s = socket.create_connection(addr, timeout=10)
+    s.sendall(b"POST /v1/grasps HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+              b"Content-Length: %d\r\n%s\r\n" % (length, extra))
+    return s
 
-    def handle(self, body):
+
+def reply(sock) -> tuple[int, dict, dict]:
+    """Status, headers and JSON body of the reply on `sock`."""
+    r = http.client.HTTPResponse(sock)
+    r.begin()
+    raw = r.read()
+    return r.status, dict(r.getheaders()), (json.loads(raw) if raw else None)
+
+
+class _Failing(GraspService):
+    """A service whose run fails inside: the 500 must not carry the exception's text."""
+
+    def __init__(self):
+        super().__init__(_cfg(), pipeline=object())
+
+    def run(self, req):
         raise RuntimeError("secret path /home/someone/.ssh/id_rsa")
 
 
 def test_500_does_not_echo_exception_text(capfd):
     server = _serve(_Failing())
     try:
-        status, doc = call(server.server_address, "POST", "/v1/grasps", {})
+        status, doc = call(server.server_address, "POST", "/v1/grasps", {"points": cloud_points()})
         assert status == 500 and "secret" not in doc["error"] and "reference" in doc["error"]
         assert "secret" in capfd.readouterr().err  # the server's log keeps the details
         assert healthy(server.server_address)
     finally:
         server.shutdown()
         server.server_close()
+
+
+# ---- issue 33: admission before the body, deadlines, every method in JSON -------------------
+
+def _trickle(socks: dict, addr, reconnect: bool, dropped: list) -> None:
+    """One step for each trickling socket: a byte of its request head (or, after a full head, of
+    its body); a socket the server closed is noted in `dropped` (seconds it lasted) and, with
+    `reconnect`, replaced, as a slowloris client would."""
+    for s, (k, t0) in list(socks.items()):
+        try:
+            readable, _, _ = select.select([s], [], [], 0)
+            gone = bool(readable) and s.recv(4096) == b""
+            if not gone:
+                s.send(b" " if k == "body" else b"X")
+        except OSError:
+            gone = True
+        if gone:
+            dropped.append(time.perf_counter() - t0)
+            s.close()
+            del socks[s]
+            if reconnect:
+                _open_trickler(socks, addr, k)
+
+
+def _open_trickler(socks: dict, addr, kind: str) -> None:
+    s = post_head(addr, 1000) if kind == "body" else socket.create_connection(addr, timeout=10)
+    if kind == "head":
+        s.sendall(b"GET /v1/health HTTP/1.1\\r\\nHost: x\\r\\nX-Slow: ")
+    socks[s] = (kind, time.perf_counter())
+
+
+def _health_s(addr) -> float:
+    t = time.perf_counter()
+    assert call(addr, "GET", "/v1/health", timeout=5) == (200, {"status": "ok"})
+    return time.perf_counter() - t
+
+
+def test_trickling_heads_and_bodies_are_dropped_at_their_deadlines(service):
+    """16 clients each sending a byte every 0.1 s (never silent for the 1 s read timeout): those
+    trickling a request head are dropped at the head deadline, those trickling a body at the body
+    deadline, and health answers within 1 s throughout."""
+    roomy = GraspService(service.cfg, pipeline=service.pipeline, max_waiting=16)  # all 8 uploads admitted
+    server = _serve(roomy, read_timeout=1.0, head_timeout=1.5, body_timeout=1.0)
+    addr = server.server_address
+    socks, dropped = {}, []
+    try:
+        for i in range(16):
+            _open_trickler(socks, addr, "body" if i % 2 else "head")
+        worst, t = 0.0, time.perf_counter()
+        while socks and time.perf_counter() - t < 4:
+            _trickle(socks, addr, False, dropped)
+            worst = max(worst, _health_s(addr))
+            time.sleep(0.1)
+        assert not socks and len(dropped) == 16
+        assert max(dropped) < 2.5 and worst < 1.0, (dropped, worst)
+        assert roomy._admitted == 0 and roomy._body_bytes == 0
+    finally:
+        for s in socks:
+            s.close()
+        server.shutdown()
+        server.server_close()
+
+
+def test_health_answers_under_as_many_trickling_clients_as_connections(service):
+    """max_connections trickling clients that reconnect when dropped (a slowloris attack at the
+    connection cap): every health request is answered 200 within 1 s."""
+    server = _serve(service, max_connections=16, read_timeout=5.0, head_timeout=5.0, body_timeout=5.0)
+    addr = server.server_address
+    socks, dropped = {}, []
+    try:
+        for i in range(16):
+            _open_trickler(socks, addr, "body" if i % 4 == 0 else "head")
+        time.sleep(0.2)
+        times, t = [], time.perf_counter()
+        while time.perf_counter() - t < 2:
+            _trickle(socks, addr, True, dropped)
+            times.append(_health_s(addr))
+            time.sleep(0.05)
+        assert len(times) > 10 and max(times) < 1.0, max(times)
+        assert dropped  # health took the places of tricklers
+    finally:
+        for s in socks:
+            s.close()
+        server.shutdown()
+        server.server_close()
+
+
+@pytest.mark.parametrize("method, path, status, allow", [
+    ("PATCH", "/v1/grasps", 405, "POST"), ("OPTIONS", "/v1/grasps", 405, "POST"),
+    ("DELETE", "/v1/grasps", 405, "POST"), ("PUT", "/v1/grasps", 405, "POST"),
+    ("GET", "/v1/grasps", 405, "POST"), ("BREW", "/v1/grasps", 405, "POST"),
+    ("POST", "/v1/health", 405, "GET, HEAD"), ("OPTIONS", "/openapi.json", 405, "GET, HEAD"),
+    ("PATCH", "/v2/nothing", 404, None), ("OPTIONS", "*", 404, None),
+])
+def test_every_method_is_answered_in_json(addr, method, path, status, allow):
+    conn = http.client.HTTPConnection(*addr, timeout=10)
+    conn.request(method, path, body=b"{}", headers={"Content-Type": "application/json"})
+    r = conn.getresponse()
+    doc = json.loads(r.read())
+    conn.close()
+    assert r.status == status and r.getheader("Content-Type") == "application/json"
+    assert r.getheader("Allow") == allow and isinstance(doc["error"], str)
+    assert (method in doc["error"]) if status == 405 else (path in doc["error"])
+    assert healthy(addr)
+
+
+def test_a_malformed_request_line_is_answered_in_json(addr):
+    s = socket.create_connection(addr, timeout=10)
+    s.sendall(b"GET /v1/health HTTP/9.x\r\n\r\n")
+    status, headers, doc = reply(s)
+    s.close()
+    assert status == 400 and headers["Content-Type"] == "application/json" and "version" in doc["error"]
+
+
+@pytest.mark.parametrize("length, status", [
+    ("-1", 400), ("ten", 400), ("+5", 400), ("1e3", 400), ("12 13", 400), ("", 400), ("\u00b2", 400),
+    ("9" * 5000, 413), ("33554433", 413),
+])
+def test_content_length_is_checked_before_the_body(addr, length, status):
+    s = socket.create_connection(addr, timeout=10)
+    s.sendall(b"POST /v1/grasps HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: "
+              + length.encode("latin-1") + b"\r\n\r\n")  # and no body: the answer must not wait for one
+    got, _, doc = reply(s)
+    s.close()
+    assert got == status and ("Content-Length" if status == 400 else "33554432") in doc["error"]
+    assert healthy(addr)
+
+
+def test_two_different_content_lengths_and_chunked_bodies_are_refused(addr):
+    for extra, status in ((b"Content-Length: 3\r\n", 400), (b"Transfer-Encoding: chunked\r\n", 411)):
+        s = post_head(addr, 2, extra)
+        got, _, doc = reply(s)
+        s.close()
+        assert got == status and "Content-Length" in doc["error"]
+
+
+def test_a_body_over_the_limit_is_answered_413_from_its_head(addr):
+    """Only the headers are sent: the 413 comes without the server waiting for the 40 MiB."""
+    s = post_head(addr, 40 << 20)
+    t = time.perf_counter()
+    got, _, doc = reply(s)
+    s.close()
+    assert got == 413 and "33554432" in doc["error"] and time.perf_counter() - t < 1.0
+
+
+def test_admission_is_decided_before_the_body_is_read(service):
+    """A body budget of 1000 bytes in flight and one waiting place: an upload holding 800 bytes
+    makes the next 800-byte one a 503 with Retry-After from its head alone, as is a request past
+    the queue; health and the OpenAPI document answer meanwhile, also while the pipeline is busy;
+    once the first upload ends, its budget is free again."""
+    small = GraspService(service.cfg, pipeline=service.pipeline, max_waiting=1, max_body_bytes_in_flight=1000)
+    server = _serve(small, read_timeout=5.0)
+    addr = server.server_address
+    try:
+        first = post_head(addr, 800)
+        for _ in range(100):
+            if small._body_bytes == 800:
+                break
+            time.sleep(0.01)
+        second = post_head(addr, 800)
+        got, headers, doc = reply(second)
+        second.close()
+        assert got == 503 and int(headers["Retry-After"]) >= 1 and "budget of 1000" in doc["error"]
+        other = post_head(addr, 100)  # fits the budget: the second place in the queue
+        with small.lock:  # as if a plan were running
+            third = post_head(addr, 100)
+            got, headers, doc = reply(third)
+            third.close()
+            assert got == 503 and int(headers["Retry-After"]) >= 1 and "2 requests" in doc["error"]
+            t = time.perf_counter()
+            assert healthy(addr) and call(addr, "GET", "/openapi.json")[0] == 200
+            assert time.perf_counter() - t < 1.0
+        first.close()
+        other.close()
+        for _ in range(100):
+            if small._body_bytes == 0:
+                break
+            time.sleep(0.01)
+        assert small._admitted == 0 and small._body_bytes == 0
+        status, doc = call(addr, "POST", "/v1/grasps", b" " * 800)
+        assert status == 400 and "JSON" in doc["error"]  # admitted and read this time
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+@pytest.mark.parametrize("points, words", [
+    ([["1", "2", "3"]] * 50, "strings"),
+    ([[0.1, 0.0, 0.6]] * 49 + [["0.1", 0.0, 0.6]], "strings"),
+    ([[0.1, None, 0.6]] * 50, "null"),
+    ([[[0.1], 0.0, 0.6]] * 50, "arrays"),
+])
+def test_points_must_be_json_numbers(addr, points, words):
+    status, doc = call(addr, "POST", "/v1/grasps", {"points": points})
+    assert status == 422 and "field 'points'" in doc["error"] and words in doc["error"]
+
+
+@pytest.mark.parametrize("body, where", [
+    (b'{"points": [[' + b"1" * 5000 + b', 0, 0.6]]}', "field 'points'"),
+    (b'{"points": [[-' + b"9" * 400 + b', 0, 0.6]]}', "field 'points'"),
+    (b'{"points": [[0, 0, 0.6]], "workspace": [' + b"1" * 310 + b', 0, 0, 1, 1, 1]}', "field 'workspace'"),
+    (b'[' + b"7" * 4301 + b']', "body"),
+])
+def test_an_integer_no_float_holds_is_400(addr, body, where):
+    status, doc = call(addr, "POST", "/v1/grasps", body)
+    assert status == 400 and where in doc["error"] and "digits" in doc["error"]
+    assert healthy(addr)
 
 
 json_leaf = st.one_of(st.none(), st.booleans(), st.integers(-10**9, 10**9), st.floats(allow_nan=True),

@@ -13,8 +13,9 @@ from pathlib import Path
 from ..config import PROTOCOLS, load_config, with_values
 from ..errors import InputError
 from ..progress import progress_bar
-from .common import (OutputLock, add_pipeline_arguments, apply_pipeline_arguments, check_output_path,
-                     check_scene_objects, parse_targets, pipeline_plan, sidecar_path, write_json)
+from .common import (MAX_SEED, MAX_SEEDS, OutputLock, add_pipeline_arguments, apply_pipeline_arguments,
+                     check_output_path, check_scene_objects, check_seed, parse_targets, pipeline_plan, sidecar_path,
+                     write_json)
 
 
 def add_arguments(p) -> None:
@@ -58,14 +59,20 @@ def _check_resume(params_path: Path, params: dict, log, rounds: int, seeds: list
     from ..eval.trials import round_seed
 
     if params_path.exists():
+        from ..io import read_json  # here: mrgpd.io loads OpenCV
+
         try:
-            old = json.loads(params_path.read_text())
-        except ValueError:
-            raise InputError(f"{params_path}: unreadable; cannot tell which run --resume continues") from None
+            old = read_json(params_path)  # bounded, a regular file only: a FIFO or /dev/zero is refused
+        except InputError as e:
+            raise InputError(f"{e}; cannot tell which run --resume continues") from None
+        old_config = old.get("config") if isinstance(old, dict) else None
+        if not isinstance(old_config, dict):
+            raise InputError(f"{params_path}: not the parameters of a sim-trials run (no 'config' object); "
+                             "cannot tell which run --resume continues")
+        old_sections = {s: v for s, v in old_config.items() if isinstance(v, dict)}  # a wrong one: all differ
         diff = sorted(k for k in params if k != "config" and old.get(k) != params[k])
-        old_config = old.get("config", {})
         diff += sorted(f"config.{s}.{k}" for s, v in params["config"].items() if isinstance(v, dict)
-                       for k in v if old_config.get(s, {}).get(k) != v[k])
+                       for k in v if old_sections.get(s, {}).get(k) != v[k])
         # and the top-level values (the gripper)
         diff += sorted(f"config.{s}" for s, v in params["config"].items()
                        if not isinstance(v, dict) and old_config.get(s) != v)
@@ -81,17 +88,22 @@ def _check_resume(params_path: Path, params: dict, log, rounds: int, seeds: list
 
 
 def parse_seeds(text: str) -> list[int]:
-    """'0-4' -> [0, 1, 2, 3, 4]; '0,3,7' -> [0, 3, 7]."""
+    """'0-4' -> [0, 1, 2, 3, 4]; '0,3,7' -> [0, 3, 7]; at most MAX_SEEDS seeds, each 0 to MAX_SEED."""
     try:
         if "-" in text.strip().lstrip("-"):
-            a, b = text.split("-", 1)
-            seeds = list(range(int(a), int(b) + 1))
+            a, b = (int(v) for v in text.split("-", 1))
         else:
-            seeds = [int(t) for t in text.split(",") if t.strip()]
+            a, b, seeds = None, None, [int(t) for t in text.split(",") if t.strip()]
     except ValueError:
-        seeds = []
+        a, b, seeds = None, None, []
+    if a is not None:
+        if b - a + 1 > MAX_SEEDS:  # counted before the list is made: 0-100000000 would be gigabytes
+            raise InputError(f"--seeds {text!r}: {b - a + 1} seeds, over the limit of {MAX_SEEDS}")
+        seeds = list(range(a, b + 1))
     if not seeds or any(x < 0 for x in seeds) or len(set(seeds)) != len(seeds):
         raise InputError(f"--seeds {text!r}: expected A-B (A <= B) or a comma list of distinct seeds >= 0")
+    if len(seeds) > MAX_SEEDS or max(seeds) > MAX_SEED:
+        raise InputError(f"--seeds {text!r}: expected at most {MAX_SEEDS} seeds, each at most {MAX_SEED}")
     return seeds
 
 
@@ -104,9 +116,10 @@ def run(args, cfg) -> int:
     if args.address and args.backend != "ray":
         raise InputError("--address: only with --backend ray")
     out = check_output_path(args.json, "--json")
+    check_output_path(args.vis3d_dir, "--vis3d-dir", folder=True)
     if args.protocol:  # the preset goes under the config file and --set, as sim.protocol in them would
         cfg = load_config(args.config, [f"sim.protocol={args.protocol}"] + list(args.overrides))
-    seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
+    seeds = parse_seeds(args.seeds) if args.seeds else [check_seed(args.seed)]
     cfg = apply_pipeline_arguments(args, cfg)
     # The config written with the results must be the one that ran.
     cfg = with_values(cfg, {"sim.scene_type": args.scene_type, "sim.objects": args.objects, "sim.split": args.split},

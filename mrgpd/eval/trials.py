@@ -33,7 +33,7 @@ import numpy as np
 from ..config import Config, with_values
 from ..errors import InputError
 from ..geometry import matrix_to_quat_xyzw
-from ..io import atomic_write_bytes
+from ..io import atomic_write_bytes, read_bytes_limited
 from ..sim.world import World
 from ..types import GraspSet, RGBDFrame
 from ..vis3d import write_vis3d
@@ -226,6 +226,9 @@ def across_seeds(summaries: list[dict]) -> dict:
 
 
 # ---- the attempts file: appended as rounds finish, so a killed run keeps them -----------------
+MAX_ATTEMPTS_BYTES = 1 << 30  # bytes of an attempts file read back by --resume (a few KB an attempt)
+
+
 class AttemptsLog:
     """The attempts JSONL of a run, kept on disk as it grows.
 
@@ -245,10 +248,12 @@ class AttemptsLog:
         if resume and self.path.exists():
             self.rounds = self._read_complete_rounds()
         self._rewrite()  # the file now holds exactly the kept rounds (or nothing)
-        self.file = open(self.path, "ab")
+        # O_NOFOLLOW: the file _rewrite just made, never a link put in its place since.
+        self.file = os.fdopen(os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_NOFOLLOW | os.O_CLOEXEC), "ab")
 
     def _read_complete_rounds(self) -> dict[tuple, list[dict]]:
-        data = self.path.read_bytes()
+        # Bounded, a regular file only: a FIFO or a link to /dev/zero is refused, not read forever.
+        data = read_bytes_limited(self.path, MAX_ATTEMPTS_BYTES, "attempts file")
         end = data.rfind(b"\n") + 1
         torn = end < len(data)
         rounds: dict[tuple, list[dict]] = {}

@@ -93,7 +93,47 @@ def load_checkpoint(path: Path) -> dict:
                          f"{type(e).__name__})") from None
     if not isinstance(ck, dict) or any(k not in ck for k in CHECKPOINT_KEYS):
         raise InputError(f"--resume {path}: not an mrgpd scorer checkpoint (needs {', '.join(CHECKPOINT_KEYS)})")
+    _check_fields(ck, f"--resume {path}: field")
     return ck
+
+
+# Epochs a checkpoint may have run: the shipped scorer took 40; 10^5 is no run anyone makes.
+MAX_CHECKPOINT_EPOCH = 100_000
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _check_fields(ck: dict, where: str) -> None:
+    """One-line InputErrors naming the field of a checkpoint with the right keys but values that
+    train_scorer never writes: the epoch count must match the history it carries, metrics be numbers."""
+    model = ck["model"]
+    if not isinstance(model, dict) or not model or not all(
+            isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in model.items()):
+        raise InputError(f"{where} 'model': expected a mapping of parameter names to tensors")
+    opt = ck["optimizer"]
+    if not (isinstance(opt, dict) and isinstance(opt.get("state"), dict) and isinstance(opt.get("param_groups"), list)):
+        raise InputError(f"{where} 'optimizer': expected an optimiser state (state, param_groups)")
+    for key, top in (("channels", 15), ("image_size", 1024)):
+        if not _is_int(ck[key]) or not 1 <= ck[key] <= top:
+            raise InputError(f"{where} '{key}': expected an integer from 1 to {top}, got {ck[key]!r}")
+    epoch, history, best = ck["epoch"], ck["history"], ck["best"]
+    if not _is_int(epoch) or not 0 <= epoch <= MAX_CHECKPOINT_EPOCH:
+        raise InputError(f"{where} 'epoch': expected an integer from 0 to {MAX_CHECKPOINT_EPOCH}, got {epoch!r}")
+    if not isinstance(history, list) or not all(isinstance(m, dict) for m in history) or len(history) != epoch:
+        raise InputError(f"{where} 'history': expected one mapping per epoch run ({epoch}), got "
+                         f"{len(history) if isinstance(history, list) else type(history).__name__}")
+    if not isinstance(best, dict):
+        raise InputError(f"{where} 'best': expected a mapping (the best epoch's metrics)")
+    if "epoch" in best and not (_is_int(best["epoch"]) and 1 <= best["epoch"] <= epoch):
+        raise InputError(f"{where} 'best': its epoch {best['epoch']!r} is not one of the {epoch} run")
+    for part in ("val", "test"):  # compared and printed as numbers
+        metrics = best.get(part, {})
+        if not isinstance(metrics, dict) or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for k, v in metrics.items()
+                if k in ("accuracy", "precision", "recall", "auc")):
+            raise InputError(f"{where} 'best': '{part}' must map accuracy, precision, recall and auc to numbers")
 
 
 def _resume(path: Path, net: nn.Module, opt, channels: int, size: int) -> tuple[int, dict, list]:
@@ -102,8 +142,13 @@ def _resume(path: Path, net: nn.Module, opt, channels: int, size: int) -> tuple[
     if (ck.get("channels"), ck.get("image_size")) != (channels, size):
         raise InputError(f"--resume {path}: checkpoint is for {ck.get('channels')}x{ck.get('image_size')} images, "
                          f"data are {channels}x{size}")
-    net.load_state_dict(ck["model"])
-    opt.load_state_dict(ck["optimizer"])
+    try:  # tensor shapes and optimiser groups: what only this network can tell
+        net.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+    except (RuntimeError, ValueError, KeyError, TypeError) as e:
+        first = str(e).split("\n\t")[1] if "\n\t" in str(e) else (str(e).splitlines() or [type(e).__name__])[0]
+        raise InputError(f"--resume {path}: fields 'model'/'optimizer' do not fit the scorer network "
+                         f"({first.strip()[:200]})") from None
     return ck["epoch"], ck["best"], ck["history"]
 
 

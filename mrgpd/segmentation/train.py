@@ -44,8 +44,8 @@ from . import GENERIC_CLASS
 from .datasets import (Augment, CocoSource, SceneFolderSource, SegmentationDataset, collate, object_set_class_names,
                        scene_class_names)
 from .inputs import channel_names
-from .maskrcnn import (WEIGHTS_FORMAT, MaskRCNNSegmenter, arch_from_config, build_maskrcnn, check_input_mode, full_arch,
-                       maskrcnn_with_weights, save_weights)
+from .maskrcnn import (ARCH_KEYS, WEIGHTS_FORMAT, MaskRCNNSegmenter, arch_from_config, build_maskrcnn,
+                       check_input_mode, full_arch, maskrcnn_with_weights, save_weights)
 from .metrics import evaluate_segmentation
 from .oracle import OracleSegmenter
 from .roi_align import use_trainable_roi_align
@@ -79,10 +79,59 @@ def lr_factor(step: int, warmup: int, total: int) -> float:
     return 0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * t))
 
 
+# Steps a checkpoint may have run: 10^7 is months of CPU training (train-seg runs 6,000 by default).
+MAX_CHECKPOINT_STEP = 10 ** 7
+
+
+def _checked_fields(ck: dict, path) -> None:
+    """A one-line InputError naming the file and the field for a checkpoint or weights file whose
+    format tag is right but whose fields are not what train-seg writes (a crafted or damaged file)."""
+    where = f"{path}: field"
+    tensors = "state_dict" if ck["format"] == WEIGHTS_FORMAT else "model"
+    state = ck.get(tensors)
+    if not isinstance(state, dict) or not state or not all(
+            isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
+        raise InputError(f"{where} '{tensors}': expected a mapping of parameter names to tensors")
+    names = ck.get("class_names")
+    if (not isinstance(names, list) or not 1 <= len(names) <= 1000 or len(set(map(str, names))) != len(names)
+            or not all(isinstance(n, str) and n.strip() for n in names)):
+        raise InputError(f"{where} 'class_names': expected a list of 1 to 1000 distinct class names")
+    arch = ck.get("arch")
+    if not isinstance(arch, dict) or any(k not in ARCH_KEYS for k in arch):
+        raise InputError(f"{where} 'arch': expected a mapping of {', '.join(ARCH_KEYS)}")
+    with_values(Config(), {f"segmentation.{k}": v for k, v in arch.items()}, f"{path}: field 'arch'")
+    extra = ck.get("extra", {}) if ck["format"] == WEIGHTS_FORMAT else ck
+    if not isinstance(extra, dict):
+        raise InputError(f"{where} 'extra': expected a mapping")
+    step = extra.get("step", 0)
+    if isinstance(step, bool) or not isinstance(step, int) or not 0 <= step <= MAX_CHECKPOINT_STEP:
+        raise InputError(f"{where} 'step': expected an integer from 0 to {MAX_CHECKPOINT_STEP}, got {step!r}")
+    if ck["format"] == WEIGHTS_FORMAT:
+        return
+    if "step" not in ck:
+        raise InputError(f"{where} 'step': missing")
+    options = ck.get("options")
+    if options is not None:  # the run that wrote it stopped at or before its own final step
+        final = options.get("steps") if isinstance(options, dict) else None
+        if isinstance(final, bool) or not isinstance(final, int) or step > final:
+            raise InputError(f"{where} 'step': {step} is past the run's final step ({final!r} in 'options')")
+    opt = ck.get("optimizer")
+    if opt is not None and not (isinstance(opt, dict) and isinstance(opt.get("state"), dict)
+                                and isinstance(opt.get("param_groups"), list)):
+        raise InputError(f"{where} 'optimizer': expected an optimiser state (state, param_groups) or none")
+    rng = ck.get("torch_rng")
+    if rng is not None and not (isinstance(rng, torch.Tensor) and rng.dtype == torch.uint8 and rng.ndim == 1):
+        raise InputError(f"{where} 'torch_rng': expected torch's random state (a uint8 tensor) or none")
+    if ck.get("last_val") is not None and not isinstance(ck["last_val"], dict):
+        raise InputError(f"{where} 'last_val': expected a mapping of metrics or none")
+
+
 def load_checkpoint(path: str | Path) -> dict:
-    """A training checkpoint or an exported weights file, as {'model', 'class_names', 'arch', 'step', ...}."""
+    """A training checkpoint or an exported weights file, as {'model', 'class_names', 'arch', 'step', ...};
+    its fields checked (types, ranges) before anything is built from them."""
     ck = load_file(path, (CHECKPOINT_FORMAT, WEIGHTS_FORMAT), "segmentation checkpoint",
                    "make one with `mrgpd train-seg`")
+    _checked_fields(ck, path)
     if ck["format"] == CHECKPOINT_FORMAT:
         return ck
     return {"model": fp32_state(ck["state_dict"]), "class_names": ck["class_names"], "arch": ck["arch"],
@@ -279,10 +328,14 @@ def _model_and_optimizer(opts: TrainOptions, cfg: Config, ck: dict | None, adapt
     model.to(device).train()
     params = [p for p in model.parameters() if p.requires_grad]
     opt = make_optimizer(params, cfg)
-    if ck and ck.get("optimizer") and not adapting:
-        opt.load_state_dict(ck["optimizer"])
-    if ck and ck.get("torch_rng") is not None and not adapting:
-        torch.set_rng_state(ck["torch_rng"])
+    try:  # shapes load_checkpoint cannot know: the optimiser's groups, the RNG state's size
+        if ck and ck.get("optimizer") and not adapting:
+            opt.load_state_dict(ck["optimizer"])
+        if ck and ck.get("torch_rng") is not None and not adapting:
+            torch.set_rng_state(ck["torch_rng"])
+    except (ValueError, RuntimeError, KeyError, TypeError) as e:
+        raise InputError(f"--resume {opts.resume}: fields 'optimizer'/'torch_rng' do not fit this network "
+                         f"({str(e).splitlines()[0][:200] if str(e) else type(e).__name__})") from None
     return model, opt, params, start
 
 
