@@ -192,6 +192,7 @@ segmentation:
   cluster_min_points: 30
   unexplained_clusters: true
   unexplained_margin: 0.01
+  unexplained_join_fraction: 0.2
   wall_thickness: 0.01
 screening:
   enabled: true

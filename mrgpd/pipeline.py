@@ -69,10 +69,11 @@ class PipelineResult:
     them passed the depth-tolerance check (mrgpd.candidates.depth_tolerance; chosen first).
     candidates: every scored candidate with its target id (after screening when on).
     objects: the object clouds the grasps are for.  masks: the segmentation (None for
-    point-cloud input): the segmenter's masks, then the last `num_unexplained` ones, clusters
-    that no mask explained (segmentation.geometric.add_unexplained_clusters; made in the
-    "cloud" stage).  timing_s: wall seconds per stage + total; cpu_s: the same in process CPU
-    seconds.  table_plane: (4,) the plane every hand was kept above (world frame: the support
+    point-cloud input): the segmenter's masks, completed by the clusters of points no mask
+    explained (segmentation.geometric.add_unexplained_clusters, in the "cloud" stage: each joins
+    the mask it continues, or is one of the last `num_unexplained` masks); `network_masks`: the
+    segmenter's own, as it gave them.  timing_s: wall seconds per stage + total; cpu_s: the
+    same in process CPU seconds.  table_plane: (4,) the plane every hand was kept above (world frame: the support
     plane, or where that was refused the floor through the lowest points), or None.  support: the
     scene's support plane (mrgpd.support_plane, world frame), the one every stage used; None with
     table removal off.  num_samples: the samples drawn over all objects.  depth_scale: the view's
@@ -93,14 +94,11 @@ class PipelineResult:
     num_samples: int = 0
     support: SupportPlane | None = None
     depth_scale: DepthScale = NOT_KNOWN
+    network_masks: InstanceMasks | None = None
 
     def segmenter_masks(self) -> InstanceMasks | None:
-        """The segmenter's own masks, without the unexplained clusters added after it."""
-        if self.masks is None or self.num_unexplained == 0:
-            return self.masks
-        k = len(self.masks) - self.num_unexplained
-        return InstanceMasks(self.masks.masks[:k], self.masks.instance_ids[:k], self.masks.labels[:k],
-                             self.masks.scores[:k])
+        """The segmenter's own masks, without the unexplained clusters joined or added after it."""
+        return self.masks if self.network_masks is None else self.network_masks
 
     def labels(self) -> dict[int, str]:
         return {o.instance_id: o.label for o in self.objects}
@@ -256,7 +254,7 @@ class GraspPipeline:
             with timer("cloud"):
                 scene = scene_cloud(frame, self.cfg.perception)
         seed = self.cfg.candidates.seed if seed is None else seed
-        num_found = len(masks)
+        num_found, network_masks = len(masks), masks
         camera_world = np.asarray(frame.T_world_camera)[:3, 3]
         with timer("cloud"):
             # One support plane per frame: the one its world frame was made from, where it was.
@@ -279,7 +277,7 @@ class GraspPipeline:
             best, tolerant = best[order], tolerant[order]
         timer.finish()
         return PipelineResult(best, cands, objects, masks, scene, timer.wall, tolerant, len(masks) - num_found,
-                              timer.cpu, depth_scale=depth_scale, **found)
+                              timer.cpu, depth_scale=depth_scale, network_masks=network_masks, **found)
 
     @_in_torch_threads
     def run_cloud(self, points: np.ndarray, T_world_camera: np.ndarray | None = None, target=None,

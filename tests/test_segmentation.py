@@ -548,11 +548,12 @@ def test_second_detection_of_one_object_is_dropped_and_a_neighbour_kept():
     assert len(detections_to_masks(det, ["bottle", "can"], 0.5, True, 0.5)) == 2
 
 
-def test_unexplained_points_within_1_cm_of_a_masked_object_are_not_a_new_object():
+def test_unexplained_points_beside_a_masked_object_join_it_or_are_an_object_of_their_own():
     """A masked 3 x 3 x 4 cm block on a table (z = 0) and an unmasked wall beside it, two sheets
-    1 mm apart, 3 cm wide and 3 cm tall, 2 mm grid: 8-9 mm from the block's face it is the block's
-    unmasked fringe (all within unexplained_margin 1 cm: no new object), 13-14 mm away it is an
-    object of its own; with a 5 mm margin the near wall is one too."""
+    1 mm apart, 3 cm wide and 3 cm tall, 2 mm grid. 8-9 mm from the block's face it is the block's
+    unmasked fringe (within unexplained_margin 1 cm: left as it is); 13-14 mm away it lies within
+    margin + cluster_eps (2 cm) of the block: the rest of the block, joined to its mask; 25 mm away
+    it is an object of its own; with a 5 mm margin the near wall is not fringe and joins."""
     from mrgpd.segmentation.geometric import add_unexplained_clusters
     from mrgpd.types import ObjectCloud
 
@@ -561,8 +562,9 @@ def test_unexplained_points_within_1_cm_of_a_masked_object_are_not_a_new_object(
     s = np.arange(-0.015, 0.01501, 0.002)
     block = np.stack(np.meshgrid(s, s, np.arange(0.0, 0.0401, 0.002), indexing="ij"), -1).reshape(-1, 3)
     cfg, table_distance = Config().segmentation, Config().perception.table_distance
-    assert cfg.unexplained_margin == 0.01
-    for gap, margin, new_objects in ((0.008, 0.01, 0), (0.013, 0.01, 1), (0.008, 0.005, 1)):
+    assert cfg.unexplained_margin == 0.01 and cfg.cluster_eps == 0.01
+    for gap, margin, outcome in ((0.008, 0.01, "fringe"), (0.013, 0.01, "joins"), (0.025, 0.01, "new"),
+                                 (0.008, 0.005, "joins")):
         x = 0.015 + gap + np.array([0.0, 0.001])
         wall = np.stack(np.meshgrid(x, s, np.arange(0.006, 0.0361, 0.002), indexing="ij"), -1).reshape(-1, 3)
         points = np.concatenate([table, block, wall])
@@ -571,19 +573,24 @@ def test_unexplained_points_within_1_cm_of_a_masked_object_are_not_a_new_object(
         scene = ObjectCloud(0, "scene", points, None, pix, frame="world")
         block_mask = np.zeros(shape[0] * shape[1], bool)
         block_mask[len(table):len(table) + len(block)] = True
+        wall_pixels = np.zeros(shape[0] * shape[1], bool)
+        wall_pixels[len(table) + len(block):len(points)] = True
         masks = InstanceMasks(block_mask.reshape(1, *shape), [1], ["box"], [0.9])
         out = add_unexplained_clusters(masks, scene, dataclasses.replace(cfg, unexplained_margin=margin),
                                        table_distance, shape)
-        assert len(out) == 1 + new_objects, (gap, margin)
-        if new_objects:
-            wall_pixels = np.zeros(shape[0] * shape[1], bool)
-            wall_pixels[len(table) + len(block):len(points)] = True
+        if outcome == "fringe":
+            assert out is masks, (gap, margin)
+        elif outcome == "joins":
+            assert len(out) == 1 and out.labels == ["box"] and out.scores[0] == 0.9, (gap, margin)
+            grown = out.masks[0].reshape(-1)
+            assert grown[block_mask].all() and grown[wall_pixels].mean() > 0.95
+        else:
+            assert len(out) == 2, (gap, margin)
             new = out.masks[1].reshape(-1)
             assert out.labels[1] == "object" and out.instance_ids[1] == 2
-            # the wall (all of it at this commit), never the block's pixels
+            # the wall, never the block's pixels; the block's mask unchanged
             assert new[wall_pixels].mean() > 0.95 and not (new & block_mask).any()
-        else:
-            assert out is masks
+            assert np.array_equal(out.masks[0].reshape(-1), block_mask)
 
 
 def test_unexplained_clusters_find_the_object_a_segmenter_missed():

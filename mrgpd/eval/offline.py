@@ -210,6 +210,7 @@ class _Tally:
     def __init__(self) -> None:
         self.preds: list[InstanceMasks] = []
         self.gts: list[InstanceMasks] = []
+        self.detect_preds: list[InstanceMasks] = []  # detect's masks: the segmenter's, completed
         self.class_names: set[str] = set()
         self.top1: list[bool] = []
         self.aps: list[float] = []
@@ -222,16 +223,23 @@ class _Tally:
         self.per_scene: list[dict] = []
         self.truth_kinds = {"meshes": 0, "instances": 0, "observation_only": 0}
 
-    def add_masks(self, frame, predicted: InstanceMasks) -> dict:
-        """The frame's instances.png as ground truth for `predicted` (the segmenter's masks); the
-        scene's record fields: labelled instances and those a mask matches at IoU 0.5, any class."""
+    def add_masks(self, frame, predicted: InstanceMasks, detected: InstanceMasks | None = None) -> dict:
+        """The frame's instances.png as ground truth for `predicted` (the segmenter's masks) and
+        `detected` (detect's: those completed by the unexplained clusters; given for all scenes of
+        a run or none); the scene's record fields: labelled instances and those a mask matches at
+        IoU 0.5, any class."""
         labels = {o.instance_id: o.label for o in frame.objects}
         truth = InstanceMasks.from_id_image(frame.instances, labels)
         self.gts.append(truth)
         self.preds.append(predicted)
         self.class_names.update(labels.values())
         matched = greedy_match(mask_iou(predicted.masks, truth.masks), predicted.scores)
-        return {"instances": len(truth), "matched": len(matched)}
+        rec = {"instances": len(truth), "matched": len(matched)}
+        if detected is not None:
+            self.detect_preds.append(detected)
+            rec.update(detect_masks=len(detected),
+                       detect_matched=len(greedy_match(mask_iou(detected.masks, truth.masks), detected.scores)))
+        return rec
 
     def add_timing(self, timing_s: dict[str, float]) -> None:
         for k, v in timing_s.items():
@@ -273,10 +281,13 @@ class _Tally:
 
     def document(self) -> dict:
         seg = evaluate_segmentation(self.preds, self.gts, sorted(self.class_names)) if self.gts else {}
+        detect = (evaluate_segmentation(self.detect_preds, self.gts, sorted(self.class_names))
+                  if self.gts and len(self.detect_preds) == len(self.gts) else None)
         observed = self.observed
         return {
             "scenes": len(self.per_scene),
             "segmentation": seg,
+            "detect_segmentation": detect,
             "grasps": {
                 "top1_success": float(np.mean(self.top1)) if self.top1 else None,
                 "ap": float(np.mean(self.aps)) if self.aps else None,
@@ -321,7 +332,9 @@ def _grasp_scene(path, frame, cfg: Config, pipeline, tally: _Tally, vis_dir) -> 
                       else "observation_only"] += 1
     if frame.instances is not None:
         masks = result.segmenter_masks()  # the network's masks: the metrics are of the segmenter
-        rec.update(tally.add_masks(frame, masks if masks is not None else InstanceMasks.empty(*frame.depth_m.shape)))
+        empty = InstanceMasks.empty(*frame.depth_m.shape)
+        rec.update(tally.add_masks(frame, masks if masks is not None else empty,
+                                   result.masks if result.masks is not None else empty))
     if frame.objects:
         rec.update(tally.judge_on_meshes(frame, result, pipeline.gripper, cfg, _drawn_depth_scale(path)))
     else:

@@ -165,29 +165,51 @@ def _pixel_spacing(px: np.ndarray, W: int) -> int:
     return int(np.clip(np.ceil(np.median(d[:, 1])), 1, 15))
 
 
+def _filled_mask(px: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(H*W,) bool: the flat pixels `px` of a cluster's points, gaps closed. The scene cloud holds
+    one point per voxel, a pixel every few pixels: a closing as wide as the points' typical
+    spacing, then one pixel more, so the mask is filled, not dotted."""
+    H, W = shape
+    m = np.zeros(H * W, np.uint8)
+    m[px] = 1
+    r = _pixel_spacing(px, W)
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    m = cv2.dilate(cv2.morphologyEx(m.reshape(H, W), cv2.MORPH_CLOSE, disc), np.ones((3, 3), np.uint8))
+    return m.reshape(-1).astype(bool)
+
+
 def add_unexplained_clusters(masks: InstanceMasks, scene: ObjectCloud, cfg: SegmentationConfig,
                              table_distance: float, shape: tuple[int, int], seed: int = 0,
                              support: SupportPlane | None = None, wall_extent: float = 0.0) -> InstanceMasks:
-    """`masks` plus one mask (label "object", score 0) per cluster of the scene points that no
-    mask holds and that lie more than cfg.unexplained_margin from every masked point (mask
-    borders and a half-masked object's other side are not new objects), walls wider than
-    `wall_extent` (m, the gripper's opening) excepted (`wall_clusters`). The table is the
-    scene's `support` plane (world frame; None: found as in `cluster_cloud`, its smallest band
-    `table_distance`, perception.table_distance); clusters need cfg.cluster_min_points points.
+    """`masks` completed by the scene points that no mask holds: clustered as in `cluster_cloud`
+    (those within cfg.unexplained_margin of a masked point left out: mask borders and a
+    half-masked object's other side are not new objects), each cluster either joins a mask or
+    becomes one more mask (label "object", score 0); walls wider than `wall_extent` (m, the
+    gripper's opening) are neither (`wall_clusters`).
+
+    A cluster joins the mask it lies against when at least cfg.unexplained_join_fraction of its
+    points are within unexplained_margin + cluster_eps of that mask's points: it is the rest of
+    an object the network masked short (on real piles such pieces were most of the new masks:
+    fragments of 76-636 pixels on masked objects), and a separate object that touches a mask
+    lies mostly beyond that band. The table is the scene's `support` plane (world frame; None:
+    found as in `cluster_cloud`, its smallest band `table_distance`, perception.table_distance);
+    clusters need cfg.cluster_min_points points.
 
     scene: the world-frame scene cloud (z up) with each point's pixel index in an image of
-    `shape` (H,W). A new mask holds its points' pixels and their 8 neighbours that no other
-    mask holds. Returns `masks` itself when nothing is unexplained.
+    `shape` (H,W). A cluster's pixels are its points' pixels, gaps closed (`_filled_mask`), less
+    those another mask holds. Returns `masks` itself when nothing is unexplained.
     """
     H, W = shape
     if len(scene) == 0:
         return masks
-    covered = masks.masks.reshape(len(masks), -1).any(axis=0) if len(masks) else np.zeros(H * W, bool)
+    flat = masks.masks.reshape(len(masks), H * W)
+    covered = flat.any(axis=0) if len(masks) else np.zeros(H * W, bool)
     pix = scene.pixel_index
     masked = (pix >= 0) & covered[np.maximum(pix, 0)]
     free = np.flatnonzero(~masked)
     if len(free) < cfg.cluster_min_points:
         return masks
+    tree, owner = None, None
     if masked.any():
         # The masked objects' points, away from the table: those lying on it are its points.
         if support is None:
@@ -197,25 +219,34 @@ def add_unexplained_clusters(masks: InstanceMasks, scene: ObjectCloud, cfg: Segm
         obj = masked if plane is None else masked & (scene.points @ plane[:3] + plane[3] >
                                                      max(table_distance, support.band))
         if obj.any():
-            d, _ = cKDTree(scene.points[obj]).query(scene.points[free], distance_upper_bound=cfg.unexplained_margin)
+            obj_idx = np.flatnonzero(obj)
+            owner = flat[:, pix[obj_idx]].argmax(axis=0)  # the mask of each object point
+            tree = cKDTree(scene.points[obj_idx])
+            d, _ = tree.query(scene.points[free], distance_upper_bound=cfg.unexplained_margin)
             free = free[~np.isfinite(d)]
     labels = cluster_cloud(scene.points[free], cfg, table_distance, up=UP_WORLD, seed=seed, support=support,
                            wall_extent=wall_extent)
     if labels.max(initial=-1) < 0:
         return masks
-    next_id = int(masks.instance_ids.max(initial=0)) + 1
+    joined = flat.copy()
     new = []
+    band = cfg.unexplained_margin + cfg.cluster_eps
     for k in range(int(labels.max()) + 1):
-        px = pix[free[labels == k]]
-        px = px[px >= 0]
-        m = np.zeros(H * W, np.uint8)
-        m[px] = 1
-        # The scene cloud holds one point per voxel, a pixel every few pixels: close the gaps
-        # (a kernel as wide as the points' typical spacing) so the mask is filled, not dotted.
-        r = _pixel_spacing(px, W)
-        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        m = cv2.dilate(cv2.morphologyEx(m.reshape(H, W), cv2.MORPH_CLOSE, disc), np.ones((3, 3), np.uint8))
-        new.append((m.reshape(-1).astype(bool) & ~covered).reshape(H, W))
+        members = free[labels == k]
+        px = pix[members]
+        filled = _filled_mask(px[px >= 0], shape) & ~covered
+        if tree is not None:
+            d, j = tree.query(scene.points[members], distance_upper_bound=band)
+            near = np.isfinite(d)
+            if near.mean() >= cfg.unexplained_join_fraction:
+                to = int(np.bincount(owner[j[near]], minlength=len(masks)).argmax())
+                joined[to] |= filled
+                continue
+        new.append(filled)
+    if not new and np.array_equal(joined, flat):
+        return masks
+    next_id = int(masks.instance_ids.max(initial=0)) + 1
+    all_masks = np.concatenate([joined, np.asarray(new, bool).reshape(len(new), H * W)]).reshape(-1, H, W)
     ids = np.r_[masks.instance_ids, np.arange(next_id, next_id + len(new))]
-    return InstanceMasks(np.concatenate([masks.masks, np.stack(new)]), ids,
-                         list(masks.labels) + [UNEXPLAINED_LABEL] * len(new), np.r_[masks.scores, np.zeros(len(new))])
+    return InstanceMasks(all_masks, ids, list(masks.labels) + [UNEXPLAINED_LABEL] * len(new),
+                         np.r_[masks.scores, np.zeros(len(new))])
