@@ -136,6 +136,15 @@ def test_sim_trials_bad_seed_is_one_line(tmp_path, capsys, argv):
     assert argv[0] in line
 
 
+@pytest.mark.parametrize("argv", [["record", "--scenes", "1", "--out", "{tmp}/rec"], ["demo", "--vis", "{tmp}/d.png"],
+                                  ["gen-grasp-data", "--scenes", "1", "--out", "{tmp}/g"]])
+def test_every_seeded_command_refuses_a_negative_seed(tmp_path, capsys, argv):
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    line = one_line_exit_2(capsys, *argv, "--seed", "-1")
+    assert "--seed" in line
+    assert not any(tmp_path.iterdir())  # refused before any work
+
+
 # ---- 3. gripper files -----------------------------------------------------------------------
 
 NUMERIC_FIELDS = ["max_width", "min_width", "finger_depth", "finger_thickness", "hand_height", "palm_depth",

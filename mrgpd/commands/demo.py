@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import time
 
-from .common import add_pipeline_arguments, apply_pipeline_arguments, check_output_path, plan_of, write_json
+from .common import (add_pipeline_arguments, apply_pipeline_arguments, check_output_path, check_seed, plan_of,
+                     write_json)
 
 
 def add_arguments(parser) -> None:
@@ -28,6 +29,7 @@ def run(args, cfg) -> int:
     from ..pipeline import GraspPipeline
     from ..vis import draw_scene, save_rgb
 
+    check_seed(args.seed)
     cfg = apply_pipeline_arguments(args, cfg)
     check_output_path(args.vis, "--vis")
     check_output_path(args.json, "--json")

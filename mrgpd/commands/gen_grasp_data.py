@@ -12,7 +12,7 @@ import time
 from ..config import with_values
 from ..errors import InputError
 from ..progress import progress_bar
-from .common import check_output_path, write_json
+from .common import check_output_path, check_seed, write_json
 
 
 def add_arguments(parser) -> None:
@@ -47,6 +47,7 @@ def _one(job):
 def run(args, cfg) -> int:
     from ..graspdata import ShardWriter, agreement, write_summary
 
+    check_seed(args.seed)
     for name in ("scenes", "per_class", "max_candidates", "samples", "workers", "shard_size"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')}: must be at least 1, got {getattr(args, name)}")

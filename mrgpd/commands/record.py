@@ -6,7 +6,7 @@ from pathlib import Path
 
 from ..config import MAX_SCENE_OBJECTS
 from ..errors import InputError
-from .common import OutputLock, check_output_path, check_scene_objects, write_json
+from .common import OutputLock, check_output_path, check_scene_objects, check_seed, write_json
 
 
 def add_arguments(parser) -> None:
@@ -30,6 +30,7 @@ def add_arguments(parser) -> None:
 def run(args, cfg) -> int:
     from ..sim.record import record_scenes
 
+    check_seed(args.seed)
     if args.backend != "ray" and (args.address or args.workers != 1):
         raise InputError("--address and --workers: only with --backend ray")
     check_scene_objects(args.objects)
