@@ -12,6 +12,8 @@ per image. Definitions (what the README's numbers mean):
 - ``agnostic_precision``, ``agnostic_recall``, ``agnostic_mask_ap``, ``agnostic_mask_ap50``:
   the same with classes ignored (the unseen-objects split, whose objects have no class).
 - ``class_accuracy``: among class-agnostic matches, the fraction whose class is right.
+- ``confusion``: among class-agnostic matches of ground truth with a known class, {true class:
+  {predicted class: count}} (what class accuracy misses, and as what).
 - ``pr_curve``: COCO's precision at its 101 recall points (``recall``) at mask IoU 0.5, up to
   100 detections per image: ``classes`` averaged over the classes present, ``agnostic`` with
   classes ignored (each {"precision": [...]}, or None without ground truth); what the report draws.
@@ -148,6 +150,7 @@ def evaluate_segmentation(pred: list[InstanceMasks], gt: list[InstanceMasks], cl
     n_gt = sum(len(g) for g in gt)
     n_gt_known = sum(sum(1 for lab in g.labels if lab in known) for g in gt)
     tp = tp_agnostic = correct_class = 0
+    confusion: dict[str, dict[str, int]] = {}
     for p, g in zip(pred, gt):
         iou = mask_iou(p.masks, g.masks)
         same = np.array([[a == b for b in g.labels] for a in p.labels], bool).reshape(len(p), len(g))
@@ -155,6 +158,10 @@ def evaluate_segmentation(pred: list[InstanceMasks], gt: list[InstanceMasks], cl
         agnostic = greedy_match(iou, p.scores)
         tp_agnostic += len(agnostic)
         correct_class += sum(1 for a, b in agnostic if p.labels[a] == g.labels[b])
+        for a, b in agnostic:
+            if g.labels[b] in known:
+                row = confusion.setdefault(g.labels[b], {})
+                row[p.labels[a]] = row.get(p.labels[a], 0) + 1
     cat_of = {n: i + 1 for i, n in enumerate(class_names)}
     coco = _coco_ap(pred, gt, cat_of)
     coco_agnostic = _coco_ap(pred, gt, None)
@@ -165,6 +172,7 @@ def evaluate_segmentation(pred: list[InstanceMasks], gt: list[InstanceMasks], cl
         # instances.png (no classes) and unseen objects can judge the class-agnostic ones alone.
         "precision": _ratio(tp, n_pred) if n_gt_known else None, "recall": _ratio(tp, n_gt_known),
         "class_accuracy": _ratio(correct_class, tp_agnostic) if n_gt_known else None,
+        "confusion": {t: dict(sorted(row.items())) for t, row in sorted(confusion.items())},
         "agnostic_mask_ap": coco_agnostic["ap"], "agnostic_mask_ap50": coco_agnostic["ap50"],
         "agnostic_precision": _ratio(tp_agnostic, n_pred), "agnostic_recall": _ratio(tp_agnostic, n_gt),
         "pr_curve": {"iou": 0.5, "recall": [round(float(r), 2) for r in _RECALL_POINTS],
