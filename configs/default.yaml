@@ -78,6 +78,7 @@ sim:
   approach_contact: stop
   contact_backoff: 0.003
   approach_overshoot: 0.02
+  use_guarded_overshoot: true
   pregrasp_check: true
   success_hold_s: 0.25
   solver_iterations: 150
@@ -201,8 +202,12 @@ screening:
 runtime:
   precision: auto
   device: auto
+  backend: torch             # torch | onnx (ONNX Runtime: no torch at run time; files derived once, cached)
   threads: 2
   max_image_pixels: 8388608   # per image, checked from the PNG header before decoding
+output:                       # ROS frame ids in the moveit and gpd formats' headers (TF names)
+  world_frame_id: world
+  camera_frame_id: camera
 train_seg:
   batch: 2
   lr: 0.0002

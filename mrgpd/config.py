@@ -125,6 +125,10 @@ class SimConfig:
     # guarded move to contact, which reaches an object seen nearer than it is (depth noise).
     # 0 is the benchmark's executor exactly (the hand aims at the grasp pose).
     approach_overshoot: float = 0.02
+    # "stop" aims at least the planner's guarded overshoot past the pose (a grasp's
+    # `guarded_overshoot`: the range error's part along the approach, candidates.depth_tolerance);
+    # false: the pose (plus approach_overshoot) only, as for a planner that gives none.
+    use_guarded_overshoot: bool = True
     pregrasp_check: bool = True       # fail a trial whose hand touches anything at the pre-grasp pose
     success_hold_s: float = 0.25      # s the lifted hand holds still before the success test
     solver_iterations: int = 150
@@ -341,10 +345,27 @@ class ScreeningConfig:
 class RuntimeConfig:
     precision: str = "auto"           # auto (bf16 where the hardware has it) | bf16 | fp32 (torch_utils)
     device: str = "auto"              # auto | cpu | cuda
+    # Which runtime runs the two networks: torch, or onnx (ONNX Runtime, CPU, fp32, on ONNX files
+    # derived once from the shipped .pt weights into a cache: mrgpd.onnx_files; no torch to run).
+    backend: str = "torch"
     threads: int = 2
     # Largest image (pixels of each of colour, depth, instances) read or accepted: checked from the
     # PNG header before decoding (a 2 MB zero-filled PNG can decode to gigabytes). 2^23 holds 4K UHD.
     max_image_pixels: int = 8_388_608
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """How the moveit and gpd formats name our frames in ROS message headers (mrgpd.formats): the
+    TF frame ids of the world frame and of the camera's optical frame."""
+    world_frame_id: str = "world"
+    camera_frame_id: str = "camera"
+
+    def __post_init__(self) -> None:
+        from .formats import check_frame_id  # lazy: mrgpd.formats imports the gripper, which imports this module
+
+        for name in ("world_frame_id", "camera_frame_id"):
+            check_frame_id(getattr(self, name), f"output.{name}")
 
 
 @dataclass(frozen=True)
@@ -392,6 +413,7 @@ class Config:
     segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
     screening: ScreeningConfig = field(default_factory=ScreeningConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
     train_seg: TrainSegConfig = field(default_factory=TrainSegConfig)
     train_scorer: TrainScorerConfig = field(default_factory=TrainScorerConfig)
 
@@ -496,6 +518,7 @@ def with_values(cfg: Config, values: dict[str, Any], source: str = "with_values"
 # Value rules beyond the type: every number finite; these may be negative; these must be > 0;
 # these are fractions in [0, 1]. Anything else numeric must be >= 0.
 TRAINING_LABELS = ("registered", "as_placed")
+BACKENDS = ("torch", "onnx")
 _SIGNED = {"azimuth_deg", "table_height"}
 _POSITIVE = {
     "camera": {"width", "height", "fx", "fy", "cx", "cy", "near", "far", "depth_scale", "distance", "gamma_shape",
@@ -583,6 +606,9 @@ def validate(cfg: "Config", source: str) -> None:
                 raise InputError(f"{where}: must be at least {floor}, got {value}")
     if cfg.camera.near >= cfg.camera.far:
         raise InputError(f"{source}: camera.near {cfg.camera.near} must be below camera.far {cfg.camera.far}")
+    if cfg.runtime.backend not in BACKENDS:
+        raise InputError(f"{source}: runtime.backend: expected one of {', '.join(BACKENDS)}, "
+                         f"got {cfg.runtime.backend!r}")
     if cfg.train_scorer.label not in TRAINING_LABELS:
         raise InputError(f"{source}: train_scorer.label: expected one of {', '.join(TRAINING_LABELS)}, "
                          f"got {cfg.train_scorer.label!r}")

@@ -1,15 +1,17 @@
 """A ROS 2 node answering moveit_msgs/srv/GraspPlanning with mrgpd's grasps, when rclpy is importable.
 
-    python -m mrgpd.ros --ros-args -p gripper:=robotiq_2f85 -p world_frame:=world \\
+    python -m mrgpd.ros --ros-args -p gripper:=robotiq_2f85 -p world_frame:=base_link \\
         -r color:=/camera/color/image_raw -r depth:=/camera/aligned_depth_to_color/image_raw \\
         -r camera_info:=/camera/color/camera_info
 
 The node keeps the latest colour image, depth image (16UC1 in millimetres, or 32FC1 in metres)
 and camera info, looks up T_world_camera in TF (`world_frame` <- the camera info's frame_id),
-and on each `plan_grasps` request runs the pipeline and answers `grasps` shaped as
-mrgpd.formats.to_moveit makes them: `grasp_pose` the flange (or the `pose` parameter's hand
-frame) in `world_frame`, the target's instance id in `allowed_touch_objects`. The request's
-`target.id`, when not empty, is the class to grasp (a comma list gives an order).
+and on each `plan_grasps` request runs the pipeline and answers the moveit_msgs/Grasp messages
+mrgpd.formats.to_moveit makes: `grasp_pose` the flange (or the `pose` parameter's hand frame)
+in `world_frame` (the parameter; empty: the config's output.world_frame_id), every direction
+in that frame too, the target's collision-object id ('mrgpd_object_<instance id>') in
+`allowed_touch_objects`. The request's `target.id`, when not empty, is the class to grasp (a
+comma list gives an order).
 
 Nothing here imports ROS at module level: the pure parts (image decoding, the frame) are
 tested without a ROS install; the node itself only where rclpy is present.
@@ -21,9 +23,9 @@ import sys
 import numpy as np
 
 from .commands.common import parse_targets
-from .config import load_config
+from .config import Config, load_config, with_values
 from .errors import InputError
-from .formats import resolve_output
+from .formats import check_frame_id, resolve_output
 from .geometry import CameraIntrinsics, make_transform, quat_xyzw_to_matrix
 from .pipeline import GraspPipeline
 from .results import output_document
@@ -86,6 +88,17 @@ def frame_from_messages(color, depth, info, T_world_camera: np.ndarray) -> RGBDF
     return RGBDFrame(rgb, depth_m, intr, np.asarray(T_world_camera, dtype=np.float64))
 
 
+def node_config(config: str | None, gripper: str, world_frame: str | None) -> Config:
+    """The node's config: the file `config` (None: the defaults) with the gripper `gripper` and,
+    where `world_frame` is not empty, that TF frame as output.world_frame_id (the frame_id of
+    every grasp pose and direction the node answers); a bad frame name is an InputError."""
+    cfg = load_config(config or None, [f"gripper={gripper}"])
+    if world_frame:
+        cfg = with_values(cfg, {"output.world_frame_id": check_frame_id(world_frame, "parameter world_frame")},
+                          "parameter world_frame")
+    return cfg
+
+
 def transform_to_matrix(t) -> np.ndarray:
     """geometry_msgs/Transform (translation, rotation xyzw) to (4,4)."""
     q = np.array([t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w], dtype=np.float64)
@@ -112,9 +125,10 @@ def main(argv: list[str] | None = None) -> int:
             super().__init__("mrgpd")
             config = self.declare_parameter("config", "").value
             gripper = self.declare_parameter("gripper", "panda").value
-            self.world_frame = self.declare_parameter("world_frame", "world").value
+            world_frame = self.declare_parameter("world_frame", "").value
             self.pose = self.declare_parameter("pose", "flange").value
-            self.cfg = load_config(config or None, [f"gripper={gripper}"])
+            self.cfg = node_config(config, gripper, world_frame)
+            self.world_frame = self.cfg.output.world_frame_id
             self.pipeline = GraspPipeline(self.cfg)
             self.tf = Buffer()
             self.tf_listener = TransformListener(self.tf, self)
@@ -142,10 +156,7 @@ def main(argv: list[str] | None = None) -> int:
                 self.get_logger().error(f"plan_grasps: {type(e).__name__}: {e}")
                 return response
             grasps = []
-            for d in doc["grasps"]:
-                for key in ("grasp_pose", "pre_grasp_approach", "post_grasp_retreat"):  # our frame's ROS name
-                    node = d[key]["header"] if key == "grasp_pose" else d[key]["direction"]["header"]
-                    node["frame_id"] = self.world_frame
+            for d in doc["grasps"]:  # exactly moveit_msgs/Grasp's fields, frame ids already world_frame's
                 msg = Grasp()
                 set_message_fields(msg, d)
                 grasps.append(msg)

@@ -38,7 +38,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 import numpy as np
 
 from . import formats, io
-from .config import Config, parse_workspace
+from .config import Config, parse_workspace, with_values
 from .errors import InputError
 from .formats import FORMATS
 from .geometry import rigid_transform
@@ -100,8 +100,13 @@ OPENAPI = {
                      "description": "the hand frame of each pose: grasp (default), flange (moveit's default), "
                                     "tcp, gpd, graspnet"},
             "format": {"type": "string", "enum": list(FORMATS), "default": "mrgpd",
-                       "description": "mrgpd (the detect JSON), moveit (moveit_msgs/Grasp-shaped grasps), "
-                                      "graspnet (rows of 17 numbers), gpd (GraspConfig-shaped grasps)"},
+                       "description": "mrgpd (the detect JSON), moveit (moveit_msgs/Grasp messages), "
+                                      "graspnet (rows of 17 numbers), gpd (a gpd_ros/GraspConfigList)"},
+            "world_frame_id": {"type": "string", "description": "ROS TF name of the world frame in moveit/gpd "
+                                                                "headers (default output.world_frame_id)"},
+            "camera_frame_id": {"type": "string", "description": "ROS TF name of the camera's optical frame "
+                                                                 "in moveit/gpd headers (default "
+                                                                 "output.camera_frame_id)"},
             "instances": {"type": "string", "format": "byte",
                           "description": "base64 8/16-bit instance-id PNG from your own segmenter (0 = "
                                          "background), used instead of ours"},
@@ -151,6 +156,7 @@ class GraspRequest:
     instances_png: bytes | None = None
     labels: dict | None = None           # {instance id: class} of instances_png
     table_prior: bool = True             # false: no depth calibration against a stated table height
+    frame_ids: dict | None = None        # {"output.world_frame_id": ..., ...}: the body's ROS frame ids
 
 
 def parse_request(body, max_pixels: int) -> GraspRequest:
@@ -183,8 +189,11 @@ def parse_request(body, max_pixels: int) -> GraspRequest:
     if not isinstance(table_prior, bool):
         raise RequestError(422, "field 'table_prior': expected true or false")
     try:
+        frame_ids = {f"output.{k}": formats.check_frame_id(body[k], f"field '{k}'")
+                     for k in ("world_frame_id", "camera_frame_id") if k in body}
         form = dict(frame_out=frame_out, fmt=fmt, pose=pose, all_grasps=all_grasps, target=target,
-                    workspace=parse_workspace(body.get("workspace"), "field 'workspace'"), table_prior=table_prior)
+                    workspace=parse_workspace(body.get("workspace"), "field 'workspace'"), table_prior=table_prior,
+                    frame_ids=frame_ids or None)
         if "points" in body:
             # The checks the CLI and GraspPipeline.run_cloud make, named after the request's fields.
             _json_number_rows(body["points"], "field 'points'")
@@ -382,8 +391,9 @@ class GraspService:
             self._last_run_s = time.perf_counter() - t
 
     def _document(self, result, T_world_camera, req: GraspRequest) -> dict:
+        cfg = with_values(self.cfg, req.frame_ids, "request") if req.frame_ids else self.cfg
         doc = output_document(result, T_world_camera, req.frame_out, req.all_grasps, req.fmt, req.pose,
-                              self.pipeline.gripper, self.cfg)
+                              self.pipeline.gripper, cfg)
         if req.fmt == "graspnet":  # the .npy's rows as JSON
             doc = {"format": "graspnet", "frame": req.frame_out, "pose": req.pose,
                    "columns": ["score", "width", "height", "depth"] + [f"rotation_{i}{j}" for i in range(3)

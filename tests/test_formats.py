@@ -53,7 +53,7 @@ def test_moveit_flange_poses_are_the_grasps_moved_by_the_files_offset(ours, tmp_
         T_flange = make_transform(Rotation.from_quat([q[k] for k in "xyzw"]).as_matrix(), [p[k] for k in "xyz"])
         np.testing.assert_allclose(invert(T_grasp) @ T_flange, T_grasp_flange, atol=1e-9)
         assert m["grasp_pose"]["header"]["frame_id"] == "world"
-        assert m["grasp_quality"] == pytest.approx(s) and m["allowed_touch_objects"] == [str(iid)]
+        assert m["grasp_quality"] == pytest.approx(s) and m["allowed_touch_objects"] == [f"mrgpd_object_{iid}"]
         np.testing.assert_allclose([m["pre_grasp_approach"]["direction"]["vector"][k] for k in "xyz"],
                                    T_grasp[:3, 2], atol=1e-12)
         assert m["pre_grasp_approach"]["min_distance"] <= m["pre_grasp_approach"]["desired_distance"]
@@ -97,7 +97,7 @@ def test_graspnet_default_frame_is_the_camera(ours, tmp_path):
 def test_gpd_and_every_pose_through_the_document(ours):
     """GraspConfig fields and --pose for the mrgpd JSON, from one pipeline result."""
     from mrgpd.results import output_document
-    from mrgpd.config import load_config
+    from mrgpd.config import load_config, with_values
     from mrgpd.io import read_scene
     from mrgpd.pipeline import GraspPipeline
 
@@ -108,14 +108,22 @@ def test_gpd_and_every_pose_through_the_document(ours):
     result = pipeline.run(frame)
     g = pipeline.gripper
     gpd = output_document(result, frame.T_world_camera, "camera", False, "gpd", "gpd", g, cfg)
-    back = formats.from_gpd(gpd["grasps"], g, "camera").transformed(frame.T_world_camera, "world")
+    assert gpd["header"]["frame_id"] == "camera" and [i["instance_id"] for i in gpd["grasp_info"]] == list(
+        grasps.instance_ids)
+    back = formats.from_gpd(gpd["grasps"], g, "camera", [i["instance_id"] for i in gpd["grasp_info"]])
+    back = back.transformed(frame.T_world_camera, "world")
     np.testing.assert_allclose(back.poses, grasps.poses, atol=1e-9)
     np.testing.assert_array_equal(back.instance_ids, grasps.instance_ids)
     for c, obj in zip(gpd["grasps"], grasps.instance_ids):  # the sample is on the target's cloud
         cloud = next(o for o in result.objects if o.instance_id == obj)
-        sample_world = frame.T_world_camera[:3, :3] @ np.array(c["sample"]) + frame.T_world_camera[:3, 3]
+        sample = np.array([c["sample"][k] for k in "xyz"])
+        sample_world = frame.T_world_camera[:3, :3] @ sample + frame.T_world_camera[:3, 3]
         assert np.min(np.linalg.norm(cloud.points - sample_world, axis=1)) < 1e-9
-        assert set(c) >= {"position", "approach", "binormal", "axis", "width", "score", "sample"}
+        assert set(c) == {"position", "approach", "binormal", "axis", "width", "score", "sample"}
+        assert set(c["width"]) == set(c["score"]) == {"data"} and set(c["position"]) == set("xyz")
+    named = with_values(cfg, {"output.camera_frame_id": "cam_optical", "output.world_frame_id": "base"})
+    gpd = output_document(result, frame.T_world_camera, "camera", False, "gpd", "gpd", g, named)
+    assert gpd["header"]["frame_id"] == "cam_optical"
     for pose in ("tcp", "gpd", "graspnet", "flange"):
         doc = output_document(result, frame.T_world_camera, "world", False, "mrgpd", pose, g, cfg)
         T = poses_from_json(doc["grasps"])
@@ -247,6 +255,15 @@ def test_service_takes_instances_and_answers_each_format(ours, service_url):
     assert status == 200 and moveit["pose"] == "flange", moveit
     g = GripperGeometry.load("panda")
     np.testing.assert_allclose(formats.from_moveit(moveit["grasps"], g, "flange").poses, grasps.poses, atol=1e-9)
+    status, named = _post(service_url, _scene_body(format="moveit", world_frame_id="panda_link0",
+                                                   camera_frame_id="cam"))
+    assert status == 200 and named["grasps"], named
+    for m in named["grasps"]:
+        assert {m["grasp_pose"]["header"]["frame_id"]} | {m[k]["direction"]["header"]["frame_id"] for k in (
+            "pre_grasp_approach", "post_grasp_retreat", "post_place_retreat")} == {"panda_link0"}
+    assert {o["header"]["frame_id"] for o in named["collision_objects"]} == {"panda_link0"}
+    status, camera = _post(service_url, _scene_body(format="gpd", frame="camera", camera_frame_id="cam"))
+    assert status == 200 and camera["header"]["frame_id"] == "cam", camera
     status, gn = _post(service_url, _scene_body(format="graspnet", frame="world"))
     assert status == 200 and len(gn["columns"]) == 17, gn
     back = GraspSet.from_graspnet_array(np.array(gn["grasps"]), g.finger_depth)
@@ -255,6 +272,8 @@ def test_service_takes_instances_and_answers_each_format(ours, service_url):
 
 @pytest.mark.parametrize("extra,match", [({"format": "ros"}, "format"), ({"pose": "wrist"}, "pose"),
                                          ({"format": "gpd", "pose": "flange"}, "pose"),
+                                         ({"format": "moveit", "world_frame_id": "/world"}, "world_frame_id"),
+                                         ({"camera_frame_id": 3}, "camera_frame_id"),
                                          ({"instances": "!!"}, "instances"),
                                          ({"labels": {"x": "mug"}}, "labels")])
 def test_service_rejects_bad_new_fields_with_422(service_url, extra, match):

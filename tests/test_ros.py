@@ -45,6 +45,14 @@ def test_bad_messages_are_input_errors():
         ros.image_to_array(short, "color")
 
 
+def test_node_config_names_the_world_frame():
+    assert ros.node_config(None, "panda", "").output.world_frame_id == "world"   # the config's default
+    cfg = ros.node_config(None, "robotiq_2f85", "panda_link0")
+    assert cfg.output.world_frame_id == "panda_link0" and cfg.gripper == "robotiq_2f85"
+    with pytest.raises(InputError, match="world_frame"):
+        ros.node_config(None, "panda", "/world")
+
+
 def test_without_rclpy_the_node_says_so(capsys, monkeypatch):
     monkeypatch.setattr(ros, "ros_available", lambda: False)  # as on a machine without ROS 2
     assert ros.main([]) == 2
@@ -68,4 +76,5 @@ def test_node_answers_grasp_planning():
                           0.05, 0.1, 60.0)[0]
     msg = Grasp()
     set_message_fields(msg, d)
-    assert msg.allowed_touch_objects == ["1"] and abs(msg.grasp_pose.pose.position.z + 0.0834) < 1e-9
+    assert msg.allowed_touch_objects == ["mrgpd_object_1"] and abs(msg.grasp_pose.pose.position.z + 0.0834) < 1e-9
+    assert msg.post_place_retreat.desired_distance == pytest.approx(0.05)

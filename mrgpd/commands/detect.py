@@ -1,6 +1,7 @@
 """`mrgpd detect INPUT --json OUT [--target CLASS[,CLASS...]] [--vis OUT.png] [--masks OUT.png] [--all]
 [--frame world|camera] [--pose grasp|flange|tcp|gpd|graspnet] [--format mrgpd|moveit|graspnet|gpd]
-[--gripper NAME|FILE.yaml] [--masks-in instances.png [--labels labels.json]]`."""
+[--world-frame-id FRAME] [--camera-frame-id FRAME] [--gripper NAME|FILE.yaml]
+[--masks-in instances.png [--labels labels.json]]`."""
 from __future__ import annotations
 
 import sys
@@ -42,8 +43,14 @@ def add_arguments(p) -> None:
                    help="the hand frame each pose is of: grasp (ours, default), flange (the link a planner "
                         "moves; default for moveit), tcp, gpd (GPD's hand base), graspnet (approach along x)")
     p.add_argument("--format", choices=FORMATS, default="mrgpd", dest="out_format",
-                   help="mrgpd (our JSON), moveit (moveit_msgs/Grasp-shaped JSON), graspnet ((N,17) .npy), "
-                        "gpd (GraspConfig-shaped JSON)")
+                   help="mrgpd (our JSON), moveit (moveit_msgs/Grasp messages as JSON), graspnet ((N,17) .npy), "
+                        "gpd (gpd_ros GraspConfigList-shaped JSON)")
+    p.add_argument("--world-frame-id", default=None, metavar="FRAME",
+                   help="the ROS TF name of the world frame in moveit/gpd headers (key output.world_frame_id, "
+                        "default world)")
+    p.add_argument("--camera-frame-id", default=None, metavar="FRAME",
+                   help="the ROS TF name of the camera's optical frame in moveit/gpd headers (key "
+                        "output.camera_frame_id, default camera)")
     p.add_argument("--masks-in", default=None, metavar="INSTANCES.png",
                    help="instance masks from another segmenter (8/16-bit id PNG, 0 = background) instead of ours")
     p.add_argument("--labels", default=None, metavar="LABELS.json",
@@ -58,6 +65,11 @@ def run(args, cfg) -> int:
     from ..pipeline import GraspPipeline
 
     cfg = apply_pipeline_arguments(args, cfg)
+    for flag, key in (("world_frame_id", "output.world_frame_id"), ("camera_frame_id", "output.camera_frame_id")):
+        value = getattr(args, flag)
+        if value is not None:
+            flag = "--" + flag.replace("_", "-")
+            cfg = with_values(cfg, {key: formats.check_frame_id(value, flag)}, flag)
     files = [args.color, args.depth, args.intrinsics]
     if args.input is None and not all(files):
         raise InputError("detect: give a scene folder or cloud, or all of --color, --depth and --intrinsics")

@@ -46,9 +46,9 @@ def add_arguments(p) -> None:
 
 def _run_params(seeds: list[int], cfg, spec) -> dict:
     """What must match for a resumed run to continue the same experiment (not --rounds or
-    --workers, nor the runtime and training sections, which do not change results)."""
+    --workers, nor the runtime, training and output sections, which do not change results)."""
     config = cfg.to_dict()
-    for section in ("runtime", "train_seg", "train_scorer"):
+    for section in ("runtime", "train_seg", "train_scorer", "output"):
         config.pop(section, None)
     return {"seed": seeds[0] if len(seeds) == 1 else seeds, "scene_type": spec.scene_type, "objects": spec.num_objects,
             "split": spec.split, "target": spec.target, "max_consecutive_failures": spec.max_consecutive_failures,

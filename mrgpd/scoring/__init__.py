@@ -7,6 +7,7 @@ grasp images.
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -14,6 +15,14 @@ import numpy as np
 from ..errors import InputError
 from ..gripper import GripperGeometry
 from .heuristic import AntipodalHeuristicScorer
+
+#: the shipped scorer weights (here, not in cnn.py: the ONNX Runtime backend needs the path without torch)
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+
+
+def default_weights_path(channels: int) -> Path:
+    """The shipped weights for `channels`-channel images."""
+    return WEIGHTS_DIR / f"scorer_lenet{channels}.pt"
 
 
 @runtime_checkable
@@ -35,11 +44,17 @@ def load_scorer(cfg) -> Scorer:
     """The scorer `cfg.scoring.kind` names ('cnn' or 'antipodal'), configured from `cfg` (a Config)."""
     kind = cfg.scoring.kind
     if kind == "cnn":
-        from .cnn import CNNScorer, default_weights_path  # lazy: torch (4 s), only for this scorer
-
         path = cfg.scoring.weights or default_weights_path(cfg.descriptors.channels)
-        scorer = CNNScorer(path, cfg.runtime.precision, cfg.runtime.device, cfg.scoring.batch_size,
-                           cfg.scoring.cpu_threads, parallel=cfg.runtime.threads)
+        if cfg.runtime.backend == "onnx":
+            from .cnn_onnx import OnnxCNNScorer  # lazy: onnxruntime, only for this backend
+
+            scorer = OnnxCNNScorer(path, cfg.runtime.precision, cfg.runtime.device, cfg.scoring.batch_size,
+                                   cfg.scoring.cpu_threads, parallel=cfg.runtime.threads)
+        else:
+            from .cnn import CNNScorer  # lazy: torch (4 s), only for this scorer
+
+            scorer = CNNScorer(path, cfg.runtime.precision, cfg.runtime.device, cfg.scoring.batch_size,
+                               cfg.scoring.cpu_threads, parallel=cfg.runtime.threads)
         if scorer.channels != cfg.descriptors.channels or scorer.image_size != cfg.descriptors.image_size:
             raise InputError(f"{path}: weights are for {scorer.channels}-channel {scorer.image_size}px images, "
                              f"but descriptors.channels={cfg.descriptors.channels}, "
@@ -52,4 +67,4 @@ def load_scorer(cfg) -> Scorer:
     raise InputError(f"scoring.kind: expected cnn or antipodal, got {kind!r}")
 
 
-__all__ = ["Scorer", "load_scorer"]
+__all__ = ["Scorer", "load_scorer", "default_weights_path", "WEIGHTS_DIR"]

@@ -24,14 +24,9 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 from ..errors import InputError
 from ..parallel import map_in_threads
 from ..torch_utils import autocast, fp16_state, fp32_state, load_file, pick_device, resolve_precision, save_atomic
+from . import WEIGHTS_DIR, default_weights_path  # noqa: F401  (defined torch-free there; imported from here too)
 
 WEIGHTS_FORMAT = "mrgpd-scorer-1"
-WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
-
-
-def default_weights_path(channels: int) -> Path:
-    """The shipped weights for `channels`-channel images."""
-    return WEIGHTS_DIR / f"scorer_lenet{channels}.pt"
 
 
 class LeNetScorerNet(nn.Module):

@@ -11,6 +11,7 @@ resolution. Three kinds (`cfg.segmentation.kind`):
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 from ..config import Config
@@ -22,6 +23,8 @@ from .oracle import OracleSegmenter
 SEGMENTER_KINDS = ("maskrcnn", "oracle", "geometric")
 #: the generic class: every shape not of a named class is trained as it; targets name the others
 GENERIC_CLASS = "object"
+#: the shipped Mask R-CNN weights (here, not in maskrcnn.py: the ONNX Runtime backend needs the path without torch)
+SHIPPED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "maskrcnn_preact50.pt"
 
 
 @runtime_checkable
@@ -34,6 +37,10 @@ class Segmenter(Protocol):
 def load_segmenter(cfg: Config, kind: str | None = None) -> Segmenter:
     """The segmenter named by `kind` (default `cfg.segmentation.kind`), models loaded once."""
     kind = kind or cfg.segmentation.kind
+    if kind == "maskrcnn" and cfg.runtime.backend == "onnx":
+        from .maskrcnn_onnx import OnnxMaskRCNNSegmenter  # lazy: onnxruntime, only for this backend
+
+        return OnnxMaskRCNNSegmenter(cfg)
     if kind == "maskrcnn":
         from .maskrcnn import MaskRCNNSegmenter  # lazy: torch (4 s), only for this segmenter
 
@@ -45,4 +52,4 @@ def load_segmenter(cfg: Config, kind: str | None = None) -> Segmenter:
     raise InputError(f"segmentation.kind: expected one of {', '.join(SEGMENTER_KINDS)}, got {kind!r}")
 
 
-__all__ = ["Segmenter", "load_segmenter", "SEGMENTER_KINDS", "GENERIC_CLASS"]
+__all__ = ["Segmenter", "load_segmenter", "SEGMENTER_KINDS", "GENERIC_CLASS", "SHIPPED_WEIGHTS"]

@@ -15,7 +15,6 @@ pixels without a normal (no reading, or a depth edge) are 0.5 (the zero vector).
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from ..errors import InputError
 
@@ -102,7 +101,15 @@ def depth_features(depth_m: np.ndarray, K: np.ndarray, normals: bool, depth_rang
 
 
 def encode_input(color: np.ndarray | None, depth_m: np.ndarray | None, K: np.ndarray | None, mode: str,
-                 normals: bool, depth_range: float) -> torch.Tensor:
+                 normals: bool, depth_range: float):
+    """`encode_input_array` as a torch tensor (C,H,W) float32 sharing its memory."""
+    import torch  # lazy: the ONNX Runtime backend encodes its input here without torch (encode_input_array)
+
+    return torch.from_numpy(encode_input_array(color, depth_m, K, mode, normals, depth_range))
+
+
+def encode_input_array(color: np.ndarray | None, depth_m: np.ndarray | None, K: np.ndarray | None, mode: str,
+                       normals: bool, depth_range: float) -> np.ndarray:
     """The network input (C,H,W) float32 in [0,1] for `mode` (see the module docstring).
 
     color: (H,W,3) uint8 RGB (rgb, rgbd).  depth_m: (H,W) float32 metres and K (3,3) pixels
@@ -128,8 +135,8 @@ def encode_input(color: np.ndarray | None, depth_m: np.ndarray | None, K: np.nda
             raise InputError(f"intrinsics: segmentation.input={mode} needs the camera intrinsics")
         parts.append(depth_features(d, np.asarray(K, np.float64), normals, depth_range))
     img = np.concatenate(parts, axis=-1) if len(parts) > 1 else parts[0]
-    return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
+    return np.ascontiguousarray(img.transpose(2, 0, 1))
 
 
-__all__ = ["INPUT_MODES", "channel_names", "mean_std", "encode_input", "depth_features", "depth_channel",
-           "normal_channels", "check_mode"]
+__all__ = ["INPUT_MODES", "channel_names", "mean_std", "encode_input", "encode_input_array", "depth_features",
+           "depth_channel", "normal_channels", "check_mode"]

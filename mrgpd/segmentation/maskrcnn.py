@@ -27,12 +27,11 @@ from ..config import Config, SegmentationConfig
 from ..errors import InputError
 from ..torch_utils import autocast, fp16_state, fp32_state, load_file, pick_device, resolve_precision, save_atomic
 from ..types import InstanceMasks, RGBDFrame
-from . import GENERIC_CLASS
+from . import GENERIC_CLASS, SHIPPED_WEIGHTS
 from .backbone import EXPANSION, PreActResNetFPN, norm_factory, stage_layout, standardize_convs
+from .detections import masks_from_detections
 from .inputs import channel_names, check_mode, encode_input, mean_std
 
-#: where the shipped weights live
-SHIPPED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "maskrcnn_preact50.pt"
 WEIGHTS_FORMAT = "mrgpd-maskrcnn-preact50-v1"
 
 # Architecture settings stored with the weights (everything that changes tensor shapes or what
@@ -150,7 +149,7 @@ def object_scored_detections(heads, class_logits: torch.Tensor, box_regression: 
     class and boxed by that class's regression; score threshold, small-box removal and one NMS
     across classes, then the top `detections_per_img`. Per image: boxes (K,4) in input pixels,
     scores (K,), labels (K,) int64 >= 1."""
-    boxes_per_image = [len(p) for p in proposals]
+    boxes_per_image = [p.shape[0] for p in proposals]  # shape, not len: an ONNX trace keeps it dynamic
     pred_boxes = heads.box_coder.decode(box_regression, proposals)  # (R, C, 4)
     probs = torch.softmax(class_logits.float(), -1)                  # (R, C)
     out_boxes, out_scores, out_labels = [], [], []
@@ -158,7 +157,7 @@ def object_scored_detections(heads, class_logits: torch.Tensor, box_regression: 
         boxes = box_ops.clip_boxes_to_image(boxes, shape)
         labels = p[:, 1:].argmax(dim=1) + 1
         scores = 1.0 - p[:, 0]
-        boxes = boxes[torch.arange(len(labels)), labels]
+        boxes = boxes[torch.arange(labels.shape[0], device=labels.device), labels]
         keep = torch.where(scores > heads.score_thresh)[0]
         boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
         keep = box_ops.remove_small_boxes(boxes, min_size=1e-2)
@@ -224,44 +223,11 @@ def frame_input(frame: RGBDFrame, model: MaskRCNN) -> torch.Tensor:
 
 def detections_to_masks(det: dict[str, torch.Tensor], class_names: list[str], mask_thresh: float,
                         exclusive: bool, min_exclusive_fraction: float = 0.0) -> InstanceMasks:
-    """One torchvision detection dict (masks (K,1,H,W) probabilities at input size) to InstanceMasks.
-
-    Instance ids are 1..K in descending score. With `exclusive`, each pixel goes to the
-    best-scored mask that claims it, so masks never overlap (screening labels points by pixel),
-    and a mask left with less than `min_exclusive_fraction` of its own pixels is dropped: it
-    was a second detection of an object already taken (torchvision's NMS is per class, so
-    one bottle can come back as a bottle and as a can).
-    """
-    scores = det["scores"].float().cpu().numpy()
-    order = np.argsort(-scores, kind="stable")
-    probs = det["masks"][:, 0].float().cpu().numpy()[order]
-    H, W = probs.shape[1:]
-    masks = probs > mask_thresh
-    keep = np.ones(len(masks), bool)
-    if exclusive and len(masks) > 1:
-        # Best first, each mask keeps the pixels no better kept mask holds; a duplicate is
-        # dropped whole, so its pixels stay free for the masks below it. Worked on the pixels
-        # some mask claims (a small part of the image).
-        claimed = np.flatnonzero(masks.any(axis=0))
-        flat = masks.reshape(len(masks), -1)
-        sub = flat[:, claimed]
-        area = sub.sum(axis=1)
-        taken = np.zeros(len(claimed), bool)
-        for k in range(len(sub)):
-            sub[k] &= ~taken
-            if sub[k].sum() < min_exclusive_fraction * max(area[k], 1):
-                keep[k] = False
-                continue
-            taken |= sub[k]
-        flat[:, claimed] = sub
-        masks = flat.reshape(masks.shape)
-    labels_idx = det["labels"].cpu().numpy()[order]
-    keep &= masks.any(axis=(1, 2))
-    labels = [class_names[int(i) - 1] if 0 < int(i) <= len(class_names) else GENERIC_CLASS for i in labels_idx[keep]]
-    masks = masks[keep]
-    if len(masks) == 0:
-        return InstanceMasks.empty(H, W)
-    return InstanceMasks(masks, np.arange(1, len(masks) + 1), labels, scores[order][keep])
+    """One torchvision detection dict (masks (K,1,H,W) probabilities at input size) to InstanceMasks
+    (detections.masks_from_detections: ids 1..K by score, exclusive masks, duplicates dropped)."""
+    return masks_from_detections(det["scores"].float().cpu().numpy(), det["labels"].cpu().numpy(),
+                                 det["masks"][:, 0].float().cpu().numpy(), class_names, mask_thresh, exclusive,
+                                 min_exclusive_fraction)
 
 
 def store_matmul_weights_bf16(model: nn.Module) -> None:
