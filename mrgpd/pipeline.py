@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .candidates import CandidateSampler
+from .candidates.depth_tolerance import guarded_overshoot
 from .candidates.generate import support_rng
 from .config import Config, load_config, parse_workspace
 from .depth_scale import NOT_KNOWN, DepthScale, calibrate_frame
@@ -78,7 +79,9 @@ class PipelineResult:
     scene's support plane (mrgpd.support_plane, world frame), the one every stage used; None with
     table removal off.  num_samples: the samples drawn over all objects.  depth_scale: the view's
     range scale, measured against a known table and divided out of the depth before planning
-    (mrgpd.depth_scale; NOT_KNOWN where no table height was known).
+    (mrgpd.depth_scale; NOT_KNOWN where no table height was known).  grasps_guarded_overshoot:
+    (T,) m per grasp, how far past it an approach that halts at its first contact may aim
+    (candidates.depth_tolerance.guarded_overshoot); a plain move goes to the pose.
     """
 
     grasps: GraspSet
@@ -95,6 +98,7 @@ class PipelineResult:
     support: SupportPlane | None = None
     depth_scale: DepthScale = NOT_KNOWN
     network_masks: InstanceMasks | None = None
+    grasps_guarded_overshoot: np.ndarray | None = None
 
     def segmenter_masks(self) -> InstanceMasks | None:
         """The segmenter's own masks, without the unexplained clusters joined or added after it."""
@@ -189,7 +193,7 @@ class GraspPipeline:
         scene's support plane (None: found here, with `up`). Grasps centred outside the `workspace`
         box (world frame) are dropped. `depth_tolerance`: the range scale error the best are checked
         against (default candidates.depth_tolerance). Returns (best, its depth-tolerant flags, candidates,
-        {"table_plane", "num_samples", "support"})."""
+        {"table_plane", "num_samples", "support", "grasps_guarded_overshoot"})."""
         counts: dict = {}
         with timer("candidates"):
             geometry = self.sampler.scene_geometry(scene.points, seed, approach_viewpoint, support=support, up=up)
@@ -215,8 +219,10 @@ class GraspPipeline:
         with timer("screening"):
             best, best_tolerant = self.selector.select(cands, objects, geometry.collider, approach_viewpoint,
                                                        depth_tolerance)
+        fraction = self.cfg.candidates.depth_tolerance if depth_tolerance is None else depth_tolerance
         found = {"table_plane": geometry.table_plane, "num_samples": counts.get("samples", 0),
-                 "support": geometry.support}
+                 "support": geometry.support,
+                 "grasps_guarded_overshoot": guarded_overshoot(best.poses, approach_viewpoint, fraction)}
         return best, best_tolerant, cands.sorted_by_score(), found
 
     @_in_torch_threads
@@ -275,6 +281,7 @@ class GraspPipeline:
         if target is not None and not isinstance(target, str):
             order = _order_by_targets(best, tolerant, objects, list(target))
             best, tolerant = best[order], tolerant[order]
+            found["grasps_guarded_overshoot"] = found["grasps_guarded_overshoot"][order]
         timer.finish()
         return PipelineResult(best, cands, objects, masks, scene, timer.wall, tolerant, len(masks) - num_found,
                               timer.cpu, depth_scale=depth_scale, network_masks=network_masks, **found)

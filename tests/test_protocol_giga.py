@@ -296,3 +296,30 @@ def test_bad_protocol_values_are_input_errors(override, match):
     with World(cfg, seed=0) as w, pytest.raises(InputError, match=match):
         w.reset_scene("packed", 2, "test")
         w.render()
+
+
+@pytest.mark.parametrize("aim_past, use, success", [(0.0, True, False), (0.05, True, True), (0.05, False, False)])
+def test_gigas_executor_takes_the_planners_guarded_overshoot(aim_past, use, success):
+    """A grasp planned 4 cm too shallow (the scene farther than measured): GIGA's executor at the
+    pose closes on air; given the grasp's guarded overshoot it goes on to the first contact and
+    holds the box; sim.use_guarded_overshoot=false is GIGA's executor given the pose alone."""
+    cfg = _giga("none", f"sim.use_guarded_overshoot={str(use).lower()}")
+    with World(cfg, seed=0) as w:
+        iid = _lone_box(w)
+        T, width = top_down_grasp(w.object_mesh(iid), w.gripper)
+        T[:3, 3] -= 0.04 * T[:3, 2]
+        outcome = w.execute_grasp(T, width, aim_past)
+    assert outcome.success == success
+    if success:
+        assert outcome.instance_id == iid
+
+
+def test_guarded_overshoot_is_the_range_shift_along_the_approach_twice():
+    from mrgpd.candidates.depth_tolerance import guarded_overshoot
+
+    down = make_transform(np.diag([1.0, -1.0, -1.0]), [0.0, 0.0, 0.05])      # approach -z, at 5 cm
+    up = make_transform(np.eye(3), [0.0, 0.0, 0.05])                          # approach +z: towards it
+    camera = np.array([0.0, 0.3, 0.45])
+    out = guarded_overshoot(np.stack([down, up]), camera, 0.03)
+    assert out[0] == pytest.approx(2 * 0.03 * 0.40) and out[1] == 0.0
+    assert not guarded_overshoot(np.stack([down]), None, 0.03).any()

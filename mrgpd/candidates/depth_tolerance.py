@@ -50,6 +50,21 @@ def range_scale_offsets(poses: np.ndarray, viewpoint: np.ndarray, fraction: floa
     return factors[:, :, None] * shift[None]
 
 
+def guarded_overshoot(poses: np.ndarray, viewpoint: np.ndarray | None, fraction: float) -> np.ndarray:
+    """(N,) m: how far past each pose (N,4,4) a guarded approach (one that stops at the first
+    contact) should aim so that the fingers still reach the object when the true scene lies up
+    to `fraction` farther along the line of sight from `viewpoint` (3,) than measured: the range
+    shift's part along the approach, fraction (p - c).a, once for the shift and once for the
+    back-off that may have taken the pose out of it (`backoff`). 0 where the approach runs
+    towards the camera, and everywhere without a viewpoint. A plain Cartesian move goes to the
+    pose itself; only a move that halts on contact may use this."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    if viewpoint is None or len(poses) == 0:
+        return np.zeros(len(poses))
+    along = np.einsum("ni,ni->n", poses[:, :3, 3] - np.asarray(viewpoint, np.float64).reshape(1, 3), poses[:, :3, 2])
+    return 2.0 * float(fraction) * np.maximum(along, 0.0)
+
+
 def closing_region_counts(poses: np.ndarray, points: np.ndarray, gripper: GripperGeometry,
                           offsets: np.ndarray) -> np.ndarray:
     """(K,N) how many of `points` (M,3) lie in the fully open closing region of each pose

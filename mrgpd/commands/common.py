@@ -285,7 +285,8 @@ def plan_of(result):
     """A PipelineResult as the trial loop's `Plan` (mrgpd.eval.trials)."""
     from ..eval.trials import Plan  # here: the trial loop loads PyBullet, which most subcommands do not need
 
-    return Plan(result.grasps, result.grasps_depth_tolerant, result.labels(), result.timing_s, result)
+    return Plan(result.grasps, result.grasps_depth_tolerant, result.labels(), result.timing_s, result,
+                result.grasps_guarded_overshoot)
 
 
 def pipeline_plan(cfg: Config, target=None):

@@ -48,6 +48,8 @@ class Plan:
     grasp, or None (recorded as False).  labels: the planner's class name per instance id it
     uses.  timing_s: seconds per planning stage (recorded as they are).  result: the planner's
     whole result where it has one (a mrgpd.pipeline.PipelineResult), for `--vis3d-dir`; else None.
+    guarded_overshoot: (N,) m per grasp, how far past it an approach that halts at first contact
+    may aim (the pipeline's grasps_guarded_overshoot), or None (0).
     """
 
     grasps: GraspSet
@@ -55,6 +57,7 @@ class Plan:
     labels: dict[int, str] = field(default_factory=dict)
     timing_s: dict = field(default_factory=dict)
     result: object = None
+    guarded_overshoot: np.ndarray | None = None
 
 
 PlanFn = Callable[[RGBDFrame], Plan]
@@ -123,7 +126,8 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
                 break
             T_world_grasp, width = grasps.poses[0], float(grasps.widths[0])
             knocked_before = world.knocked_out
-            outcome = world.execute_grasp(T_world_grasp, width)
+            aim_past = 0.0 if result.guarded_overshoot is None else float(result.guarded_overshoot[0])
+            outcome = world.execute_grasp(T_world_grasp, width, aim_past)
             # The planner's instance ids are its own (a segmenter's numbering); `label` is
             # the simulator's name of the object actually lifted, when one was, and
             # `planned_label` the class the planner took its target for.
@@ -139,6 +143,7 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
                        touched=[labels.get(i, "table" if i == 0 else "") for i in outcome.touched],
                        approach_short_m=outcome.to_dict()["approach_short_m"],
                        depth_tolerant=bool(result.depth_tolerant is not None and result.depth_tolerant[0]),
+                       aim_past_m=aim_past if world.cfg.sim.use_guarded_overshoot else 0.0,
                        camera_position=np.asarray(frame.T_world_camera)[:3, 3].tolist(),
                        knocked_out=world.knocked_out - knocked_before,
                        attempt_time_s=time.perf_counter() - t_attempt)  # render, plan and execute

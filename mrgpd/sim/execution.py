@@ -84,10 +84,13 @@ _GIGA_EXECUTOR = {"approach_contact": "stop", "pregrasp_opening": "full", "appro
                   "contact_backoff": 0.0, "success_hold_s": 0.0, "pregrasp_check": False}
 
 
-def execute_grasp(world, T_world_grasp: np.ndarray, width: float) -> Outcome:
+def execute_grasp(world, T_world_grasp: np.ndarray, width: float, aim_past: float = 0.0) -> Outcome:
     """One grasp trial in `world` (a `mrgpd.sim.World`); see the module docstring.
 
     T_world_grasp: (4,4) grasp pose (docs/FORMATS.md, "Frames").  width: the grasp's opening in metres.
+    aim_past: m, the planner's guarded overshoot for this grasp (its `guarded_overshoot`): an
+    approach that halts at its first contact aims this far past the pose (ours: at least
+    sim.approach_overshoot), where sim.use_guarded_overshoot allows it; a blocked approach ignores it.
     """
     T_world_grasp = np.asarray(T_world_grasp, dtype=np.float64)
     if T_world_grasp.shape != (4, 4) or not np.all(np.isfinite(T_world_grasp)) or not is_rigid(T_world_grasp):
@@ -103,13 +106,16 @@ def execute_grasp(world, T_world_grasp: np.ndarray, width: float) -> Outcome:
             if getattr(s, name) != value:
                 raise InputError(f"sim.{name}: GIGA's executor (sim.protocol giga) needs {value!r}, "
                                  f"got {getattr(s, name)!r}")
+    aim_past = float(aim_past) if s.use_guarded_overshoot else 0.0
+    if not (np.isfinite(aim_past) and 0.0 <= aim_past <= 0.1):
+        raise InputError(f"aim_past: expected 0 to 0.1 m past the grasp pose, got {aim_past}")
     width = float(width) if np.isfinite(width) else g.max_width
     opening = g.max_width if s.pregrasp_opening == "full" else float(
         np.clip(width + s.open_margin, g.min_width, g.max_width))
     T_pre = backed_off(T_world_grasp, world.cfg.candidates.approach_distance)
     world.hand.spawn(T_pre, opening)
     try:
-        outcome = (_trial_giga if giga else _trial)(world, T_pre, T_world_grasp)
+        outcome = (_trial_giga if giga else _trial)(world, T_pre, T_world_grasp, aim_past)
     finally:
         world.hand.remove()
     if outcome.success:
@@ -118,7 +124,7 @@ def execute_grasp(world, T_world_grasp: np.ndarray, width: float) -> Outcome:
     return outcome
 
 
-def _trial(world, T_pre: np.ndarray, T_world_grasp: np.ndarray) -> Outcome:
+def _trial(world, T_pre: np.ndarray, T_world_grasp: np.ndarray, aim_past: float = 0.0) -> Outcome:
     s, g, hand = world.cfg.sim, world.gripper, world.hand
     approach = T_world_grasp[:3, 2]
     if s.pregrasp_check:
@@ -128,7 +134,7 @@ def _trial(world, T_pre: np.ndarray, T_world_grasp: np.ndarray) -> Outcome:
     touched: tuple[int, ...] = ()
     if s.approach_contact == "stop":
         T_aim = T_world_grasp.copy()
-        T_aim[:3, 3] += s.approach_overshoot * approach
+        T_aim[:3, 3] += max(s.approach_overshoot, aim_past) * approach
         if not _move(world, T_pre, T_aim, stop_on="any"):
             # Halted on a contact: back off a little, as a guarded move does, so that the fingers
             # are not held by friction on what the hand touched, and close there.
@@ -196,7 +202,7 @@ def _move_giga(world, T_to: np.ndarray, abort_on_contact: bool) -> bool:
     return True
 
 
-def _trial_giga(world, T_pre: np.ndarray, T_world_grasp: np.ndarray) -> Outcome:
+def _trial_giga(world, T_pre: np.ndarray, T_world_grasp: np.ndarray, aim_past: float = 0.0) -> Outcome:
     """GIGA's execute_grasp (src/vgn/simulation.py) with allow_contact=True, as its clutter-removal
     experiment calls it, on the hand spawned fully open at the pre-grasp pose.
 
@@ -206,11 +212,15 @@ def _trial_giga(world, T_pre: np.ndarray, T_world_grasp: np.ndarray) -> Outcome:
     retreats to 0.1 m from the grasp pose, straight up when the approach is more than 60 degrees
     from vertical, else back along the approach; success when anything touches the hand and
     the gap is above success_min_gap_frac (0.1) of the maximum opening, tested at once. The
-    object lifted is the first object among the contacts (GIGA: the first contact's body)."""
+    object lifted is the first object among the contacts (GIGA: the first contact's body).
+    `aim_past`: the move aims that far past the grasp pose (the planner's guarded overshoot;
+    GIGA's network gives none, so 0 is GIGA's executor exactly)."""
     s, g, hand = world.cfg.sim, world.gripper, world.hand
     approach = T_world_grasp[:3, 2]
     touched: tuple[int, ...] = ()
-    if not _move_giga(world, T_world_grasp, abort_on_contact=True):
+    T_aim = T_world_grasp.copy()
+    T_aim[:3, 3] += aim_past * approach
+    if not _move_giga(world, T_aim, abort_on_contact=True):
         touched = _touched(world)
     short = _short(hand, T_world_grasp)
     hand.close(speed=GIGA_FINGER_SPEED)

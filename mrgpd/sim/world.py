@@ -396,6 +396,6 @@ class World:
                          objects=self.objects(), table_height=TABLE_TOP_Z)
 
     # ---- grasps -------------------------------------------------------------------
-    def execute_grasp(self, T_world_grasp: np.ndarray, width: float) -> Outcome:
+    def execute_grasp(self, T_world_grasp: np.ndarray, width: float, aim_past: float = 0.0) -> Outcome:
         """Run one grasp trial (see mrgpd.sim.execution); a successful grasp removes the object."""
-        return execute_grasp(self, T_world_grasp, width)
+        return execute_grasp(self, T_world_grasp, width, aim_past)
