@@ -586,12 +586,14 @@ def read_scene(path: str | Path, max_pixels: int | None = None) -> RGBDFrame:
     return build_frame(bgr, depth_raw, camera, names, instances, objects, name=root.name)
 
 
-def check_replaceable(path: str | Path, what: str = "output") -> os.stat_result | None:
+def check_replaceable(path: str | Path, what: str = "output", label: str | None = None) -> os.stat_result | None:
     """lstat() an output about to be written: None when nothing is there, its stat when it is a
     regular file; a one-line InputError when it is a symbolic link (writing would replace the
     link, and through it the user meant the target), a folder, a device, FIFO or socket (as root,
-    `--json /dev/stdout` would replace the device node), or the name is too long."""
+    `--json /dev/stdout` would replace the device node), or the name is too long. `label` starts
+    the errors of those kinds (default: the path; a CLI check gives its flag too)."""
     path = Path(path)
+    name = label or str(path)
     try:
         st = os.lstat(path)
     except FileNotFoundError:
@@ -603,11 +605,11 @@ def check_replaceable(path: str | Path, what: str = "output") -> os.stat_result 
             raise InputError(f"{path}: cannot write the {what}: a parent of it is a file, not a folder") from None
         raise InputError(f"{path}: cannot write the {what} ({e.strerror})") from None
     if stat.S_ISLNK(st.st_mode):
-        raise InputError(f"{path}: is a symbolic link; refusing to replace it (give the path it points to)")
+        raise InputError(f"{name}: is a symbolic link; refusing to replace it (give the path it points to)")
     if stat.S_ISDIR(st.st_mode):
-        raise InputError(f"{path}: is a folder; give a file path")
+        raise InputError(f"{name}: is a folder; give a file path")
     if not stat.S_ISREG(st.st_mode):
-        raise InputError(f"{path}: exists and is not a regular file (a device, FIFO or socket); refusing to "
+        raise InputError(f"{name}: exists and is not a regular file (a device, FIFO or socket); refusing to "
                          "replace it")
     return st
 

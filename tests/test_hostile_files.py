@@ -19,6 +19,7 @@ from mrgpd import io
 from mrgpd.cli import main
 from mrgpd.config import load_config
 from mrgpd.errors import InputError
+from test_hostile_cli import assert_one_line_error, scene_copy
 
 FIXTURE = Path(__file__).parent / "fixtures" / "scene_packed"
 GENERIC_GRIPPER = Path(__file__).resolve().parent.parent / "configs" / "gripper" / "generic.yaml"
@@ -62,20 +63,6 @@ def cli(capsys, *argv) -> tuple[int, str]:
     with deadline(120):
         rc = main([str(a) for a in argv])
     return rc, capsys.readouterr().err
-
-
-def assert_one_line_error(rc: int, err: str, *needles: str) -> None:
-    assert rc == 2, err
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1 and "Traceback" not in err, err
-    for n in needles:
-        assert n in lines[0], lines[0]
-
-
-def scene_copy(tmp_path: Path, name: str = "s") -> Path:
-    dst = tmp_path / name
-    shutil.copytree(FIXTURE, dst)
-    return dst
 
 
 def billion_laughs(key: str = "fx_range") -> str:

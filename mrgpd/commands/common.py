@@ -139,13 +139,9 @@ def check_output_path(path, flag: str, folder: bool = False) -> Path | None:
         if st is not None and not p.is_dir():  # a link to a folder is a folder here
             raise InputError(f"{flag} {p}: exists and is not a folder")
     elif st is not None:
-        if stat.S_ISLNK(st.st_mode):
-            raise InputError(f"{flag} {p}: is a symbolic link; refusing to replace it (give the path it points to)")
-        if stat.S_ISDIR(st.st_mode):
-            raise InputError(f"{flag} {p}: is a folder; give a file path")
-        if not stat.S_ISREG(st.st_mode):
-            raise InputError(f"{flag} {p}: exists and is not a regular file (a device, FIFO or socket); "
-                             "refusing to replace it")
+        from ..io import check_replaceable  # lazy: mrgpd.io loads OpenCV, which `mrgpd --help` does not need
+
+        check_replaceable(p, label=f"{flag} {p}")
     parent = p if folder and st is not None else p.parent
     while _lstat(parent, flag, p) is None:
         parent = parent.parent
