@@ -301,3 +301,21 @@ def test_vis3d_dir_that_is_a_file_is_refused_first(tmp_path, capsys):
     rc, err = cli(capsys, "sim-trials", "--json", tmp_path / "r.json", "--rounds", 1, "--vis3d-dir", tmp_path / "afile")
     assert_one_line_error(rc, err, "--vis3d-dir", "not a folder")
     assert time.perf_counter() - t < 30.0 and not (tmp_path / "r.attempts.jsonl").exists()
+
+
+def test_report_inputs_that_are_fifos_or_hold_huge_integers_are_one_line(tmp_path, capsys):
+    fifo = tmp_path / "r.json"
+    os.mkfifo(fifo)
+    with deadline(5):
+        rc, err = cli(capsys, "report", fifo, "--out", tmp_path / "a.html")
+    assert_one_line_error(rc, err, "r.json")
+    huge = tmp_path / "h.json"
+    huge.write_text('{"success_rate": ' + "9" * 5000 + "}")
+    rc, err = cli(capsys, "report", huge, "--out", tmp_path / "b.html")
+    assert_one_line_error(rc, err, "h.json")
+    attempts = tmp_path / "t.attempts.jsonl"
+    os.mkfifo(attempts)
+    from mrgpd.eval.report import read_attempts
+    with deadline(5), pytest.raises(InputError, match="t.attempts.jsonl"):
+        read_attempts(attempts)
+    assert not (tmp_path / "a.html").exists() and not (tmp_path / "b.html").exists()

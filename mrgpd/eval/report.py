@@ -37,7 +37,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError
-from ..io import atomic_write_bytes
+from ..io import atomic_write_bytes, read_bytes_limited, read_json
 
 Z_95 = 1.959963984540054      # the standard normal's 0.975 quantile
 DEPTH_SCALE_BINS = [(0.0, 0.97), (0.97, 0.99), (0.99, 1.01), (1.01, 1.03), (1.03, math.inf)]
@@ -152,13 +152,11 @@ def trial_stats(attempts: list[dict], name: str = "", meta: dict | None = None) 
 
 
 # ---- reading ----------------------------------------------------------------------------
+MAX_ATTEMPTS_BYTES = 1 << 30  # bytes of an attempts file read back by --resume (a few KB an attempt)
+
+
 def _read_json(path: Path) -> dict:
-    if not path.is_file():
-        raise InputError(f"{path}: no such result file")
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(f"{path}: not a JSON result ({e})") from None
+    doc = read_json(path)  # a bounded regular file: a FIFO, a device or a huge integer is a one-line error
     if not isinstance(doc, dict):
         raise InputError(f"{path}: not a sim-trials or evaluate result (a JSON object is expected)")
     return doc
@@ -168,22 +166,24 @@ def read_attempts(path: Path) -> list[dict]:
     """The attempts JSONL records; each must be an object holding the keys the report uses."""
     if not path.is_file():
         raise InputError(f"{path}: attempts file not found (sim-trials writes it beside its --json)")
+    try:
+        text = read_bytes_limited(path, MAX_ATTEMPTS_BYTES, "attempts file").decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a UTF-8 text file") from None
     records = []
-    with open(path, encoding="utf-8", errors="strict") as f:
+    for lineno, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
         try:
-            for lineno, line in enumerate(f, 1):
-                if not line.strip():
-                    continue
-                try:
-                    r = json.loads(line)
-                except json.JSONDecodeError as e:
-                    raise InputError(f"{path}:{lineno}: not JSON ({e.msg})") from None
-                missing = [k for k in _ATTEMPT_KEYS if not isinstance(r, dict) or k not in r]
-                if missing:
-                    raise InputError(f"{path}:{lineno}: not an attempts record (missing {', '.join(missing)})")
-                records.append(r)
-        except UnicodeDecodeError:
-            raise InputError(f"{path}: not a UTF-8 text file") from None
+            r = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise InputError(f"{path}:{lineno}: not JSON ({e.msg})") from None
+        except ValueError:  # an integer over Python's int-string limit
+            raise InputError(f"{path}:{lineno}: a JSON integer too long to read") from None
+        missing = [k for k in _ATTEMPT_KEYS if not isinstance(r, dict) or k not in r]
+        if missing:
+            raise InputError(f"{path}:{lineno}: not an attempts record (missing {', '.join(missing)})")
+        records.append(r)
     return records
 
 

@@ -37,7 +37,7 @@ from ..io import atomic_write_bytes, read_bytes_limited
 from ..sim.world import World
 from ..types import GraspSet, RGBDFrame
 from ..vis3d import write_vis3d
-from .report import wilson_interval
+from .report import MAX_ATTEMPTS_BYTES, wilson_interval
 
 
 @dataclass
@@ -231,7 +231,6 @@ def across_seeds(summaries: list[dict]) -> dict:
 
 
 # ---- the attempts file: appended as rounds finish, so a killed run keeps them -----------------
-MAX_ATTEMPTS_BYTES = 1 << 30  # bytes of an attempts file read back by --resume (a few KB an attempt)
 
 
 class AttemptsLog:

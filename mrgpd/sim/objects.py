@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 import pybullet_data
-import yaml
 
+from ..config import read_yaml_file
 from ..errors import InputError
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -80,9 +80,8 @@ class ObjectSet:
             path = REPO_ROOT / path
         if not path.exists():
             raise InputError(f"{path}: object set not found (run scripts/make_object_meshes.py)")
-        with open(path) as f:
-            doc = yaml.safe_load(f) or {}
-        if "classes" not in doc:
+        doc = read_yaml_file(path, "object set")  # bounded, no aliases, a mapping (mrgpd.config)
+        if "classes" not in doc or not isinstance(doc["classes"], dict):
             raise InputError(f"{path}: missing field 'classes'")
         self.path = path
         root = path.parent
