@@ -420,9 +420,9 @@ class Config:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
-    def save(self, path: str | Path) -> None:
-        with open(path, "w") as f:
-            yaml.safe_dump(self.to_dict(), f, sort_keys=False)
+    def to_yaml(self) -> str:
+        """The whole config as YAML (write it with `mrgpd.io.atomic_write_text`)."""
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
 
 
 _EXPONENT_NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
@@ -645,7 +645,7 @@ PROTOCOLS_DIR = Path(__file__).resolve().parent.parent / "configs" / "protocols"
 # Bounds of every YAML document read (config files, gripper files, --set values): no anchors or
 # aliases (a few hundred bytes of "billion laughs" aliases expand to gigabytes when walked), at
 # most this many nodes, nested at most this deep (PyYAML composes recursively).
-MAX_YAML_NODES = 100_000
+MAX_YAML_NODES = 20_000  # values in one YAML document: the largest we ship holds ~1,200; pure-Python YAML composes ~15k a second
 MAX_YAML_DEPTH = 64
 
 

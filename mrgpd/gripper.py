@@ -14,6 +14,7 @@ import pybullet_data
 
 from .config import read_yaml_file
 from .errors import InputError
+from .io import MAX_MESH_BYTES, check_file
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_GRIPPER = "panda"
@@ -84,8 +85,10 @@ def _collision_meshes(d, path: Path) -> CollisionMeshes:
             raise InputError(f"{where}.{part}.position: expected three numbers (m, within "
                              f"{MAX_HAND_SIZE:g} m), got {pos!r}")
         mesh = _mesh_path(e["file"], path.parent)
-        if mesh.suffix.lower() != ".obj" or not mesh.is_file():
-            raise InputError(f"{where}.{part}.file: {mesh} is not an existing .obj mesh")
+        if mesh.suffix.lower() != ".obj":
+            raise InputError(f"{where}.{part}.file: {mesh} is not an .obj mesh")
+        # PyBullet reads it by name: a FIFO would hang it and /dev/zero fill memory.
+        check_file(mesh, f"hand mesh ({where}.{part}.file)", MAX_MESH_BYTES)
         out[part], out[f"{part}_position"] = mesh, tuple(float(v) for v in pos)
     return CollisionMeshes(**out)
 

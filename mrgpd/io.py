@@ -8,6 +8,7 @@ non-rigid `T_world_camera`, NaNs.
 from __future__ import annotations
 
 import errno
+import itertools
 import json
 import os
 import stat
@@ -36,6 +37,7 @@ def is_cloud_path(path: str | Path) -> bool:
 # its limit is refused before it is read, and reads stop at the limit whatever stat() said.
 MAX_JSON_BYTES = 64 * 1024 * 1024
 MAX_CLOUD_BYTES = 2 * 1024 ** 3
+MAX_MESH_BYTES = 256 * 1024 ** 2  # an object's or the hand's mesh, read by name by trimesh or PyBullet
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
@@ -46,7 +48,7 @@ def _default_max_pixels() -> int:
 def _not_readable(path, what: str, e: OSError) -> InputError:
     """The one-line InputError of an OSError met opening or reading `path`."""
     if isinstance(e, FileNotFoundError):
-        return InputError(f"{path}: file not found")
+        return InputError(f"{path}: file not found" + ("" if what == "file" else f" ({what})"))
     if e.errno == errno.ELOOP:
         return InputError(f"{path}: symbolic link loop (the link points back at itself)")
     if e.errno == errno.ENAMETOOLONG:
@@ -63,14 +65,17 @@ def _check_mode(st: os.stat_result, path, what: str) -> None:
         raise InputError(f"{path}: not a regular file (a device or pipe), expected a {what}")
 
 
-def check_file(path: Path, what: str = "file") -> os.stat_result:
-    """stat() a file we are about to read: missing, a symlink loop, a folder or a device
-    (e.g. /dev/zero) are one-line InputErrors naming the path."""
+def check_file(path: Path, what: str = "file", limit: int | None = None) -> os.stat_result:
+    """stat() a file we are about to read, or hand to a library that reads it by name (PyBullet,
+    trimesh): missing, a symlink loop, a folder, a device (e.g. /dev/zero) or FIFO, or (with
+    `limit`) over `limit` bytes are one-line InputErrors naming the path."""
     try:
         st = os.stat(path)
     except OSError as e:
         raise _not_readable(path, what, e) from None
     _check_mode(st, path, what)
+    if limit is not None and st.st_size > limit:
+        raise InputError(f"{path}: {what} is {st.st_size} bytes, over the {limit}-byte limit")
     return st
 
 
@@ -185,14 +190,20 @@ def finite_points(value, where: str, max_points: int | None = None) -> np.ndarra
         raise InputError(f"{where}: expected a list of [x,y,z] points")
     if max_points is not None and len(value) > max_points:
         raise InputError(f"{where}: {len(value)} points, over the limit of {max_points}")
+    if not isinstance(value, np.ndarray) and all(isinstance(row, (list, tuple)) for row in value):
+        # numpy would read "1" as 1.0 and true as 1.0: only numbers are points.
+        other = {t for t in set(map(type, itertools.chain.from_iterable(value)))
+                 if t is bool or not issubclass(t, (int, float, np.integer, np.floating))}
+        if other:
+            names = sorted({str: "strings", bool: "true/false", type(None): "null", list: "arrays",
+                            tuple: "arrays", dict: "objects"}.get(t, t.__name__) for t in other)
+            raise InputError(f"{where}: expected numbers [[x,y,z], ...], got {', '.join(names)}")
     try:
         points = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InputError(f"{where}: expected numbers [[x,y,z], ...]") from None
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
         raise InputError(f"{where}: expected shape (N,3) with N >= 1, got {points.shape}")
-    if not isinstance(value, np.ndarray) and any(isinstance(v, bool) for row in value for v in row):
-        raise InputError(f"{where}: expected numbers [[x,y,z], ...], got true/false")
     keep = np.all(np.isfinite(points), axis=1)
     if not np.any(keep):
         raise InputError(f"{where}: every point is NaN or infinite")
@@ -497,12 +508,8 @@ def check_mesh_paths(objects: list[ObjectInfo], dataset: Path, source: str) -> N
         if not any(real.is_relative_to(os.path.realpath(r)) for r in roots):
             raise InputError(f"{where}: lies outside the dataset folder {dataset}, meshes/ and pybullet_data "
                              "(refused: a scene names meshes only there)")
-        try:
-            st = os.stat(real)
-        except OSError:
-            continue
-        if not stat.S_ISREG(st.st_mode):
-            raise InputError(f"{where}: not a regular file (a folder, device or pipe)")
+        if os.path.lexists(real):  # a missing mesh is left to what needs it
+            check_file(real, f"mesh ({where})", MAX_MESH_BYTES)
 
 
 def _decode_color(bgr: np.ndarray, source: str) -> np.ndarray:
@@ -637,6 +644,41 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """`atomic_write_bytes` of UTF-8 text, making missing parent folders; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, text.encode())
+    return path
+
+
+def npz_bytes(compressed: bool = False, **arrays) -> bytes:
+    """The bytes of an .npz of plain arrays (no pickles), for `atomic_write_bytes`."""
+    buf = BytesIO()
+    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
+    return buf.getvalue()
+
+
+def append_text(path: str | Path, text: str) -> None:
+    """Append `text` to a log file, made when missing: never through a symbolic link
+    (O_NOFOLLOW) and only onto a regular file, so a link or FIFO put at a log's place is a
+    one-line InputError, not a write into whatever it names."""
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC,
+                     0o666)
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise InputError(f"{path}: is a symbolic link; refusing to write the log through it") from None
+        raise InputError(f"{path}: cannot write the log ({e.strerror})") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise InputError(f"{path}: not a regular file (a device or pipe); refusing to write the log into it")
+        os.write(fd, text.encode())
+    finally:
+        os.close(fd)
 
 
 def _encode_png(img: np.ndarray, path: Path) -> bytes:

@@ -48,16 +48,9 @@ def cache_dir() -> Path:
 
 
 def file_sha256(path: str | Path) -> str:
-    """The hex sha256 of a file's bytes (a missing or unreadable file: a one-line InputError)."""
-    path = Path(path)
-    digest = hashlib.sha256()
-    try:
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                digest.update(chunk)
-    except OSError as e:
-        raise InputError(f"{path}: weights not readable ({e.strerror})") from None
-    return digest.hexdigest()
+    """The hex sha256 of a file's bytes, read through the bounded reader (a missing file, a FIFO
+    or a device: a one-line InputError)."""
+    return hashlib.sha256(read_bytes_limited(path, MAX_ONNX_BYTES, "weights")).hexdigest()
 
 
 def derived_path(network: str, weights: str | Path, export_version: int, settings: dict) -> Path:

@@ -10,9 +10,10 @@ Stdlib `http.server` keeps the dependency list short; one lock serialises pipeli
 runs (the models are shared, and two cores gain nothing from running two at once). Behind
 the running request at most MAX_WAITING wait; more are answered 503 with a Retry-After of the
 queue's expected wait, so a client's latency is bounded instead of growing with the load.
-A POST is admitted (a place in that queue and its Content-Length of the in-flight body
-budget) from its headers, before its body is read, and bodies are parsed one at a time, so
-memory stays bounded too. Every read has a deadline (request head, body at a minimum rate),
+A POST's Content-Length is taken from the in-flight body budget from its headers, before its
+body is read, and bodies are parsed one at a time, so memory stays bounded too; its place in
+the queue is taken only once its body is in and checked, so clients trickling bodies hold
+bytes of that budget for at most their body deadline, never the queue's places. Every read has a deadline (request head, body at a minimum rate),
 and a connection still waiting for its request head gives way to a new one when all are
 open, so trickling clients cannot lock out /v1/health, which never waits on the pipeline.
 """
@@ -22,7 +23,6 @@ import base64
 import binascii
 import gc
 import io as _io
-import itertools
 import json
 import math
 import socket
@@ -196,7 +196,6 @@ def parse_request(body, max_pixels: int) -> GraspRequest:
                     frame_ids=frame_ids or None)
         if "points" in body:
             # The checks the CLI and GraspPipeline.run_cloud make, named after the request's fields.
-            _json_number_rows(body["points"], "field 'points'")
             points = io.finite_points(body["points"], "field 'points'", MAX_POINTS)
             io.check_cloud_scale(points, "field 'points'")
             T = rigid_transform(body.get("T_world_camera", np.eye(4)), "field 'T_world_camera'")
@@ -223,18 +222,6 @@ def parse_request(body, max_pixels: int) -> GraspRequest:
                             instances_png=instances, labels=labels)
     except InputError as e:
         raise RequestError(422, str(e)) from None
-
-
-def _json_number_rows(value, where: str) -> None:
-    """Rows of JSON numbers only: numpy (io.finite_points) would plan on "1" as 1.0. Rows that
-    are not lists, and true/false, are left to finite_points' own messages."""
-    if not isinstance(value, list) or not set(map(type, value)) <= {list}:
-        return
-    other = set(map(type, itertools.chain.from_iterable(value))) - {int, float, bool}
-    if other:
-        names = sorted({str: "strings", type(None): "null", list: "arrays", dict: "objects"}.get(t, t.__name__)
-                       for t in other)
-        raise RequestError(422, f"{where}: expected numbers [[x,y,z], ...], got {', '.join(names)}")
 
 
 _HUGE = object()  # json.loads' stand-in for an integer no float holds
@@ -282,8 +269,8 @@ _FIELD_NAMES = {"color": "field 'color_png'", "depth": "field 'depth_png'", "cam
 class GraspService:
     """Holds the pipeline (models loaded once) and answers requests: `handle(body)` checks the
     body (`parse_request`), then `answer` runs the pipeline on it under the lock. The HTTP
-    handler takes the steps itself: `admitted(n)` from the headers, `parse_body` of the text
-    read, `run` of the request."""
+    handler takes the steps itself: `body_budget(n)` from the headers, `parse_body` of the text
+    read, then `admitted()` and `run` of the request."""
 
     def __init__(self, cfg: Config, pipeline=None, max_waiting: int = MAX_WAITING,
                  max_body_bytes_in_flight: int = MAX_BODY_BYTES_IN_FLIGHT) -> None:
@@ -301,27 +288,40 @@ class GraspService:
     def handle(self, body) -> dict:
         return self.answer(parse_request(body, self.cfg.runtime.max_image_pixels))
 
+    def _busy(self, what: str) -> RequestError:
+        wait = max(1, math.ceil(max(1, self._admitted) * self._last_run_s))
+        return RequestError(503, f"busy: {what}; retry in {wait} s", retry_after_s=wait)
+
     @contextmanager
-    def admitted(self, body_bytes: int = 0):
-        """A place in the bounded queue and `body_bytes` of the in-flight body budget, held until
-        the answer: beyond one running and `max_waiting` other requests, or past the budget, a 503
-        with Retry-After (the queue's expected wait), so latency and memory stay bounded."""
+    def body_budget(self, body_bytes: int):
+        """`body_bytes` of the in-flight body budget, taken from the headers and held until the
+        answer (the body, its parse and the request built from it live that long): past the
+        budget a 503 with Retry-After, so memory stays bounded whatever the clients send."""
         with self._admission:
-            full = self._admitted > self.max_waiting
-            if full or self._body_bytes + body_bytes > self.max_body_bytes_in_flight:
-                wait = max(1, math.ceil(max(1, self._admitted) * self._last_run_s))
-                what = (f"{self._admitted} requests running or waiting" if full else
-                        f"{self._body_bytes} bytes of request bodies in flight, {body_bytes} more over the "
-                        f"budget of {self.max_body_bytes_in_flight}")
-                raise RequestError(503, f"busy: {what}; retry in {wait} s", retry_after_s=wait)
-            self._admitted += 1
+            if self._body_bytes + body_bytes > self.max_body_bytes_in_flight:
+                raise self._busy(f"{self._body_bytes} bytes of request bodies in flight, {body_bytes} more over "
+                                 f"the budget of {self.max_body_bytes_in_flight}")
             self._body_bytes += body_bytes
         try:
             yield
         finally:
             with self._admission:
-                self._admitted -= 1
                 self._body_bytes -= body_bytes
+
+    @contextmanager
+    def admitted(self):
+        """A place in the bounded queue, held until the answer, for a request already read and
+        checked: beyond one running and `max_waiting` other requests, a 503 with Retry-After (the
+        queue's expected wait), so latency stays bounded."""
+        with self._admission:
+            if self._admitted > self.max_waiting:
+                raise self._busy(f"{self._admitted} requests running or waiting")
+            self._admitted += 1
+        try:
+            yield
+        finally:
+            with self._admission:
+                self._admitted -= 1
 
     def parse_body(self, text: str) -> GraspRequest:
         """The checked request of a body's text (400: not JSON; 422: a bad field). One body at a
@@ -545,18 +545,20 @@ def make_handler(service: GraspService, read_timeout: float = READ_TIMEOUT_S, he
                 raise RequestError(400, "body is not valid JSON (not UTF-8)") from None
 
         def _answer_body(self, n: int) -> dict | None:
-            """The answer to the admitted body of n bytes; None when the client closed first."""
+            """The answer to a body of n bytes (its budget held); None when the client closed first.
+            The queue place is taken once the body is in and checked: a trickler never holds one."""
             text = self._read_text(n)
             if text is None:
                 return None
             req = service.parse_body(text)
             del text  # the request holds what the pipeline needs
-            return service.run(req)
+            with service.admitted():
+                return service.run(req)
 
         def _post(self) -> None:
             try:
                 n = self._body_length()
-                with service.admitted(n):  # a 503 here comes before the body is read
+                with service.body_budget(n):  # a 503 here comes before the body is read
                     doc = self._answer_body(n)
                 if doc is None:  # the client closed the connection half way
                     self.close_connection = True

@@ -2,12 +2,13 @@
 from __future__ import annotations
 
 import contextlib
-import os
+import io
 from pathlib import Path
 
 import torch
 
 from .errors import InputError
+from .io import atomic_write_bytes, read_bytes_limited
 
 
 def pick_device(device: str) -> torch.device:
@@ -75,13 +76,18 @@ def fp32_state(state_dict: dict) -> dict:
 
 
 def save_atomic(obj, path: str | Path) -> Path:
-    """torch.save through a temporary file and a rename: a crash never leaves half a file."""
+    """torch.save into memory, then `mrgpd.io.atomic_write_bytes`: a crash never leaves half a
+    file, and a symbolic link, device or FIFO at `path` is refused, not written through."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    atomic_write_bytes(path, buf.getvalue())
     return path
+
+
+# A checkpoint of the Mask R-CNN with its optimizer state is about 0.5 GB.
+MAX_TORCH_FILE_BYTES = 4 * 1024 ** 3
 
 
 def load_file(path: str | Path, fmt: str | tuple[str, ...], what: str, hint: str) -> dict:
@@ -92,8 +98,10 @@ def load_file(path: str | Path, fmt: str | tuple[str, ...], what: str, hint: str
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: {what} not found ({hint})")
+    # Through the bounded reader: a FIFO or a link to /dev/zero is refused, not read forever.
+    data = read_bytes_limited(path, MAX_TORCH_FILE_BYTES, what)
     try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
+        blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as e:  # a truncated or foreign file
         raise InputError(f"{path}: not a {what} file (unreadable: {type(e).__name__})") from None
     formats = (fmt,) if isinstance(fmt, str) else fmt

@@ -9,6 +9,7 @@ import numpy as np
 from .errors import InputError
 from .geometry import invert, project, transform_points
 from .gripper import GripperGeometry
+from .io import atomic_write_bytes
 from .types import GraspSet, InstanceMasks, RGBDFrame
 
 
@@ -77,13 +78,16 @@ def save_rgb(path: str | Path, rgb: np.ndarray) -> Path:
 
 
 def _imwrite(p: Path, img: np.ndarray) -> None:
-    """cv2.imwrite, whose False (an unwritable place, an unknown suffix) becomes a one-line error."""
+    """Encode by the suffix (cv2.imencode), then write atomically (`mrgpd.io.atomic_write_bytes`:
+    never through a symbolic link, never half a file); an unknown suffix or an unwritable place
+    is a one-line error."""
     try:
-        ok = cv2.imwrite(str(p), img)
+        ok, buf = cv2.imencode(p.suffix or ".none", img)
     except cv2.error:  # no encoder for the suffix
         ok = False
     if not ok:
-        raise InputError(f"{p}: could not write the image (unwritable place, or not a .png/.jpg name)")
+        raise InputError(f"{p}: could not write the image: no encoder for its suffix (not a .png/.jpg name)")
+    atomic_write_bytes(p, buf.tobytes())
 
 
 def save_png16(path: str | Path, ids: np.ndarray) -> Path:

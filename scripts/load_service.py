@@ -9,6 +9,13 @@ the server's peak resident memory (VmHWM of the server process). Exit status 1 o
 or when the peak memory exceeds --max-rss-mib.
 
     python scripts/load_service.py --clients 4 --duration 60 [--set KEY=VALUE ...]
+
+`--tricklers N` adds N slowloris clients (half trickling a request head, half a body, a byte
+every --trickle-every seconds, each reconnecting when dropped) and a prober asking /v1/health
+every 0.25 s; the report gives the health latencies (p50, p95, max) and the status of each, and
+the exit status is 1 when any health answer is not 200 or takes over --max-health-s.
+
+    python scripts/load_service.py --clients 1 --tricklers 64 --duration 60
 """
 from __future__ import annotations
 
@@ -122,6 +129,37 @@ def client(port: int, mix, stats: Stats, stop_at: float, seed: int, timeout: flo
         stats.add(valid, status, time.perf_counter() - t)
 
 
+def trickler(port: int, body: bool, every: float, stop_at: float, drops: list) -> None:
+    """A slowloris client: a request head (or, with `body`, a head promising 1,000 bytes and then
+    the body) a byte every `every` seconds; dropped by the server, it connects again."""
+    while time.time() < stop_at:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+                if body:
+                    s.sendall(b"POST /v1/grasps HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                              b"Content-Length: 1000\r\n\r\n")
+                else:
+                    s.sendall(b"GET /v1/health HTTP/1.1\r\nHost: x\r\nX-Slow: ")
+                while time.time() < stop_at:
+                    time.sleep(every)
+                    s.sendall(b" " if body else b"X")
+        except OSError:
+            drops.append(time.time())  # list.append is atomic: no lock
+            time.sleep(0.05)
+
+
+def health_prober(port: int, stop_at: float, out: list) -> None:
+    """(seconds, status) of a /v1/health request every 0.25 s until `stop_at`."""
+    while time.time() < stop_at:
+        t = time.perf_counter()
+        try:
+            status = one_request_get(port, timeout=10)
+        except OSError as e:
+            status = f"client error {type(e).__name__}"
+        out.append((time.perf_counter() - t, status))
+        time.sleep(0.25)
+
+
 def peak_rss_mib(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmHWM:"):
@@ -144,9 +182,12 @@ def main() -> int:
     ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
                     help="config overrides for the server (e.g. runtime.threads=1)")
     ap.add_argument("--json", default=None, help="also write the report here")
+    ap.add_argument("--tricklers", type=int, default=0, help="slowloris clients beside the others (0..256)")
+    ap.add_argument("--trickle-every", type=float, default=15.0, help="seconds between a trickler's bytes")
+    ap.add_argument("--max-health-s", type=float, default=1.0, help="with --tricklers: fail when health takes longer")
     a = ap.parse_args()
-    if not (1 <= a.clients <= 64) or not (0 < a.duration <= 600):
-        ap.error("--clients must be 1..64 and --duration 0..600 s")
+    if not (1 <= a.clients <= 64) or not (0 < a.duration <= 600) or not (0 <= a.tricklers <= 256):
+        ap.error("--clients must be 1..64, --tricklers 0..256 and --duration 0..600 s")
     port = free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
     argv = [sys.executable, "-m", "mrgpd.cli", "serve", "--host", "127.0.0.1", "--port", str(port)]
@@ -164,11 +205,17 @@ def main() -> int:
         stop_at = time.time() + a.duration
         threads = [threading.Thread(target=client, args=(port, mix, stats, stop_at, i, a.timeout))
                    for i in range(a.clients)]
+        health_times: list = []
+        drops: list = []
+        if a.tricklers:
+            threads += [threading.Thread(target=trickler, args=(port, i % 2 == 1, a.trickle_every, stop_at, drops),
+                                         daemon=True) for i in range(a.tricklers)]
+            threads.append(threading.Thread(target=health_prober, args=(port, stop_at, health_times)))
         t0 = time.time()
         for t in threads:
             t.start()
         for t in threads:
-            t.join()
+            t.join(a.duration + 60)
         wall = time.time() - t0
         health = one_request_get(port)
         peak = peak_rss_mib(server.pid)
@@ -189,15 +236,24 @@ def main() -> int:
               "server_peak_rss_mib": round(peak, 1), "server_rss_after_start_mib": round(rss_idle, 1),
               "max_rss_mib": a.max_rss_mib, "health_after": health,
               "server_tracebacks": err.count("Traceback"), "load_average": list(os.getloadavg())}
+    if a.tricklers:
+        secs = [t for t, _ in health_times]
+        report["tricklers"] = {"n": a.tricklers, "byte_every_s": a.trickle_every, "dropped_and_reconnected": len(drops),
+                               "health_s": {"p50": q(secs, 50), "p95": q(secs, 95),
+                                            "max": round(max(secs), 3) if secs else None, "n": len(secs)},
+                               "health_status": {str(k): sum(1 for _, s in health_times if s == k)
+                                                 for k in {s for _, s in health_times}}}
     print(json.dumps(report, indent=1))
     if a.json:
         Path(a.json).write_text(json.dumps(report, indent=1))
     ok = five == 0 and not stats.errors and peak <= a.max_rss_mib and health == 200
+    if a.tricklers:
+        ok = ok and bool(health_times) and all(s == 200 and t <= a.max_health_s for t, s in health_times)
     return 0 if ok else 1
 
 
-def one_request_get(port: int) -> int:
-    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+def one_request_get(port: int, timeout: float = 30) -> int:
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=timeout)
     try:
         conn.request("GET", "/v1/health")
         return conn.getresponse().status

@@ -47,7 +47,7 @@ def test_file_and_save(tmp_path):
     (tmp_path / "c.yaml").write_text("candidates:\n  num_samples: 123\n")
     cfg = load_config(tmp_path / "c.yaml")
     assert cfg.candidates.num_samples == 123
-    cfg.save(tmp_path / "out.yaml")
+    (tmp_path / "out.yaml").write_text(cfg.to_yaml())
     assert load_config(tmp_path / "out.yaml").candidates.num_samples == 123
     with pytest.raises(InputError, match="not found"):
         load_config(tmp_path / "none.yaml")
@@ -115,7 +115,7 @@ def test_gripper_is_a_top_level_key(tmp_path):
     (tmp_path / "c.yaml").write_text("gripper: robotiq_2f85\n")
     cfg = load_config(tmp_path / "c.yaml", ["sim.objects=2"])
     assert cfg.gripper == "robotiq_2f85"
-    cfg.save(tmp_path / "saved.yaml")
+    (tmp_path / "saved.yaml").write_text(cfg.to_yaml())
     assert load_config(tmp_path / "saved.yaml") == cfg  # a saved config reads back as it was
     with pytest.raises(InputError, match="gripper: expected a string"):
         load_config(None, ["gripper=3"])

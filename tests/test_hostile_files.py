@@ -319,3 +319,69 @@ def test_report_inputs_that_are_fifos_or_hold_huge_integers_are_one_line(tmp_pat
     with deadline(5), pytest.raises(InputError, match="t.attempts.jsonl"):
         read_attempts(attempts)
     assert not (tmp_path / "a.html").exists() and not (tmp_path / "b.html").exists()
+
+
+# ---- 7. the rest of what we read by name and write ----------------------------------------------
+@pytest.mark.parametrize("make", [_fifo, _zero], ids=["fifo", "dev-zero"])
+def test_hand_collision_mesh_that_is_no_file(tmp_path, make):
+    """PyBullet reads the hand's meshes by name: a FIFO would hang it, /dev/zero fill memory."""
+    from mrgpd.gripper import GripperGeometry
+
+    text = (Path(__file__).resolve().parent.parent / "configs" / "gripper" / "panda_mesh.yaml").read_text()
+    make(tmp_path, "finger.obj")
+    hand = tmp_path / "hand.yaml"
+    hand.write_text(text.replace("pybullet_data:franka_panda/meshes/collision/finger.obj", "finger.obj"))
+    refused_quickly(lambda: GripperGeometry.load(hand), "finger.obj", "collision_meshes.finger.file",
+                    "not a regular file")
+
+
+def test_object_set_entries_and_meshes_are_checked(tmp_path):
+    from mrgpd.sim.objects import ObjectSet
+
+    (tmp_path / "a.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    os.mkfifo(tmp_path / "fifo.obj")
+    cases = {"visual: fifo.obj": ("fifo.obj", "not a regular file"),
+             "visual: none.obj": ("none.obj", "not found"),
+             "visual: a.obj\n        scale: -1": ("'scale'", "(0, 1000]"),
+             "visual: a.obj\n        mass: '1'": ("'mass'", "'1'"),
+             "visual: [a.obj]": ("instance 0", "'visual'")}
+    for entry, needles in cases.items():
+        (tmp_path / "set.yaml").write_text(f"classes:\n  cup:\n    instances:\n      - name: c\n        {entry}\n")
+        refused_quickly(lambda: ObjectSet(tmp_path / "set.yaml"), "set.yaml", "class cup", *needles)
+    (tmp_path / "set.yaml").write_text("classes:\n  cup:\n    instances:\n      - name: c\n        visual: a.obj\n")
+    assert [s.name for s in ObjectSet(tmp_path / "set.yaml").instances("train")] == ["c"]
+
+
+def test_images_configs_logs_and_torch_files_write_through_no_link(tmp_path):
+    """--vis / --masks images, train-seg's config.yaml, the training logs and checkpoints: each
+    replaces a regular file atomically or refuses a link, and leaves what the link names alone."""
+    import numpy as np
+
+    from mrgpd.torch_utils import load_file, save_atomic
+    from mrgpd.vis import save_png16, save_rgb
+
+    victim = tmp_path / "victim"
+    victim.write_text("keep")
+    for name in ("v.png", "m.png", "c.yaml", "log.jsonl", "w.pt"):
+        (tmp_path / name).symlink_to(victim)
+    rgb = np.zeros((4, 5, 3), np.uint8)
+    refused_quickly(lambda: save_rgb(tmp_path / "v.png", rgb), "v.png", "symbolic link")
+    refused_quickly(lambda: save_png16(tmp_path / "m.png", np.ones((4, 5), np.uint16)), "m.png", "symbolic link")
+    refused_quickly(lambda: io.atomic_write_text(tmp_path / "c.yaml", "a: 1\n"), "c.yaml", "symbolic link")
+    refused_quickly(lambda: io.append_text(tmp_path / "log.jsonl", "{}\n"), "log.jsonl", "symbolic link")
+    refused_quickly(lambda: save_atomic({"format": "x"}, tmp_path / "w.pt"), "w.pt", "symbolic link")
+    assert victim.read_text() == "keep"
+    os.mkfifo(tmp_path / "fifo.jsonl")
+    refused_quickly(lambda: io.append_text(tmp_path / "fifo.jsonl", "{}\n"), "fifo.jsonl")
+    # Written where asked, readable back; nothing else left in the folder (no temporaries).
+    save_rgb(tmp_path / "ok.png", rgb)
+    save_atomic({"format": "x"}, tmp_path / "ok.pt")
+    io.append_text(tmp_path / "ok.jsonl", "1\n")
+    io.append_text(tmp_path / "ok.jsonl", "2\n")
+    assert (tmp_path / "ok.jsonl").read_text() == "1\n2\n"
+    assert load_file(tmp_path / "ok.pt", "x", "test file", "")["format"] == "x"
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.is_symlink()) == [
+        "fifo.jsonl", "ok.jsonl", "ok.png", "ok.pt", "victim"]
+    # A torch file that is a FIFO is refused, not read forever.
+    os.mkfifo(tmp_path / "fifo.pt")
+    refused_quickly(lambda: load_file(tmp_path / "fifo.pt", "x", "test file", ""), "fifo.pt", "not a regular file")

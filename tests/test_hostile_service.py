@@ -386,34 +386,45 @@ def test_a_body_over_the_limit_is_answered_413_from_its_head(addr):
 
 
 def test_admission_is_decided_before_the_body_is_read(service):
-    """A body budget of 1000 bytes in flight and one waiting place: an upload holding 800 bytes
-    makes the next 800-byte one a 503 with Retry-After from its head alone, as is a request past
-    the queue; health and the OpenAPI document answer meanwhile, also while the pipeline is busy;
-    once the first upload ends, its budget is free again."""
-    small = GraspService(service.cfg, pipeline=service.pipeline, max_waiting=1, max_body_bytes_in_flight=1000)
+    """A body budget of 10,000 bytes in flight and one waiting place: an upload holding 8,000
+    bytes makes the next 8,000-byte one a 503 with Retry-After from its head alone; uploads still
+    sending their bodies (tricklers) hold bytes of the budget but no place in the queue, which
+    only requests read and checked take: the third of those is a 503 while a plan runs; health
+    and the OpenAPI document answer meanwhile; once the uploads end, the budget is free again."""
+    small = GraspService(service.cfg, pipeline=service.pipeline, max_waiting=1, max_body_bytes_in_flight=10_000)
     server = _serve(small, read_timeout=5.0)
     addr = server.server_address
+    body = json.dumps({"points": [[round(v, 3) for v in p] for p in cloud_points()[:20]]}).encode()
+    assert len(body) < 1000
     try:
-        first = post_head(addr, 800)
-        wait_until(lambda: small._body_bytes == 800)
-        second = post_head(addr, 800)
+        first = post_head(addr, 8000)
+        wait_until(lambda: small._body_bytes == 8000)
+        second = post_head(addr, 8000)
         got, headers, doc = reply(second)
         second.close()
-        assert got == 503 and int(headers["Retry-After"]) >= 1 and "budget of 1000" in doc["error"]
-        other = post_head(addr, 100)  # fits the budget: the second place in the queue
-        wait_until(lambda: small._admitted == 2)
+        assert got == 503 and int(headers["Retry-After"]) >= 1 and "budget of 10000" in doc["error"]
+        tricklers = [post_head(addr, 100) for _ in range(3)]  # fit the budget; bodies never sent
+        wait_until(lambda: small._body_bytes == 8300)
+        assert small._admitted == 0  # no queue place held by a body still coming
+        answers: list = []
         with small.lock:  # as if a plan were running
-            third = post_head(addr, 100)
-            got, headers, doc = reply(third)
-            third.close()
-            assert got == 503 and int(headers["Retry-After"]) >= 1 and "2 requests" in doc["error"]
+            waiting = [threading.Thread(target=lambda: answers.append(call(addr, "POST", "/v1/grasps", body)))
+                       for _ in range(2)]
+            for w in waiting:
+                w.start()
+            wait_until(lambda: small._admitted == 2)  # read and checked: one at the lock, one waiting
+            got, doc = call(addr, "POST", "/v1/grasps", body)
+            assert got == 503 and "2 requests" in doc["error"]
             t = time.perf_counter()
             assert healthy(addr) and call(addr, "GET", "/openapi.json")[0] == 200
             assert time.perf_counter() - t < 5.0  # answered at all while the lock is held: never behind it
+        for w in waiting:
+            w.join(60)
+        assert len(answers) == 2 and all(status != 503 for status, _ in answers)
         first.close()
-        other.close()
+        for t in tricklers:
+            t.close()
         wait_until(lambda: small._body_bytes == 0 and small._admitted == 0)
-        assert small._admitted == 0 and small._body_bytes == 0
         status, doc = call(addr, "POST", "/v1/grasps", b" " * 800)
         assert status == 400 and "JSON" in doc["error"]  # admitted and read this time
     finally:

@@ -376,6 +376,17 @@ def test_cloud_point_far_out_through_detect_is_one_line(tmp_path, capsys):
     assert str(p) in line and "point 7" in line
 
 
+@pytest.mark.parametrize("value, needle", [
+    ([["0.1", 0.0, 0.5]] * 5, "strings"), ([[True, 0.0, 0.5]] * 5, "true/false"), ([[None, 0.0, 0.5]] * 5, "null"),
+    ([[10 ** 400, 0.0, 0.5]], "expected numbers"), ([[[0.1], 0.0, 0.5]], "arrays")])
+def test_python_api_points_of_other_types_are_refused(value, needle):
+    """The Python API's points (GraspPipeline.run_cloud, the service's field): numpy would read
+    "0.1" and true as numbers; only numbers are points."""
+    with refused("points", needle):
+        io.finite_points(value, "points")
+    assert io.finite_points([[np.float32(0.1), np.int64(0), 0.5]], "points").shape == (1, 3)
+
+
 def test_cloud_within_range_is_read(tmp_path):
     io.check_cloud_scale(cloud_with(50.0), "points")  # an outlier of a real sensor: kept
 

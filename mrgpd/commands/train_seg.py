@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from ..errors import InputError
-from .common import add_moved_flags, check_output_path
+from .common import add_moved_flags, check_output_path, write_json
 
 
 def add_arguments(p) -> None:
@@ -71,5 +71,5 @@ def run(args, cfg) -> int:
           f"checkpoint {result['checkpoint']}" + (f", exported {result['exported']}" if "exported" in result else ""),
           file=sys.stderr)
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=1))
+        write_json(args.json, result)
     return 0

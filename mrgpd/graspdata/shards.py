@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..io import atomic_write_bytes, atomic_write_text, npz_bytes
 from .generate import SceneSamples
 
 
@@ -33,23 +34,17 @@ class ShardWriter:
             return
         b = self._buf
         path = self.dir / f"shard_{self.shards:05d}.npz"
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez_compressed(
-            tmp, images=np.concatenate([s.images for s in b]), labels=np.concatenate([s.labels for s in b]),
+        atomic_write_bytes(path, npz_bytes(
+            compressed=True, images=np.concatenate([s.images for s in b]), labels=np.concatenate([s.labels for s in b]),
             scene=np.concatenate([np.full(len(s.labels), s.index, np.int32) for s in b]),
             widths=np.concatenate([s.widths for s in b]).astype(np.float16),
             antipodal_left=np.concatenate([np.minimum(s.left, 255) for s in b]).astype(np.uint8),
             antipodal_right=np.concatenate([np.minimum(s.right, 255) for s in b]).astype(np.uint8),
             labels_true=np.concatenate([s.labels_true for s in b]),
-            depth_scale=np.concatenate([np.full(len(s.labels), s.depth_scale, np.float32) for s in b]))
-        tmp.replace(path)
+            depth_scale=np.concatenate([np.full(len(s.labels), s.depth_scale, np.float32) for s in b])))
         self.shards += 1
         self._buf, self._n = [], 0
 
 
 def write_summary(out_dir: str | Path, summary: dict) -> Path:
-    path = Path(out_dir) / "summary.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(summary, indent=2))
-    tmp.replace(path)
-    return path
+    return atomic_write_text(Path(out_dir) / "summary.json", json.dumps(summary, indent=2))

@@ -10,6 +10,7 @@ validation accuracy is written as fp16 weights.
 """
 from __future__ import annotations
 
+import io
 import json
 import time
 from dataclasses import dataclass, field
@@ -22,8 +23,9 @@ from torch import nn
 
 from ..config import TrainScorerConfig
 from ..errors import InputError
+from ..io import append_text, atomic_write_bytes, atomic_write_text, read_bytes_limited
 from ..progress import progress_bar
-from ..torch_utils import autocast
+from ..torch_utils import MAX_TORCH_FILE_BYTES, autocast, save_atomic
 from .cnn import LeNetScorerNet, save_weights, to_float_batch
 
 
@@ -87,7 +89,10 @@ def load_checkpoint(path: Path) -> dict:
     if not path.is_file():
         raise InputError(f"--resume {path}: checkpoint not found")
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
+        ck = torch.load(io.BytesIO(read_bytes_limited(path, MAX_TORCH_FILE_BYTES, "checkpoint")),
+                        map_location="cpu", weights_only=True)
+    except InputError:
+        raise
     except Exception as e:  # a foreign pickle (one that needs code), truncated or not a torch file
         raise InputError(f"--resume {path}: not an mrgpd scorer checkpoint (refused or unreadable: "
                          f"{type(e).__name__})") from None
@@ -221,8 +226,7 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
              "test": binary_metrics(predict(net, images, te, device, settings.precision), labels[te])}
         history.append(m)
         say(json.dumps(m))
-        with open(out_dir / "log.jsonl", "a") as f:
-            f.write(json.dumps(m) + "\n")
+        append_text(out_dir / "log.jsonl", json.dumps(m) + "\n")
         if m["val"]["accuracy"] > best.get("val", {}).get("accuracy", -1.0):
             best = dict(m)
             meta = {"heldout": best["test"], "validation": best["val"], "epoch": best["epoch"],
@@ -233,9 +237,9 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
             save_weights(out_dir / "best_fp16.pt", net, meta)
         # best and history through JSON: plain floats, not numpy scalars, which a data-only
         # (weights_only) load refuses.
-        torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
-                    "best": json.loads(json.dumps(best)), "history": json.loads(json.dumps(history)),
-                    "channels": C, "image_size": S}, out_dir / "last.ckpt")
+        save_atomic({"model": net.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
+                     "best": json.loads(json.dumps(best)), "history": json.loads(json.dumps(history)),
+                     "channels": C, "image_size": S}, out_dir / "last.ckpt")
         if settings.time_limit_s and time.perf_counter() - t0 > settings.time_limit_s:
             say(f"time limit reached after epoch {epoch + 1}")
             break
@@ -243,8 +247,8 @@ def train_scorer(data: dict, out_dir: str | Path, settings: TrainSettings, weigh
     best_path = out_dir / "best_fp16.pt"
     if best_path.exists():
         Path(weights_out).parent.mkdir(parents=True, exist_ok=True)
-        Path(weights_out).write_bytes(best_path.read_bytes())
+        atomic_write_bytes(Path(weights_out), read_bytes_limited(best_path, MAX_TORCH_FILE_BYTES, "scorer weights"))
     report = {"best": best, "heldout": best.get("test"), "epochs_run": len(history), "weights": str(weights_out),
               "train_samples": int(len(tr)), "val_samples": int(len(va)), "test_samples": int(len(te))}
-    (out_dir / "report.json").write_text(json.dumps(report, indent=1))
+    atomic_write_text(out_dir / "report.json", json.dumps(report, indent=1))
     return report

@@ -30,7 +30,7 @@ import torch
 from pycocotools.coco import COCO
 
 from ..errors import InputError
-from ..io import list_scenes, read_scene
+from ..io import atomic_write_bytes, list_scenes, npz_bytes, read_scene
 from . import GENERIC_CLASS
 from .inputs import check_mode, encode_input
 
@@ -378,11 +378,10 @@ class SegmentationDataset(torch.utils.data.Dataset):
 
 
 def _write_cached(path: Path, s: Sample) -> None:
-    tmp = path.with_name(path.stem + f".{os.getpid()}.tmp.npz")
-    np.savez(tmp, color=s.color, masks=np.packbits(s.masks, axis=-1), shape=np.array(s.masks.shape, np.int64),
-             labels=s.labels, depth=np.zeros(0, np.float32) if s.depth_m is None else s.depth_m,
-             K=np.zeros(0) if s.K is None else s.K, name=np.array(s.name))
-    os.replace(tmp, path)
+    atomic_write_bytes(path, npz_bytes(
+        color=s.color, masks=np.packbits(s.masks, axis=-1), shape=np.array(s.masks.shape, np.int64),
+        labels=s.labels, depth=np.zeros(0, np.float32) if s.depth_m is None else s.depth_m,
+        K=np.zeros(0) if s.K is None else s.K, name=np.array(s.name)))
 
 
 def _read_cached(path: Path) -> Sample:

@@ -37,7 +37,7 @@ import torch
 
 from ..config import Config, with_values
 from ..errors import InputError
-from ..io import list_scenes, read_scene
+from ..io import append_text, atomic_write_text, list_scenes, read_scene
 from ..progress import progress_bar
 from ..torch_utils import autocast, fp32_state, load_file, pick_device, save_atomic
 from . import GENERIC_CLASS
@@ -406,9 +406,8 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
     class_names, arch = _network_to_train(opts, cfg, ck, adapting)
     # The network trained is the one the checkpoint describes.
     cfg = with_values(cfg, {f"segmentation.{k}": v for k, v in arch.items()}, "train-seg: the network's architecture")
-    cfg.save(out / "config.yaml")
-    with open(out / "options.json", "w") as f:
-        json.dump(asdict(opts), f, indent=1)
+    atomic_write_text(out / "config.yaml", cfg.to_yaml())
+    atomic_write_text(out / "options.json", json.dumps(asdict(opts), indent=1))
 
     with torch.random.fork_rng(devices=[]):  # seeded here, global state untouched after
         torch.manual_seed(cfg.train_seg.seed)
@@ -433,8 +432,7 @@ def train_segmentation(opts: TrainOptions, cfg: Config, progress: bool = True) -
                          "torch_rng": torch.get_rng_state(), "options": asdict(opts)}, ckpt_path)
 
         def log(entry: dict) -> None:
-            with open(log_path, "a") as f:
-                f.write(json.dumps(entry) + "\n")
+            append_text(log_path, json.dumps(entry) + "\n")
 
         log({"step": start, "data": data_info, "time": time.time()})
         bar = progress_bar(opts.steps, "train-seg", "step", initial=start, enabled=progress)

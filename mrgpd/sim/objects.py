@@ -22,6 +22,7 @@ import pybullet_data
 
 from ..config import read_yaml_file
 from ..errors import InputError
+from ..io import MAX_MESH_BYTES, check_file
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 MESHES_DIR = REPO_ROOT / "meshes"
@@ -71,6 +72,34 @@ def _urdf_scale(urdf: Path) -> float:
     return float(m.group(1)) if m else 1.0
 
 
+def _number(inst: dict, key: str, default: float, where: str, hi: float) -> float:
+    v = inst.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= hi:
+        raise InputError(f"{where}: field '{key}': expected a number in (0, {hi:g}], got {v!r}")
+    return float(v)
+
+
+def _instance(inst, label: str, root: Path, where: str) -> ObjectSpec:
+    """One instance entry of an objects.yaml, checked: its name and meshes strings, scale and mass
+    positive, each mesh a regular file under the mesh size limit (PyBullet and trimesh read them
+    by name; a FIFO would hang them)."""
+    if not isinstance(inst, dict) or not isinstance(inst.get("name"), str) or not isinstance(inst.get("visual"), str):
+        raise InputError(f"{where}: expected a mapping with string fields 'name' and 'visual'")
+    split = inst.get("split", "train")
+    if split not in ("train", "test"):
+        raise InputError(f"{where} ({inst['name']}): split must be train|test")
+    meshes = []
+    for key in ("visual", "collision"):
+        ref = inst.get(key, inst["visual"])
+        if not isinstance(ref, str):
+            raise InputError(f"{where} ({inst['name']}): field '{key}': expected a mesh path")
+        mesh = (root / ref).resolve()
+        check_file(mesh, f"mesh ({where}, field '{key}')", MAX_MESH_BYTES)
+        meshes.append(mesh)
+    return ObjectSpec(inst["name"], label, meshes[0], meshes[1], _number(inst, "scale", 1.0, where, 1e3),
+                      _number(inst, "mass", 0.1, where, 1e3), split)
+
+
 class ObjectSet:
     """The object sets of one objects.yaml."""
 
@@ -87,13 +116,11 @@ class ObjectSet:
         root = path.parent
         self._named: list[ObjectSpec] = []
         for label, entry in doc["classes"].items():
-            for inst in entry.get("instances", []):
-                split = inst.get("split", "train")
-                if split not in ("train", "test"):
-                    raise InputError(f"{path}: class {label} instance {inst.get('name')}: split must be train|test")
-                self._named.append(ObjectSpec(inst["name"], label, (root / inst["visual"]).resolve(),
-                                              (root / inst.get("collision", inst["visual"])).resolve(),
-                                              float(inst.get("scale", 1.0)), float(inst.get("mass", 0.1)), split))
+            instances = entry.get("instances", []) if isinstance(entry, dict) else None
+            if not isinstance(instances, list):
+                raise InputError(f"{path}: class {label}: expected a mapping with a list 'instances'")
+            for n, inst in enumerate(instances):
+                self._named.append(_instance(inst, str(label), root, f"{path}: class {label} instance {n}"))
         self._random = doc.get("random_urdfs")
 
     @property

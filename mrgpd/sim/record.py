@@ -13,7 +13,7 @@ import numpy as np
 
 from ..config import Config
 from ..errors import InputError
-from ..io import write_scene
+from ..io import atomic_write_text, write_scene
 from ..progress import progress_bar
 from .randomize import SceneRandomizer
 from .world import SCENE_TYPES, World
@@ -104,7 +104,7 @@ def record_scenes(out_dir: str | Path, num_scenes: int, scene_type: str, num_obj
             tmp = out / f".scene_{i:05d}.partial"
             shutil.rmtree(tmp, ignore_errors=True)
             write_scene(tmp, frame, cfg.camera.depth_scale)
-            (tmp / "sim.json").write_text(json.dumps({**settings(i), **drawn}, indent=1))
+            atomic_write_text(tmp / "sim.json", json.dumps({**settings(i), **drawn}, indent=1))
             if final.exists():
                 shutil.rmtree(final)
             tmp.rename(final)
