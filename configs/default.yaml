@@ -202,7 +202,7 @@ screening:
 runtime:
   precision: auto
   device: auto
-  backend: torch             # torch | onnx (ONNX Runtime: no torch at run time; files derived once, cached)
+  backend: onnx              # onnx | torch (ONNX Runtime: no torch at run time; files derived once, cached)
   threads: 2
   max_image_pixels: 8388608   # per image, checked from the PNG header before decoding
 output:                       # ROS frame ids in the moveit and gpd formats' headers (TF names)

@@ -345,9 +345,10 @@ class ScreeningConfig:
 class RuntimeConfig:
     precision: str = "auto"           # auto (bf16 where the hardware has it) | bf16 | fp32 (torch_utils)
     device: str = "auto"              # auto | cpu | cuda
-    # Which runtime runs the two networks: torch, or onnx (ONNX Runtime, CPU, fp32, on ONNX files
-    # derived once from the shipped .pt weights into a cache: mrgpd.onnx_files; no torch to run).
-    backend: str = "torch"
+    # Which runtime runs the two networks: onnx (ONNX Runtime, CPU, fp32, on ONNX files derived
+    # once from the shipped .pt weights into a cache: mrgpd.onnx_files; no torch to run), or torch
+    # (bf16 where the hardware has it, CUDA). docs/RESULTS.md "ONNX Runtime" for the choice.
+    backend: str = "onnx"
     threads: int = 2
     # Largest image (pixels of each of colour, depth, instances) read or accepted: checked from the
     # PNG header before decoding (a 2 MB zero-filled PNG can decode to gigabytes). 2^23 holds 4K UHD.

@@ -30,7 +30,7 @@ from typing import Callable
 import onnxruntime as ort
 
 from .errors import InputError
-from .io import read_bytes_limited
+from .io import check_file, confined_path, read_bytes_limited
 
 #: the custom metadata key of our ONNX files: a JSON object (network, version, settings, ...)
 METADATA_KEY = "mrgpd"
@@ -88,29 +88,38 @@ def derived_file(network: str, weights: str | Path, export_version: int, setting
     return path
 
 
-def read_model(path: str | Path, cached: bool) -> bytes:
-    """The bytes of an ONNX file: a cached one only as a regular file inside the cache folder
-    (never through a link); one the caller named as any input file."""
+def model_path(path: str | Path, cached: bool) -> Path:
+    """An ONNX file checked for ONNX Runtime to read by name: a regular file under the size limit
+    (no FIFO, no device); a cached one, besides, not a link and inside the cache folder. ONNX
+    Runtime is given the path, not our copy of the bytes: reading the bytes first held the model
+    twice at load (a detect process 170 MB higher)."""
     path = Path(path)
     if cached:
-        is_cached(path)
-        return read_bytes_limited(path, MAX_ONNX_BYTES, "ONNX file", within=path.parent)
-    return read_bytes_limited(path, MAX_ONNX_BYTES, "ONNX file")
+        if not is_cached(path):
+            raise InputError(f"{path}: the cached ONNX file is gone")
+        path = confined_path(path, path.parent, "ONNX file")
+    check_file(path, "ONNX file", MAX_ONNX_BYTES)
+    return path
 
 
-def open_session(model: bytes, threads: int, where: str) -> ort.InferenceSession:
-    """An ONNX Runtime CPU session of the serialised `model`, `threads` intra-op threads (at least
-    1), no spinning: idle pool threads would busy-wait on cores that the other stages and other
-    jobs need. A file ONNX Runtime cannot load is a one-line InputError naming `where`."""
+def open_session(model: Path, threads: int, where: str, blocked_layout: bool) -> ort.InferenceSession:
+    """An ONNX Runtime CPU session of the ONNX file `model` (checked by `model_path`), `threads`
+    intra-op threads (at least 1), no spinning: idle pool threads would busy-wait on cores that
+    the other stages and other jobs need. `blocked_layout`: ORT's full optimisation level, whose
+    layout pass keeps a blocked (NCHWc) copy of the convolutions' weights: the scorer's batches
+    of small images run 1.4-2x faster with it (16 against 23-39 ms for 128, 2 threads), the Mask
+    R-CNN no faster (0.23 s either way) and 100 MB bigger, so it goes without. A file ONNX
+    Runtime cannot load is a one-line InputError naming `where`."""
     so = ort.SessionOptions()
     so.intra_op_num_threads = max(1, int(threads))
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if blocked_layout
+                                   else ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED)
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.log_severity_level = 3  # errors only: a run's failure is raised to the caller anyway
     try:
-        return ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(str(model), so, providers=["CPUExecutionProvider"])
     except Exception as e:  # ORT raises its own classes for a corrupt or foreign file
         first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
         raise InputError(f"{where}: not an ONNX model ONNX Runtime can run ({first})") from None
@@ -140,5 +149,5 @@ def check_cpu_fp32(precision: str, device: str) -> None:
                          "or runtime.backend=torch)")
 
 
-__all__ = ["cache_dir", "file_sha256", "derived_path", "derived_file", "read_model", "open_session",
+__all__ = ["cache_dir", "file_sha256", "derived_path", "derived_file", "model_path", "open_session",
            "model_metadata", "check_cpu_fp32", "METADATA_KEY"]

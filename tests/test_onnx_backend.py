@@ -268,3 +268,25 @@ def test_the_onnx_path_runs_without_importing_torch(cache, shipped_onnx, scene):
     assert run.returncode == 0, run.stderr[-2000:]
     out = json.loads(run.stdout.strip().splitlines()[-1])
     assert out == {"segmenter": "OnnxMaskRCNNSegmenter", "labels": shipped_onnx.segment(scene).labels, "scores": 3}
+
+
+NO_TORCH_CLI = """
+import sys
+from mrgpd.cli import main
+rc = main(["detect", sys.argv[1], "--json", sys.argv[2]])
+assert rc == 0, rc
+assert "torch" not in sys.modules, sorted(m for m in sys.modules if m.startswith("torch"))[:5]
+"""
+
+
+def test_detect_by_default_runs_onnx_without_importing_torch(cache, shipped_onnx, tmp_path):
+    """The default config's `mrgpd detect` (runtime.backend: onnx) plans the shipped scene with
+    both networks on ONNX Runtime, and torch is never imported (the files are in the cache)."""
+    assert Config().runtime.backend == "onnx"
+    load_scorer(Config())  # the default scorer's file in the cache too
+    env = dict(os.environ, MRGPD_CACHE=str(cache), OMP_NUM_THREADS="1")
+    run = subprocess.run([sys.executable, "-c", NO_TORCH_CLI, str(SCENE), str(tmp_path / "d.json")], cwd=REPO,
+                         env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    doc = json.loads((tmp_path / "d.json").read_text())
+    assert len(doc["grasps"]) == 4

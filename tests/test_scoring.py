@@ -7,6 +7,7 @@ from mrgpd.descriptors import grasp_images_for
 from mrgpd.errors import InputError
 from mrgpd.gripper import GripperGeometry
 from mrgpd.scoring import Scorer, load_scorer
+from mrgpd.scoring.cnn_onnx import OnnxCNNScorer
 from mrgpd.scoring.cnn import CNNScorer, LeNetScorerNet, default_weights_path, load_net, save_weights
 from mrgpd.scoring.heuristic import AntipodalHeuristicScorer
 from mrgpd.scoring.train import binary_metrics, split_by_scene
@@ -78,8 +79,10 @@ def test_cnn_rejects_images_of_the_wrong_shape(random_weights):
 def test_shipped_weights_load_by_default_small_and_fp16():
     assert SHIPPED.exists(), "train them with `mrgpd train-scorer` (see README)"
     assert SHIPPED.stat().st_size < 1_000_000
-    scorer = load_scorer(Config())
+    scorer = load_scorer(with_values(Config(), {"runtime.backend": "torch"}))
     assert isinstance(scorer, CNNScorer) and scorer.weights_path == SHIPPED
+    default = load_scorer(Config())  # the default backend: the same weights on ONNX Runtime
+    assert isinstance(default, OnnxCNNScorer) and default.weights_path == SHIPPED
 
 
 def _yaw(a: float) -> np.ndarray:
@@ -118,9 +121,11 @@ def test_shipped_weights_classify_a_labelled_set(channels):
     assert scores[labels == 1].min() > scores[labels == 0][:8].max()  # every good grasp above bare table
 
 
-@pytest.mark.parametrize("channels,precision", [(15, "bf16"), (15, "fp32"), (3, "bf16")])
-def test_shipped_weights_rank_an_antipodal_grasp_above_bad_ones(channels, precision):
-    cfg = with_values(Config(), {"descriptors.channels": channels, "runtime.precision": precision})
+@pytest.mark.parametrize("channels,precision,backend", [(15, "bf16", "torch"), (15, "fp32", "torch"), (3, "bf16", "torch"),
+                                                       (15, "fp32", "onnx"), (3, "fp32", "onnx")])
+def test_shipped_weights_rank_an_antipodal_grasp_above_bad_ones(channels, precision, backend):
+    cfg = with_values(Config(), {"descriptors.channels": channels, "runtime.precision": precision,
+                                 "runtime.backend": backend})
     grasps = grasp_set(good_grasp(), edge_grasp(), air_grasp())
     scores = load_scorer(cfg).score(fixture_images(cfg, grasps), grasps)
     assert scores[0] > scores[1] and scores[0] > scores[2], scores

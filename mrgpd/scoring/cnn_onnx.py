@@ -62,12 +62,12 @@ class OnnxCNNScorer:
         self.weights_path = Path(weights)
         if onnx_path is None:
             path = derive_onnx(self.weights_path)
-            model = onnx_files.read_model(path, cached=True)
+            model = onnx_files.model_path(path, cached=True)
         else:
             path = Path(onnx_path)
-            model = onnx_files.read_model(path, cached=False)
+            model = onnx_files.model_path(path, cached=False)
         self.onnx_path = path
-        self.session = onnx_files.open_session(model, max(1, int(cpu_threads)), str(path))
+        self.session = onnx_files.open_session(model, max(1, int(cpu_threads)), str(path), blocked_layout=True)
         meta = onnx_files.model_metadata(self.session, NETWORK, str(path))
         self.channels, self.image_size = int(meta["channels"]), int(meta["image_size"])
         self.precision, self.batch_size = "fp32", int(batch_size)

@@ -66,13 +66,12 @@ class OnnxMaskRCNNSegmenter:
         seg = cfg.segmentation
         if onnx_path is None:
             path = derive_onnx(Path(weights or seg.weights or SHIPPED_WEIGHTS), seg)
-            model = onnx_files.read_model(path, cached=True)
+            model = onnx_files.model_path(path, cached=True)
         else:
             path = Path(onnx_path)
-            model = onnx_files.read_model(path, cached=False)
+            model = onnx_files.model_path(path, cached=False)
         self.onnx_path = path
-        self.session = onnx_files.open_session(model, cfg.runtime.threads, str(path))
-        del model  # the session holds its own copy
+        self.session = onnx_files.open_session(model, cfg.runtime.threads, str(path), blocked_layout=False)
         meta = onnx_files.model_metadata(self.session, NETWORK, str(path))
         baked = meta.get("settings", {})
         for key, value in baked_settings(seg).items():
