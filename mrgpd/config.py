@@ -102,7 +102,9 @@ class SimConfig:
     scene_type: str = "pile"          # pile | packed
     objects: int = 5
     split: str = "train"              # train | test | unseen (random_urdfs 500-999)
-    object_set: str = "meshes/objects.yaml"
+    # One objects.yaml, or a list of them drawn together: each entry a path, or
+    # {file: PATH, weight: W, classes: {THEIR_CLASS: OUR_CLASS, "*": object}} (mrgpd.sim.objects).
+    object_set: str | list = "meshes/objects.yaml"
     time_step: float = 1.0 / 240.0
     workspace_size: float = 0.30      # m, square workspace on the table, centred at origin
     drop_height: float = 0.2          # m, pile scenes drop objects from about this height
@@ -436,6 +438,10 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
         if value is None:
             return None
         return _coerce(value, next(a for a in options if a is not type(None)), where)
+    if set(options) == {str, list}:  # `str | list`: one name, or a list (its entries checked where used)
+        if not isinstance(value, (str, list)):
+            raise InputError(f"{where}: expected a string or a list, got {value!r}")
+        return list(value) if isinstance(value, list) else value
     if tp in (float, "float"):
         if isinstance(value, str) and _EXPONENT_NUMBER.fullmatch(value.strip()):
             value = float(value)  # YAML 1.1 reads 1e-4 (no dot) as a string; a user means the number

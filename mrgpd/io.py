@@ -470,7 +470,10 @@ def parse_objects(data, source: str) -> list[ObjectInfo]:
             raise InputError(f"{where}: field 'instance_id' must be a positive integer, got {iid!r}")
         scale = finite_number(o["scale"], f"{where}: field 'scale'", positive=True)
         T = _matrix(o["T_world_object"], f"{where}: field 'T_world_object'")
-        objects.append(ObjectInfo(iid, str(o["class"]), str(o["mesh"]), scale, T))
+        source = o.get("source_class")
+        if source is not None and not isinstance(source, str):
+            raise InputError(f"{where}: field 'source_class' must be a string, got {source!r}")
+        objects.append(ObjectInfo(iid, str(o["class"]), str(o["mesh"]), scale, T, source))
     ids = [o.instance_id for o in objects]
     if len(set(ids)) != len(ids):
         raise InputError(f"{source}: duplicate instance_id values")
@@ -483,20 +486,33 @@ def parse_objects(data, source: str) -> list[ObjectInfo]:
 MESHES_DIR = Path(__file__).resolve().parent.parent / "meshes"
 
 
-def mesh_roots(dataset: Path) -> list[Path]:
-    """The folders an objects.json of a scene in `dataset` may name meshes in."""
+def mesh_roots(dataset: Path, object_sets=()) -> list[Path]:
+    """The folders an objects.json of a scene in `dataset` may name meshes in: the dataset's,
+    meshes/, pybullet_data's and, for scenes recorded with other object sets, the folders of the
+    sets the user's config names (`object_set_folders`)."""
     import pybullet_data  # lazy: for its path only, and only where a scene names meshes
 
-    return [Path(dataset), MESHES_DIR, Path(pybullet_data.getDataPath())]
+    return [Path(dataset), MESHES_DIR, Path(pybullet_data.getDataPath()), *object_sets]
 
 
-def check_mesh_paths(objects: list[ObjectInfo], dataset: Path, source: str) -> None:
+def object_set_folders(object_set) -> list[Path]:
+    """The folders of the objects.yaml files that config `sim.object_set` names (a path, or a list
+    of paths and {file: ...} mappings; relative ones from the repository root, as
+    mrgpd.sim.objects reads them): the meshes of scenes recorded with them lie there. Entries
+    that are neither are left to mrgpd.sim.objects' own message."""
+    entries = object_set if isinstance(object_set, (list, tuple)) else [object_set]
+    files = [e.get("file") if isinstance(e, dict) else e for e in entries]
+    return [(p if p.is_absolute() else MESHES_DIR.parent / p).parent
+            for p in (Path(f) for f in files if isinstance(f, str) and f)]
+
+
+def check_mesh_paths(objects: list[ObjectInfo], dataset: Path, source: str, object_sets=()) -> None:
     """Refuse (one-line InputError naming `source` and the object) a `mesh` that resolves,
-    symbolic links followed, outside `mesh_roots(dataset)`, or names something other than a
-    regular file: evaluation reads it later. A missing mesh is left to what needs it."""
+    symbolic links followed, outside `mesh_roots(dataset, object_sets)`, or names something
+    other than a regular file: evaluation reads it later. A missing mesh is left to what needs it."""
     if not objects:
         return
-    roots = mesh_roots(dataset)
+    roots = mesh_roots(dataset, object_sets)
     for i, o in enumerate(objects):
         ref = Path(o.mesh)
         path = ref if ref.is_absolute() else MESHES_DIR / ref
@@ -506,7 +522,8 @@ def check_mesh_paths(objects: list[ObjectInfo], dataset: Path, source: str) -> N
         except OSError:
             raise InputError(f"{where}: not a usable path") from None
         if not any(real.is_relative_to(os.path.realpath(r)) for r in roots):
-            raise InputError(f"{where}: lies outside the dataset folder {dataset}, meshes/ and pybullet_data "
+            raise InputError(f"{where}: lies outside the dataset folder {dataset}, meshes/, pybullet_data "
+                             "and the folders of the configured sim.object_set "
                              "(refused: a scene names meshes only there)")
         if os.path.lexists(real):  # a missing mesh is left to what needs it
             check_file(real, f"mesh ({where})", MAX_MESH_BYTES)
@@ -570,11 +587,12 @@ def decode_png(data: bytes, source: str, max_pixels: int | None = None) -> np.nd
     return img
 
 
-def read_scene(path: str | Path, max_pixels: int | None = None) -> RGBDFrame:
+def read_scene(path: str | Path, max_pixels: int | None = None, object_sets=()) -> RGBDFrame:
     """Read a recorded scene folder (docs/FORMATS.md) into an `RGBDFrame`.
 
     Each image may hold at most `max_pixels` pixels (default runtime.max_image_pixels), checked
-    from its PNG header before it is decoded."""
+    from its PNG header before it is decoded. `object_sets`: further folders objects.json may
+    name meshes in (`object_set_folders(cfg.sim.object_set)`)."""
     root = Path(path)
     if not root.exists():
         raise InputError(f"{root}: scene folder not found")
@@ -587,7 +605,7 @@ def read_scene(path: str | Path, max_pixels: int | None = None) -> RGBDFrame:
     depth_raw = read_depth_file(depth_path, max_pixels)
     instances = _read_image(inst_path, cv2.IMREAD_UNCHANGED, max_pixels) if inst_path.exists() else None
     objects = parse_objects(read_json(obj_path), str(obj_path)) if obj_path.exists() else []
-    check_mesh_paths(objects, root.parent, str(obj_path))
+    check_mesh_paths(objects, root.parent, str(obj_path), object_sets)
     names = {"color": str(color_path), "depth": str(depth_path), "camera": str(cam_path),
              "instances": str(inst_path), "scene": str(root)}
     return build_frame(bgr, depth_raw, camera, names, instances, objects, name=root.name)

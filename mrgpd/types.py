@@ -25,10 +25,14 @@ class ObjectInfo:
     mesh: str
     scale: float
     T_world_object: np.ndarray
+    source_label: str | None = None  # the object set's own class name, where a class map renamed it
 
     def to_dict(self) -> dict:
-        return {"instance_id": int(self.instance_id), "class": self.label, "mesh": self.mesh,
-                "scale": float(self.scale), "T_world_object": np.asarray(self.T_world_object).tolist()}
+        d = {"instance_id": int(self.instance_id), "class": self.label, "mesh": self.mesh,
+             "scale": float(self.scale), "T_world_object": np.asarray(self.T_world_object).tolist()}
+        if self.source_label is not None:
+            d["source_class"] = self.source_label
+        return d
 
 
 @dataclass

@@ -9,11 +9,20 @@ Splits accepted by `ObjectSet.instances(split)`:
     unseen        random_urdfs 500-999 (label 'object'; never train on these)
     random_train  random_urdfs 000-499 (label 'object')
 Several can be joined with '+', e.g. 'train+random_train'.
+
+`sim.object_set` is one objects.yaml or a list of them drawn together (`ObjectSets`): each entry
+a path, or a mapping `{file: PATH, weight: W, classes: {THEIR_CLASS: OUR_CLASS, "*": CLASS}}`.
+Each object of a scene first draws its set, with probability proportional to the weights of the
+sets that hold instances of the split, then an instance of it as `ObjectSet.sample` does. The
+class map renames a set's classes (to the network's, or to the generic `object`); "*" renames
+every class it does not name; unnamed classes keep their names. The name used is what
+objects.json's "class" holds, with the set's own name in "source_class" where they differ.
 """
 from __future__ import annotations
 
+import json
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -46,6 +55,7 @@ class ObjectSpec:
     scale: float
     mass: float
     split: str
+    source_label: str = ""  # the class its object set names, where a class map renamed it
 
     @property
     def mesh_ref(self) -> str:
@@ -171,8 +181,99 @@ class ObjectSet:
         return out
 
 
+class ObjectSets:
+    """Several object sets drawn together (config `sim.object_set` as a list; module docstring).
+    The same interface as ObjectSet: `classes`, `instances(split)`, `sample(split, k, rng)`."""
+
+    def __init__(self, entries: list) -> None:
+        if not entries:
+            raise InputError("sim.object_set: an empty list (give one objects.yaml or more)")
+        self.sets: list[tuple[ObjectSet, float, dict]] = []
+        for n, entry in enumerate(entries):
+            where = f"sim.object_set[{n}]"
+            if isinstance(entry, str):
+                entry = {"file": entry}
+            if not isinstance(entry, dict) or not isinstance(entry.get("file"), str) or \
+                    not set(entry) <= {"file", "weight", "classes"}:
+                raise InputError(f"{where}: expected a path, or a mapping with 'file' and optionally "
+                                 f"'weight' and 'classes', got {entry!r}")
+            weight = entry.get("weight", 1.0)
+            if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0 < weight <= 1e6:
+                raise InputError(f"{where}: field 'weight': expected a number in (0, 1e6], got {weight!r}")
+            objects = ObjectSet(entry["file"])
+            self.sets.append((objects, float(weight), _class_map(entry.get("classes"), objects, f"{where}: field 'classes'")))
+        self.path = "+".join(str(s.path) for s, _, _ in self.sets)
+
+    @property
+    def classes(self) -> list[str]:
+        """The class names objects of these sets get (after the class maps), in file order."""
+        return list(dict.fromkeys(_renamed(label, m) for s, _, m in self.sets for label in s.classes))
+
+    def _of_split(self, split: str) -> list[tuple[ObjectSet, float, dict]]:
+        out = []
+        for entry in self.sets:
+            try:
+                entry[0].instances(split)
+            except InputError as e:
+                if "no object instances" not in str(e):
+                    raise  # a split name that is no split at all
+                continue
+            out.append(entry)
+        if not out:
+            raise InputError(f"split '{split}': no object instances in {self.path}")
+        return out
+
+    @lru_cache(maxsize=16)
+    def instances(self, split: str) -> tuple[ObjectSpec, ...]:
+        """All instances of `split` in every set, renamed by its class map, set after set."""
+        return tuple(_renamed_spec(spec, m) for s, _, m in self._of_split(split) for spec in s.instances(split))
+
+    def sample(self, split: str, k: int, rng: np.random.Generator) -> list[ObjectSpec]:
+        """`k` instances of `split`: for each, a set drawn by weight, then one of its instances."""
+        pool = self._of_split(split)
+        p = np.array([w for _, w, _ in pool])
+        out = []
+        for _ in range(k):
+            s, _, m = pool[int(rng.choice(len(pool), p=p / p.sum()))]
+            out.append(_renamed_spec(s.sample(split, 1, rng)[0], m))
+        return out
+
+
+def _class_map(value, objects: ObjectSet, where: str) -> dict:
+    if value is None:
+        return {}
+    if not isinstance(value, dict) or not all(isinstance(k, str) and isinstance(v, str) and v.strip()
+                                              for k, v in value.items()):
+        raise InputError(f"{where}: expected a mapping of class names to class names, got {value!r}")
+    unknown = sorted(set(value) - set(objects.classes) - {"*"} - ({"object"} if objects._random else set()))
+    if unknown:
+        raise InputError(f"{where}: {', '.join(unknown)} names no class of {objects.path} "
+                         f"(its classes: {', '.join(objects.classes)})")
+    return dict(value)
+
+
+def _renamed(label: str, class_map: dict) -> str:
+    return class_map.get(label, class_map.get("*", label))
+
+
+def _renamed_spec(spec: ObjectSpec, class_map: dict) -> ObjectSpec:
+    label = _renamed(spec.label, class_map)
+    return spec if label == spec.label else replace(spec, label=label, source_label=spec.label)
+
+
+def load_object_set(spec: str | list = "") -> ObjectSet | ObjectSets:
+    """The object set(s) of config `sim.object_set` (a path, or a list: ObjectSets), cached."""
+    if isinstance(spec, (list, tuple)):
+        return _load_sets(json.dumps(list(spec), sort_keys=True))
+    return _load_set(spec)
+
+
 @lru_cache(maxsize=4)
-def load_object_set(path: str = "") -> ObjectSet:
-    """The object set at `path` (config `sim.object_set`), cached."""
+def _load_set(path: str) -> ObjectSet:
     return ObjectSet(path or None)
+
+
+@lru_cache(maxsize=4)
+def _load_sets(entries_json: str) -> ObjectSets:
+    return ObjectSets(json.loads(entries_json))
 

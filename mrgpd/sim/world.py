@@ -155,7 +155,7 @@ class World:
         for iid in sorted(self._bodies):
             b = self._bodies[iid]
             T = pose_from_pybullet(*self.client.getBasePositionAndOrientation(b.uid))
-            out.append(ObjectInfo(iid, b.spec.label, b.spec.mesh_ref, b.spec.scale, T))
+            out.append(ObjectInfo(iid, b.spec.label, b.spec.mesh_ref, b.spec.scale, T, b.spec.source_label or None))
         return out
 
     def object_mesh(self, instance_id: int) -> trimesh.Trimesh:
