@@ -3,7 +3,7 @@
 The picture is the colour image (masks blended in, their outlines in each instance's colour, the
 grasps as gripper outlines coloured by score on a fixed scale: `score_rgb`) and, to its right, a
 legend panel: one row per object (its mask colour, id, class and mask score) and one per grasp
-("1 mug 0.97"). On the image each grasp carries only its number, small and dark-outlined, placed
+("1 mug 0.97"). On the image each grasp carries only its number, small on a dark tag, placed
 where it overlaps no other number (`place_labels`), so no text is ever drawn over other text.
 """
 from __future__ import annotations
@@ -205,7 +205,7 @@ def draw_scene_layout(frame: RGBDFrame, masks: InstanceMasks | None, grasps: Gra
     for i in np.flatnonzero(numbers[:, 0] >= 0):
         _number_tag(img, texts[i], numbers[i], colours[i])
     if len(grasps):
-        rows.append((f"grasps (# class score; {SCORE_SCALE_TEXT.split(' = ')[1]})", None))
+        rows.append(("grasps: # class score (red 0, yellow .5, green 1)", None))
         for i in range(len(grasps)):
             name = labels.get(int(grasps.instance_ids[i]), "") or f"object {int(grasps.instance_ids[i])}"
             hidden = "" if numbers[i, 0] >= 0 else (" (not in view)" if not seen[i] else " (no room)")

@@ -2,11 +2,15 @@
 any glTF viewer) or inside one self-contained HTML file with mrgpd's own small WebGL viewer
 (mrgpd/vis3d_viewer.js; nothing is fetched when the page is opened).
 
-The scene, world frame (metres): the observed cloud (points no object holds in the camera's
-colours, each object's points in its mask colour, as mrgpd.vis draws masks), one gripper mesh per
-grasp (node `gripper_<i>`, the gripper file's finger and palm boxes at the grasp's width, coloured
-by score from red, the lowest shown, to green, the highest), and for RGB-D input the table top
-(z = perception.table_height, or 0) and the workspace crop box as lines.
+glTF is +y up and mrgpd's world frame +z up, so every node hangs under one root node, `world_z_up`,
+whose matrix (a rotation of -90 degrees about x: world +z -> glTF +y, world +y -> glTF -z) stands
+the scene upright in any glTF viewer; under it, node transforms and vertices are in mrgpd's world
+frame (metres), unchanged. The scene: the observed cloud (points no object holds in the camera's
+colours, each object's points in its mask colour, as mrgpd.vis draws masks), one gripper per grasp
+(node `gripper_<i>`: the edges of the gripper file's finger and palm boxes at the grasp's width, as
+thin lines that leave the object visible, coloured by score on mrgpd.vis's fixed scale: red 0,
+yellow 0.5, green 1; the mesh's extras hold its score and the scale), and for RGB-D input the
+table top (z = perception.table_height, or 0) and the workspace crop box as lines.
 """
 from __future__ import annotations
 
@@ -22,28 +26,56 @@ from .errors import InputError
 from .gripper import GripperGeometry
 from .io import atomic_write_bytes
 from .types import GraspSet
-from .vis import _colour
+from .vis import SCORE_SCALE_TEXT, SCORE_STOPS, _colour, score_rgb
 
 VIEWER_JS = Path(__file__).with_name("vis3d_viewer.js")
 SUFFIXES = (".html", ".glb")
+ROOT_NODE = "world_z_up"
+# glTF's frame from mrgpd's world frame: -90 degrees about x (exact, not via cos/sin).
+T_GLTF_WORLD = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]])
 
 
-def gripper_mesh(gripper: GripperGeometry, width: float) -> trimesh.Trimesh:
-    """The hand in its grasp frame at opening `width` (m): two finger boxes, the palm, and a wrist
-    bar back to the flange."""
+def _gripper_boxes(gripper: GripperGeometry, width: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(centre (3,), half extents (3,)) of the hand's boxes in its grasp frame (m) at opening
+    `width`: two fingers, the palm, and a wrist bar back to the flange where it is behind the palm."""
     centres, half = gripper.finger_boxes(width)
-    boxes = [(centres[i], half[i]) for i in range(2)]
-    boxes.append(gripper.palm_box())
+    boxes = [(np.asarray(centres[i], np.float64), np.asarray(half[i], np.float64)) for i in range(2)]
+    boxes.append(tuple(np.asarray(x, np.float64) for x in gripper.palm_box()))
     palm_back = -gripper.finger_depth / 2 - gripper.palm_depth
     flange_z = float(gripper.T_grasp_frame("flange")[2, 3])
     if flange_z < palm_back - 1e-6:
         r = min(gripper.palm_height, gripper.finger_thickness * 2) / 2
         boxes.append((np.array([0.0, 0.0, (palm_back + flange_z) / 2]), np.array([r, r, (palm_back - flange_z) / 2])))
+    return boxes
+
+
+def gripper_mesh(gripper: GripperGeometry, width: float) -> trimesh.Trimesh:
+    """The hand in its grasp frame at opening `width` (m), solid: two finger boxes, the palm, and a
+    wrist bar back to the flange."""
+    boxes = _gripper_boxes(gripper, width)
     # One unit box scaled and moved per part (not a trimesh box each: --all draws hundreds of hands).
     unit_v, unit_f = _unit_box()
-    vertices = np.concatenate([unit_v * np.asarray(h, np.float64) + np.asarray(c, np.float64) for c, h in boxes])
+    vertices = np.concatenate([unit_v * h + c for c, h in boxes])
     faces = np.concatenate([unit_f + len(unit_v) * i for i in range(len(boxes))])
     return trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+
+
+def gripper_wireframe(gripper: GripperGeometry, width: float) -> np.ndarray:
+    """Line segments (S,2,3), grasp frame (m), of the hand at opening `width`: the 12 edges of each
+    of `gripper_mesh`'s boxes (same bounds), drawn as lines so that the object stays visible."""
+    boxes = _gripper_boxes(gripper, width)
+    unit_v, _ = _unit_box()
+    edges = _unit_box_edges()
+    corners = np.stack([unit_v * h + c for c, h in boxes])          # (B,8,3)
+    return corners[:, edges].reshape(-1, 2, 3)
+
+
+@functools.lru_cache(maxsize=1)
+def _unit_box_edges() -> np.ndarray:
+    """(12,2) corner indices of the unit box's edges (corners one coordinate apart)."""
+    v, _ = _unit_box()
+    pairs = [(a, b) for a in range(8) for b in range(a + 1, 8) if np.count_nonzero(v[a] != v[b]) == 1]
+    return np.array(pairs)
 
 
 @functools.lru_cache(maxsize=1)
@@ -54,12 +86,10 @@ def _unit_box() -> tuple[np.ndarray, np.ndarray]:
 
 
 def score_colours(scores: np.ndarray) -> np.ndarray:
-    """(N,4) uint8 RGBA: red for the lowest score shown, green for the highest (all green if equal)."""
-    s = np.asarray(scores, dtype=np.float64)
-    span = float(s.max() - s.min()) if len(s) else 0.0
-    t = (s - s.min()) / span if span > 0 else np.ones(len(s))
-    return np.stack([(1 - t) * 220 + 20, t * 180 + 40, np.full(len(s), 40.0), np.full(len(s), 255.0)],
-                    axis=1).astype(np.uint8)
+    """(N,4) uint8 RGBA of (N,) scores on the fixed scale (mrgpd.vis.score_rgb: red 0, yellow 0.5,
+    green 1), whatever the other scores are."""
+    rgb = score_rgb(scores)
+    return np.c_[rgb, np.full(len(rgb), 255, np.uint8)]
 
 
 def build_scene(result, grasps: GraspSet, gripper: GripperGeometry, frame=None, cfg=None) -> trimesh.Scene:
@@ -68,6 +98,15 @@ def build_scene(result, grasps: GraspSet, gripper: GripperGeometry, frame=None, 
     if grasps.frame != "world":
         raise ValueError("build_scene: grasps must be in the world frame")
     scene = trimesh.Scene()
+    # Everything under the root node that turns z-up into glTF's y-up (see the module's docstring).
+    scene.graph.update(frame_from=scene.graph.base_frame, frame_to=ROOT_NODE, matrix=T_GLTF_WORLD)
+    scene.metadata.update(up="+y: node world_z_up turns mrgpd's z-up world frame (metres) into glTF's frame",
+                          grasp_colour=SCORE_SCALE_TEXT, grasp_colour_stops=SCORE_STOPS.tolist())
+
+    def add(geometry, name, transform=None):
+        scene.add_geometry(geometry, node_name=name, geom_name=name, parent_node_name=ROOT_NODE,
+                           transform=transform)
+
     pts, pix = np.asarray(result.scene.points), np.asarray(result.scene.pixel_index)
     held = np.zeros(len(pts), bool)
     for o in result.objects:
@@ -81,28 +120,28 @@ def build_scene(result, grasps: GraspSet, gripper: GripperGeometry, frame=None, 
     else:
         colours = np.tile(np.array([150, 150, 150, 255], np.uint8), (len(rest), 1))
     if len(rest):
-        scene.add_geometry(trimesh.PointCloud(rest, colors=colours), node_name="cloud", geom_name="cloud")
+        add(trimesh.PointCloud(rest, colors=colours), "cloud")
     for o in result.objects:
         if len(o.points):
             c = np.array(_colour(int(o.instance_id)) + (255,), np.uint8)
             name = f"object_{int(o.instance_id)}_{o.label}"
-            scene.add_geometry(trimesh.PointCloud(o.points, colors=np.tile(c, (len(o), 1))), node_name=name,
-                               geom_name=name)
+            add(trimesh.PointCloud(o.points, colors=np.tile(c, (len(o), 1))), name)
     for i, c in enumerate(score_colours(grasps.scores)):
-        mesh = gripper_mesh(gripper, float(grasps.widths[i]))
-        mesh.visual.face_colors = c
-        scene.add_geometry(mesh, node_name=f"gripper_{i}", geom_name=f"gripper_{i}", transform=grasps.poses[i])
+        segments = gripper_wireframe(gripper, float(grasps.widths[i]))
+        hand = trimesh.load_path(segments)
+        hand.colors = np.tile(c, (len(hand.entities), 1))
+        hand.metadata.update(score=float(grasps.scores[i]), colour=SCORE_SCALE_TEXT)
+        add(hand, f"gripper_{i}", grasps.poses[i])
     if frame is not None and cfg is not None:
         lo, hi = np.asarray(cfg.perception.workspace_min, float), np.asarray(cfg.perception.workspace_max, float)
         z = cfg.perception.table_height or 0.0
         table = trimesh.creation.box(extents=[hi[0] - lo[0], hi[1] - lo[1], 0.002])
         table.apply_translation([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, z - 0.001])
         table.visual.face_colors = [120, 110, 95, 90]
-        scene.add_geometry(table, node_name="table", geom_name="table")
+        add(table, "table")
         corners = np.array([[x, y, zz] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for zz in (lo[2], hi[2])])
         edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
-        scene.add_geometry(trimesh.load_path(corners[np.array(edges)]), node_name="workspace",
-                           geom_name="workspace")
+        add(trimesh.load_path(corners[np.array(edges)]), "workspace")
     return scene
 
 
@@ -111,18 +150,26 @@ def glb_bytes(scene: trimesh.Scene) -> bytes:
 
 
 def html_page(glb: bytes, title: str, legend: list[tuple[str, np.ndarray]]) -> str:
-    """One self-contained page: the GLB as base64 in <script id="mrgpd-glb">, the viewer inline."""
+    """One self-contained page: the GLB as base64 in <script id="mrgpd-glb">, the viewer inline, and
+    the legend: the score colour scale (fixed: red 0, yellow 0.5, green 1) and one row per
+    (text, RGB(A) colour) of `legend`. Nothing on it is fetched (no script, style, font or image)."""
     rows = "".join(f'<div><span style="background:rgb({c[0]},{c[1]},{c[2]})"></span>{html.escape(t)}</div>'
                    for t, c in legend)
+    stops = ",".join(f"rgb({int(r)},{int(g)},{int(b)}) {100 * s:g}%" for s, r, g, b in SCORE_STOPS)
     return f"""<!DOCTYPE html>
 <html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
 <style>html,body{{margin:0;height:100%;overflow:hidden;font:13px sans-serif}}
 #mrgpd-canvas{{width:100%;height:100%;display:block}}
-#mrgpd-legend{{position:absolute;top:8px;left:8px;background:rgba(255,255,255,.85);padding:6px 8px;border-radius:4px}}
-#mrgpd-legend span{{display:inline-block;width:10px;height:10px;margin-right:6px}}</style></head>
+#mrgpd-legend{{position:absolute;top:8px;left:8px;background:rgba(255,255,255,.85);padding:6px 8px;border-radius:4px;
+max-height:calc(100% - 32px);overflow:auto}}
+#mrgpd-legend span{{display:inline-block;width:10px;height:10px;margin-right:6px}}
+#mrgpd-scale{{margin:4px 0}}#mrgpd-scale .bar{{width:180px;height:10px;background:linear-gradient(to right,{stops})}}
+#mrgpd-scale .ticks{{width:180px;display:flex;justify-content:space-between;color:#444}}</style></head>
 <body><canvas id="mrgpd-canvas"></canvas>
-<div id="mrgpd-legend"><b>{html.escape(title)}</b>{rows}<div style="color:#666">drag: orbit, wheel: zoom,
-shift-drag: pan</div></div>
+<div id="mrgpd-legend"><b>{html.escape(title)}</b>
+<div id="mrgpd-scale">grasp colour = score (the same colour for the same score in every view)
+<div class="bar"></div><div class="ticks"><i>0</i><i>0.5</i><i>1</i></div></div>{rows}
+<div style="color:#666">hands drawn as outlines; drag: orbit, wheel: zoom, shift-drag: pan</div></div>
 <script id="mrgpd-glb" type="application/octet-stream">{base64.b64encode(glb).decode()}</script>
 <script>{VIEWER_JS.read_text()}</script>
 </body></html>
@@ -155,4 +202,5 @@ def write_vis3d(path: str | Path, result, grasps: GraspSet, gripper: GripperGeom
     return p
 
 
-__all__ = ["build_scene", "glb_bytes", "glb_from_html", "gripper_mesh", "html_page", "write_vis3d"]
+__all__ = ["ROOT_NODE", "T_GLTF_WORLD", "build_scene", "glb_bytes", "glb_from_html", "gripper_mesh",
+           "gripper_wireframe", "html_page", "score_colours", "write_vis3d"]

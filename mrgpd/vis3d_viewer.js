@@ -3,6 +3,7 @@
 // triangles with WebGL. Drag to orbit, wheel to zoom, shift-drag (or right-drag) to pan.
 // Handles what trimesh's exporter writes: node matrices / TRS, POSITION, COLOR_0, indices,
 // baseColorFactor, modes 0 (points), 1 (lines), 4 (triangles). Needs no network.
+// Up is glTF's +y (mrgpd's glb turns its z-up world frame so in a root node, like any glTF).
 (function () {
   "use strict";
   const canvas = document.getElementById("mrgpd-canvas");
@@ -116,15 +117,16 @@
                 mvp: gl.getUniformLocation(prog, "mvp"), lit: gl.getUniformLocation(prog, "lit"),
                 size: gl.getUniformLocation(prog, "size") };
 
-  // ---- camera: orbit about the scene's centre, +z up -----------------------------------------
+  // ---- camera: orbit about the scene's centre, +y up (glTF's up) -----------------------------
+  // yaw turns about +y from +x towards -z (world +y in mrgpd's z-up frame), pitch lifts towards +y.
   const centre = [0, 1, 2].map(r => isFinite(lo[r]) ? (lo[r] + hi[r]) / 2 : 0);
   const extent = Math.max(1e-3, ...[0, 1, 2].map(r => isFinite(lo[r]) ? hi[r] - lo[r] : 1));
   const view = { yaw: -0.9, pitch: 0.75, dist: 1.6 * extent, target: centre.slice() };
   function eyeBasis() {
-    const cp = Math.cos(view.pitch), e = [cp * Math.cos(view.yaw), cp * Math.sin(view.yaw), Math.sin(view.pitch)];
+    const cp = Math.cos(view.pitch), e = [cp * Math.cos(view.yaw), Math.sin(view.pitch), -cp * Math.sin(view.yaw)];
     const eye = [0, 1, 2].map(r => view.target[r] + view.dist * e[r]);
     const f = [-e[0], -e[1], -e[2]];
-    let s = [f[1], -f[0], 0]; const sl = Math.hypot(s[0], s[1]) || 1; s = s.map(x => x / sl);
+    let s = [-f[2], 0, f[0]]; const sl = Math.hypot(s[0], s[2]) || 1; s = s.map(x => x / sl);  // f x up
     const u = [s[1] * f[2] - s[2] * f[1], s[2] * f[0] - s[0] * f[2], s[0] * f[1] - s[1] * f[0]];
     return { eye: eye, f: f, s: s, u: u };
   }

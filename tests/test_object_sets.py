@@ -96,3 +96,33 @@ def test_recorded_scenes_name_the_renamed_class_and_read_back_with_their_sets(tm
     # Without them, a scene naming meshes elsewhere is refused, saying where they may lie.
     with pytest.raises(InputError, match="sim.object_set"):
         io.read_scene(out / "scene_00000")
+
+
+def test_objects_wider_than_the_hand_on_every_side_are_named(tmp_path):
+    """A 9 x 10 x 12 cm carton fits the Panda's 8 cm opening on no side, a 5 x 4 x 7 cm one does;
+    least_width is the narrowest side; object_at names what lies at a point."""
+    from mrgpd.config import with_values, Config
+    from mrgpd.sim import World
+    from mrgpd.sim.world import least_width
+
+    root = tmp_path / "cartons"
+    root.mkdir()
+    for name, extents in (("big", (0.09, 0.10, 0.12)), ("small", (0.05, 0.04, 0.07))):
+        trimesh.creation.box(extents).export(root / f"{name}.obj")
+    (root / "objects.yaml").write_text("classes:\n  carton:\n    instances:\n"
+                                       "      - {name: big, visual: big.obj, split: test}\n"
+                                       "      - {name: small, visual: small.obj, split: test}\n")
+    assert least_width(str(root / "big.obj"), 1.0) == pytest.approx(0.09, abs=1e-9)
+    assert least_width(str(root / "small.obj"), 2.0) == pytest.approx(0.08, abs=1e-9)  # scaled
+    cfg = with_values(Config(), {"sim.object_set": str(root / "objects.yaml")})
+    world = World(cfg, seed=0)
+    try:
+        specs = list(ObjectSet(root / "objects.yaml").instances("test"))
+        objects = world.reset_scene("packed", specs=specs)
+        ids = {o.mesh.rsplit("/", 1)[-1]: o.instance_id for o in objects}
+        assert world.unfit_objects() == [ids["big.obj"]]
+        for o in objects:
+            assert world.object_at(o.T_world_object[:3, 3]) == o.instance_id
+        assert world.object_at(np.array([5.0, 5.0, 1.0])) == 0
+    finally:
+        world.close()

@@ -98,6 +98,7 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
         objects = world.reset_scene(spec.scene_type, spec.num_objects, spec.split)
         labels = {o.instance_id: o.label for o in objects}
         num_placed = len(objects)
+        unfit = set(world.unfit_objects())  # wider than the hand's opening on every side
         failures = 0
         k = 0
         # GIGA's rounds (experiments/clutter_removal.py, run) end on an empty table, no grasp, or
@@ -126,6 +127,7 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
                 break
             T_world_grasp, width = grasps.poses[0], float(grasps.widths[0])
             knocked_before = world.knocked_out
+            aimed_at = world.object_at(T_world_grasp[:3, 3])  # the object at the closing region, before the move
             aim_past = 0.0 if result.guarded_overshoot is None else float(result.guarded_overshoot[0])
             outcome = world.execute_grasp(T_world_grasp, width, aim_past)
             # The planner's instance ids are its own (a segmenter's numbering); `label` is
@@ -146,6 +148,7 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
                        aim_past_m=aim_past if world.cfg.sim.use_guarded_overshoot else 0.0,
                        camera_position=np.asarray(frame.T_world_camera)[:3, 3].tolist(),
                        knocked_out=world.knocked_out - knocked_before,
+                       target_fits_hand=(held or aimed_at) not in unfit,
                        attempt_time_s=time.perf_counter() - t_attempt)  # render, plan and execute
             attempts.append(rec)
             failures = 0 if outcome.success else failures + 1
@@ -154,6 +157,7 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
         for r in attempts:
             r["objects_cleared_in_round"] = cleared  # removed by any means (grasped or knocked out)
             r["objects_knocked_out_in_round"] = world.knocked_out
+            r["objects_unfit_in_round"] = len(unfit)
     finally:
         world.close()
     return attempts
@@ -176,6 +180,10 @@ def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
     reasons: dict[str, int] = {}
     for r in attempts:
         reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
+    # Objects no grasp of this hand can hold, and the attempts that went for them: reported
+    # apart, so that the planner is not charged with them (older files: all fit).
+    fitting = [r for r in real if r.get("target_fits_hand", True)]
+    fitting_successes = sum(1 for r in fitting if r["success"])
     return {
         "rounds": rounds,
         "attempts": len(real),
@@ -183,6 +191,9 @@ def summarize(attempts: list[dict], rounds: int, cfg: Config) -> dict:
         "objects_total": objects_total,
         "objects_cleared": objects_cleared,
         "objects_knocked_out": knocked_out,
+        "objects_unfit": sum(r.get("objects_unfit_in_round", 0) for r in by_round.values()),
+        "attempts_on_unfit_objects": len(real) - len(fitting),
+        "success_rate_fitting_targets": fitting_successes / len(fitting) if fitting else 0.0,
         "success_rate": successes / len(real) if real else 0.0,
         "success_rate_ci95": wilson_interval(successes, len(real)),
         "declutter_rate": declutter_rate(attempts),

@@ -54,6 +54,36 @@ def _load_mesh(path: str, scale: float) -> trimesh.Trimesh:
     return mesh
 
 
+def _sphere_directions(n: int) -> np.ndarray:
+    """(n,3) unit vectors spread evenly over a half sphere (Fibonacci): a width needs one of n, -n."""
+    i = np.arange(n) + 0.5
+    z = i / n
+    phi = np.pi * (1 + 5 ** 0.5) * i
+    r = np.sqrt(1 - z ** 2)
+    return np.c_[r * np.cos(phi), r * np.sin(phi), z]
+
+
+@lru_cache(maxsize=256)
+def least_width(path: str, scale: float) -> float:
+    """The least width (m) of the mesh at `path` scaled by `scale`: the smallest extent of its
+    convex hull over the hull's face normals (exact where the narrowest side lies against a
+    face: boxes, cylinders, most scans) and 1,024 directions of the sphere. Never below the true
+    least width; a parallel-jaw hand opening less than it fits the object on no side."""
+    hull = _load_mesh(path, scale).convex_hull
+    directions = np.vstack([hull.face_normals, _sphere_directions(1024)])
+    extent = hull.vertices @ directions.T  # (V, D)
+    return float((extent.max(axis=0) - extent.min(axis=0)).min())
+
+
+@lru_cache(maxsize=256)
+def _hull_planes(path: str, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """The convex hull's face planes of the scaled mesh, object frame: unit normals (F,3) and
+    offsets (F,), n . x <= offset inside."""
+    hull = _load_mesh(path, scale).convex_hull
+    normals = np.asarray(hull.face_normals)
+    return normals, np.einsum("ij,ij->i", normals, hull.vertices[hull.faces[:, 0]])
+
+
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
     """A rotation (3,3) uniform on SO(3) (from a uniform unit quaternion)."""
     q = rng.normal(size=4)
@@ -148,6 +178,30 @@ class World:
         if body is None:
             raise InputError(f"instance_id {instance_id}: no such object in the world")
         self.client.removeBody(body.uid)
+
+    def unfit_objects(self) -> list[int]:
+        """Instance ids of the objects now in the world that are wider than the hand's opening
+        (`max_width`) on every side (`least_width`): no grasp of this hand can hold them."""
+        return [iid for iid in sorted(self._bodies)
+                if least_width(str(self._bodies[iid].spec.collision), float(self._bodies[iid].spec.scale))
+                > self.gripper.max_width]
+
+    def object_at(self, point_world: np.ndarray, within: float = 0.03) -> int:
+        """The instance id of the object the world point (3,) lies in, or nearest to within
+        `within` metres (by its convex hull: the largest signed distance to the hull's face
+        planes, negative inside); else 0. Names what a grasp went for when it held nothing:
+        the centre of its closing region lies in or by its target."""
+        best, best_d = 0, within
+        p = np.asarray(point_world, dtype=np.float64)
+        for iid in sorted(self._bodies):
+            b = self._bodies[iid]
+            T = pose_from_pybullet(*self.client.getBasePositionAndOrientation(b.uid))
+            normals, offsets = _hull_planes(str(b.spec.collision), float(b.spec.scale))
+            p_object = T[:3, :3].T @ (p - T[:3, 3])
+            d = float(np.max(normals @ p_object - offsets))
+            if d < best_d:
+                best, best_d = iid, d
+        return best
 
     def objects(self) -> list[ObjectInfo]:
         """Ground truth of the objects now in the world, by instance id."""
