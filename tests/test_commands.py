@@ -139,7 +139,8 @@ def test_demo_command_one_object_writes_its_picture_and_json(tmp_path):
     assert doc["rounds"] == 1 and doc["objects_total"] == 1 and doc["attempts"] == len(executed) >= 1
     assert doc["successes"] == sum(a["success"] for a in executed)
     picture = cv2.imread(str(vis))
-    assert picture is not None and picture.shape == (480, 640, 3)
+    # The 640 x 480 view with the legend panel beside it (mrgpd.vis.draw_scene).
+    assert picture is not None and picture.shape[0] == 480 and picture.shape[1] > 640 and picture.shape[2] == 3
 
 
 @pytest.mark.slow

@@ -2,12 +2,13 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
 
 from mrgpd.cli import main
-from mrgpd.eval.report import Rate, trial_stats, wilson_interval
+from mrgpd.eval.report import Rate, round_rows, run_name, trial_stats, wilson_interval
 
 
 def _rec(rnd, k, placed, success, reason, label, scale, t, cleared):
@@ -142,5 +143,91 @@ def test_runs_of_one_name_from_two_folders_get_their_folder_names(tmp_path):
     b = _write_run(tmp_path / "pile", "r", ATTEMPTS[:4])
     assert main(["report", str(a), str(b), "--out", str(tmp_path / "r.html")]) == 0
     page = (tmp_path / "r.html").read_text()
-    assert "<th>packed/r</th><th>pile/r</th>" in page
+    # Both ran the same (pile, 2 rounds): their names get their files.
+    assert "<th>pile, 2 rounds (packed/r.json)</th><th>pile, 2 rounds (pile/r.json)</th>" in page
     assert "0.667 [0.208, 0.939] (2/3)" in page  # pile/r: round 0 alone, 2 of 3 grasps
+
+
+def _rounds_tables(page: str) -> list[str]:
+    return re.findall(r"<h3>Rounds: .*?</table>", page, flags=re.S)
+
+
+def test_round_rows_from_handmade_attempts():
+    rows = round_rows(ATTEMPTS)
+    assert [r.key for r in rows] == [(None, 0), (None, 1)]
+    assert [(r.placed, r.executed, r.successes, r.cleared) for r in rows] == [(3, 3, 2, 2), (4, 3, 1, 2)]
+    assert [o[2] for o in rows[0].outcomes] == ["success", "slipped", "success", "no_grasp"]
+    assert [r.ended for r in rows] == ["no grasp found", "2 failures in a row"]
+    cleared = round_rows([dict(r, objects_cleared_in_round=3) for r in ATTEMPTS[:3]])
+    assert cleared[0].ended == "table cleared"
+
+
+def test_report_has_a_table_and_strip_per_round(tmp_path):
+    a = _write_run(tmp_path, "run_a", ATTEMPTS)
+    out = tmp_path / "r.html"
+    assert main(["report", str(a), "--out", str(out)]) == 0
+    page = out.read_text()
+    (table,) = _rounds_tables(page)
+    rows = re.findall(r"<tr>(.*?)</tr>", table)
+    assert len(rows) == 1 + 2                                 # the header and one row per round
+    cells = [re.findall(r"<td[^>]*>(.*?)</td>", r) for r in rows[1:]]
+    assert [c[:6] for c in cells] == [["0", "3", "3", "2", "2", "-"], ["1", "4", "3", "1", "2", "-"]]
+    # The strip: one mark per record, in order, the cause on hover; then the causes and the end.
+    assert re.findall(r'class="s (\w+)"', cells[0][6]) == ["ok", "fail", "ok", "none"]
+    assert re.findall(r'class="s (\w+)"', cells[1][6]) == ["ok", "fail", "fail"]
+    assert 'title="attempt 1: slipped (bowl)"' in cells[0][6]
+    assert cells[0][7:] == ["1: slipped; 3: no_grasp", "no grasp found"]
+    assert cells[1][7:] == ["1: collision; 2: slipped", "2 failures in a row"]
+    assert "no-failures" not in page
+
+
+def test_report_says_no_failures_and_draws_no_empty_axis(tmp_path):
+    clean = [dict(r, success=True, reason="success") for r in ATTEMPTS if r["reason"] != "no_grasp"]
+    a = _write_run(tmp_path, "run_a", clean)  # its summary counts 6 attempts, as the records
+    out = tmp_path / "r.html"
+    assert main(["report", str(a), "--out", str(out)]) == 0
+    page = out.read_text()
+    assert 'class="no-failures">No failures' in page and "<td>failures</td><td>none</td>" in page
+    assert not (tmp_path / "r_failures.png").exists() and 'alt="failures"' not in page
+    assert (tmp_path / "r_rates.png").exists()               # the other figures are still drawn
+    (table,) = _rounds_tables(page)
+    assert table.count("<tr>") == 3 and 'class="s fail"' not in table and 'class="s none"' not in table
+
+
+def test_run_name_from_its_parameters(tmp_path):
+    a = _write_run(tmp_path, "run_a", ATTEMPTS, seed=7, protocol="giga", config={"sim": {"objects": 5}})
+    (tmp_path / "run_a.params.json").write_text(json.dumps({"objects": 5, "scene_type": "pile", "seed": 7}))
+    b = _write_run(tmp_path, "run_b", ATTEMPTS, scene_type="packed")   # objects from its params file only
+    (tmp_path / "run_b.params.json").write_text(json.dumps({"objects": 4, "seed": [0, 1], "scene_type": "x"}))
+    out = tmp_path / "r.html"
+    assert main(["report", str(a), str(b), "--out", str(out)]) == 0
+    page = out.read_text()
+    assert "<th>pile, 5 objects, 2 rounds, seed 7, protocol giga</th>" in page
+    assert "<th>packed, 4 objects, 2 rounds, seeds 0,1</th>" in page     # the summary wins over params
+    assert "<td>result file</td><td>run_a.json</td><td>run_b.json</td>" in page
+    assert "<h3>Rounds: pile, 5 objects, 2 rounds, seed 7, protocol giga</h3>" in page
+    assert run_name({}) == ""
+    # A run that says nothing of what ran keeps its file's name.
+    (tmp_path / "bare").mkdir()
+    (tmp_path / "bare" / "x.json").write_text(json.dumps({"outcomes": {}, "success_rate": 0.0}))
+    (tmp_path / "bare" / "x.attempts.jsonl").write_text(json.dumps(ATTEMPTS[0]) + "\n")
+    assert main(["report", str(tmp_path / "bare" / "x.json"), "--out", str(out)]) == 0
+    assert "<th>x</th>" in out.read_text()
+
+
+def test_text_from_files_is_escaped_and_nothing_is_fetched(tmp_path):
+    evil = "<script>alert(1)</script>"
+    records = [dict(r, reason=evil if r["reason"] == "slipped" else r["reason"], planned_label=evil)
+               for r in ATTEMPTS]
+    a = _write_run(tmp_path, "run_a", records, scene_type=evil, segmenter=evil, protocol=evil)
+    (tmp_path / "run_a.params.json").write_text(json.dumps({"objects": evil}))
+    out = tmp_path / "r.html"
+    assert main(["report", str(a), "--out", str(out)]) == 0
+    page = out.read_text()
+    assert "<script" not in page and "alert(1)</" not in page
+    assert "&lt;script&gt;alert(1)&lt;/script&gt;" in page
+    assert f'title="attempt 1: &lt;script&gt;alert(1)&lt;/script&gt; (&lt;script&gt;' in page
+    # No network resource: every src/href is a data: URI or a fragment.
+    links = re.findall(r"""(?:src|href)\s*=\s*["']?([^"'\s>]*)""", page, flags=re.I)
+    assert links and all(x.startswith("data:") or x.startswith("#") for x in links)
+    assert not re.search(r"https?://", page) and "@import" not in page and "url(" not in page

@@ -11,9 +11,15 @@ records, never taken from the summary:
 - declutter rate = successful grasps / objects placed, pooled over rounds (GIGA's
   definition), with a 95% Wilson interval over the objects; objects that left the table
   without being grasped ("knocked out") are counted separately and not as cleared;
-- failures by reason, success by the planned class (`planned_label`) and by the view's
-  depth-noise scale (`depth_noise_scale`), and a histogram of the planning times of every
-  planner call (no_grasp calls included).
+- failures by reason (or a "no failures" note), success by the planned class (`planned_label`)
+  and by the view's depth-noise scale (`depth_noise_scale`), and a histogram of the planning
+  times of every planner call (no_grasp calls included);
+- one row per round: objects placed, grasps executed and succeeded, objects cleared and knocked
+  out, a strip of its attempts' outcomes in order, the causes of its failures, and why it ended.
+
+A run is named by what ran (scene type, objects, rounds, seed, protocol: from its summary JSON
+and the `OUT.params.json` beside it), with its file name added only where two runs share one.
+Every text taken from a file is HTML-escaped.
 
 An evaluate result gives its segmentation precision-recall curves (IoU 0.5, COCO's 101
 recall points) and its grasp AP by friction coefficient, where the JSON holds them.
@@ -82,6 +88,57 @@ class Rate:
 
 
 @dataclass
+class RoundRow:
+    """One round of a run, from its attempts records in order."""
+    key: tuple                       # (base seed or None, round index)
+    placed: int
+    outcomes: list[tuple[int, bool, str, str]]   # (attempt, success, reason, planned label) per record
+    cleared: int | None              # objects that left the table by any means, where recorded
+    knocked_out: int | None
+    ended: str                       # why the round stopped
+
+    @property
+    def executed(self) -> int:
+        return sum(1 for _, _, reason, _ in self.outcomes if reason != "no_grasp")
+
+    @property
+    def successes(self) -> int:
+        return sum(1 for _, ok, _, _ in self.outcomes if ok)
+
+
+def round_rows(attempts: list[dict], max_consecutive_failures: int = 2) -> list[RoundRow]:
+    """One RoundRow per (base seed, round) in the attempts records, in the order they first appear."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in attempts:
+        groups.setdefault((r.get("base_seed"), r["round"]), []).append(r)
+    rows = []
+    for key, recs in groups.items():
+        placed, last = int(recs[-1]["objects_placed"]), recs[-1]
+        cleared = int(last["objects_cleared_in_round"]) if "objects_cleared_in_round" in last else None
+        knocked = int(last["objects_knocked_out_in_round"]) if "objects_knocked_out_in_round" in last else None
+        trailing = 0
+        for r in reversed(recs):  # failures in a row at the end of the round
+            if r["success"] or r["reason"] == "no_grasp":
+                break
+            trailing += 1
+        executed = sum(1 for r in recs if r["reason"] != "no_grasp")
+        if last["reason"] == "no_grasp":
+            ended = "no grasp found"
+        elif cleared is not None and cleared >= placed:
+            ended = "table cleared"
+        elif trailing >= max_consecutive_failures:
+            ended = f"{trailing} failures in a row"
+        elif executed >= 3 * placed:
+            ended = "attempt limit (3 per object)"
+        else:
+            ended = "-"
+        rows.append(RoundRow(key=key, placed=placed, cleared=cleared, knocked_out=knocked, ended=ended,
+                             outcomes=[(int(r.get("attempt", k)), bool(r["success"]), str(r["reason"]),
+                                        str(r.get("planned_label") or "")) for k, r in enumerate(recs)]))
+    return rows
+
+
+@dataclass
 class TrialStats:
     """What the report shows of one sim-trials run, all from its attempts records."""
     name: str
@@ -95,6 +152,8 @@ class TrialStats:
     by_depth_scale: list[tuple[str, Rate]]
     planning_times_s: np.ndarray
     notes: list[str] = field(default_factory=list)
+    rounds_detail: list[RoundRow] = field(default_factory=list)
+    source: str = ""                 # the result file it was read from, as the report names it
 
     def to_dict(self) -> dict:
         t = self.planning_times_s
@@ -139,6 +198,7 @@ def trial_stats(attempts: list[dict], name: str = "", meta: dict | None = None) 
             group = [r for r in executed if lo <= float(r.get("depth_noise_scale", math.nan)) < hi]
             by_scale.append((_bin_name(lo, hi), Rate(sum(bool(r["success"]) for r in group), len(group))))
     rounds = int(meta.get("rounds", len(placed)))
+    mcf = meta.get("max_consecutive_failures", 2)
     notes = []
     if rounds != len(placed):
         notes.append(f"the summary names {rounds} rounds, the attempts file holds records of {len(placed)}")
@@ -148,7 +208,7 @@ def trial_stats(attempts: list[dict], name: str = "", meta: dict | None = None) 
                       declutter=Rate(successes, objects), knocked_out=knocked, failures=dict(sorted(failures.items())),
                       by_class={k: Rate(*v) for k, v in sorted(by_class.items())}, by_depth_scale=by_scale,
                       planning_times_s=np.array([float(r["planning_time_s"]) for r in attempts], dtype=np.float64),
-                      notes=notes)
+                      notes=notes, rounds_detail=round_rows(attempts, int(mcf) if isinstance(mcf, int) else 2))
 
 
 # ---- reading ----------------------------------------------------------------------------
@@ -195,12 +255,58 @@ def result_kind(doc: dict) -> str:
     raise InputError("not a sim-trials or evaluate result (neither 'outcomes' nor 'segmentation' is there)")
 
 
+def run_name(meta: dict) -> str:
+    """A run's name from what ran, e.g. "pile, 3 objects, 2 rounds, seed 0, protocol mrgpd"; "" where
+    the summary says none of it (then the file name stands in)."""
+    parts = []
+    if meta.get("scene_type") is not None:
+        parts.append(str(meta["scene_type"]))
+    for key, unit in (("objects", "objects"), ("rounds", "rounds")):
+        if meta.get(key) is not None:
+            parts.append(f"{meta[key]} {unit}")
+    seed = meta.get("seed")
+    if isinstance(seed, list):
+        parts.append("seeds " + ",".join(str(x) for x in seed))
+    elif seed is not None:
+        parts.append(f"seed {seed}")
+    if meta.get("protocol") is not None:
+        parts.append(f"protocol {meta['protocol']}")
+    return ", ".join(parts)
+
+
+def params_path(path: Path) -> Path:
+    """The parameters file sim-trials writes beside its --json: r.json -> r.params.json."""
+    p = Path(path)
+    return p.with_name((p.stem if p.suffix == ".json" else p.name) + ".params.json")
+
+
 def load_trials(path: Path, attempts_file: Path, doc: dict | None = None, name: str | None = None) -> TrialStats:
-    """A sim-trials run from its summary JSON `path` and its attempts JSONL `attempts_file`."""
+    """A sim-trials run from its summary JSON `path`, its attempts JSONL `attempts_file` and, where
+    it is there, its parameters file beside it (`params_path`: objects, max_consecutive_failures).
+    `name`: the run's name; by default from its parameters (`run_name`), else the file stem."""
     doc = _read_json(path) if doc is None else doc
-    meta = {k: doc[k] for k in ("rounds", "attempts", "scene_type", "split", "seed", "segmenter", "screening")
-            if k in doc}
-    return trial_stats(read_attempts(attempts_file), name or path.stem, meta)
+    meta = {k: doc[k] for k in ("rounds", "attempts", "scene_type", "split", "seed", "segmenter", "screening",
+                                "protocol") if k in doc}
+    config = doc.get("config") if isinstance(doc.get("config"), dict) else {}
+    sim = config.get("sim") if isinstance(config.get("sim"), dict) else {}
+    notes, params = [], {}
+    pp = params_path(path)
+    if pp.is_file():
+        try:
+            params = read_json(pp)  # bounded, a regular file only
+        except InputError as e:  # the report still stands on the summary and the attempts
+            notes.append(f"parameters not read ({e})")
+    params = params if isinstance(params, dict) else {}
+    for k, value in (("objects", sim.get("objects")), ("protocol", sim.get("protocol"))):
+        if meta.get(k) is None and value is not None:
+            meta[k] = value
+    for k in ("objects", "scene_type", "seed", "split", "max_consecutive_failures"):
+        if meta.get(k) is None and params.get(k) is not None:
+            meta[k] = params[k]
+    stats = trial_stats(read_attempts(attempts_file), name or run_name(meta) or path.stem, meta)
+    stats.notes[:0] = notes
+    stats.source = path.name
+    return stats
 
 
 # ---- figures ----------------------------------------------------------------------------
@@ -250,16 +356,18 @@ def trial_figures(runs: list[TrialStats], plt) -> dict[str, object]:
     figs["rates"] = fig
 
     reasons = sorted({k for r in runs for k in r.failures})
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
-    x, width = np.arange(len(reasons)), 0.8 / max(1, len(runs))
-    for j, r in enumerate(runs):
-        ax.bar(x + (j - (len(runs) - 1) / 2) * width, [r.failures.get(k, 0) for k in reasons], width, label=r.name)
-    ax.set_xticks(x, reasons, rotation=30, ha="right")
-    ax.set_ylabel("records")
-    ax.set_title("failures by reason")
-    if len(runs) > 1:
-        ax.legend(fontsize=8)
-    figs["failures"] = fig
+    if reasons:  # none: the page says "no failures" (an empty axis says nothing)
+        fig, ax = plt.subplots(figsize=(6.4, 3.6))
+        x, width = np.arange(len(reasons)), 0.8 / max(1, len(runs))
+        for j, r in enumerate(runs):
+            ax.bar(x + (j - (len(runs) - 1) / 2) * width, [r.failures.get(k, 0) for k in reasons], width,
+                   label=r.name)
+        ax.set_xticks(x, reasons, rotation=30, ha="right")
+        ax.set_ylabel("records")
+        ax.set_title("failures by reason")
+        if len(runs) > 1:
+            ax.legend(fontsize=8)
+        figs["failures"] = fig
 
     classes = sorted({k for r in runs for k in r.by_class})
     if classes:
@@ -334,13 +442,51 @@ def evaluate_figures(docs: list[tuple[str, dict]], plt) -> dict[str, object]:
 # ---- HTML -------------------------------------------------------------------------------
 _CSS = ("body{font-family:sans-serif;margin:2em;max-width:70em}table{border-collapse:collapse;margin:1em 0}"
         "td,th{border:1px solid #bbb;padding:.3em .6em;text-align:right}th{background:#eee}"
-        "td:first-child,th:first-child{text-align:left}img{max-width:100%;margin:.5em 0}.note{color:#a40}")
+        "td:first-child,th:first-child{text-align:left}img{max-width:100%;margin:.5em 0}.note{color:#a40}"
+        "td.l{text-align:left}.s{display:inline-block;min-width:1.3em;text-align:center;color:#fff;"
+        "border-radius:2px;margin-right:2px;font-size:90%}.ok{background:#2a8a3a}.fail{background:#c23b2b}"
+        ".none{background:#888}")
+
+
+class _Html(str):
+    """A table cell that is already HTML (built here, its file-borne text escaped): not escaped again."""
 
 
 def _table(header: list[str], rows: list[list[str]]) -> str:
-    h = "".join(f"<th>{html.escape(c)}</th>" for c in header)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>" for row in rows)
+    h = "".join(f"<th>{html.escape(str(c))}</th>" for c in header)
+    body = "".join("<tr>" + "".join(f'<td class="l">{c}</td>' if isinstance(c, _Html)
+                                    else f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>"
+                   for row in rows)
     return f"<table><tr>{h}</tr>{body}</table>"
+
+
+def _strip(row: RoundRow) -> _Html:
+    """The round's attempts in order, one small box each: a tick (success), a cross (failure), a
+    dash (no grasp found); the hover text says the attempt, its outcome and the planned class."""
+    cells = []
+    for k, ok, reason, label in row.outcomes:
+        kind, mark = ("ok", "&#10003;") if ok else ("none", "&ndash;") if reason == "no_grasp" else ("fail", "&#10007;")
+        tip = f"attempt {k}: {reason}" + (f" ({label})" if label else "")
+        cells.append(f'<span class="s {kind}" title="{html.escape(tip)}">{mark}</span>')
+    return _Html("".join(cells))
+
+
+def rounds_table(run: TrialStats) -> str:
+    """The per-round table of one run (`RoundRow`s): its rows, then what the strip's marks mean."""
+    seeds = len({k[0] for k in (r.key for r in run.rounds_detail)}) > 1
+    header = (["seed"] if seeds else []) + ["round", "objects placed", "grasps executed", "successes",
+                                           "cleared", "knocked out", "attempts in order", "failures (attempt: cause)",
+                                           "round ended"]
+    rows = []
+    for r in run.rounds_detail:
+        causes = "; ".join(f"{k}: {reason}" for k, ok, reason, _ in r.outcomes if not ok) or "none"
+        rows.append(([r.key[0]] if seeds else []) + [
+            r.key[1], r.placed, r.executed, r.successes, "-" if r.cleared is None else r.cleared,
+            "-" if r.knocked_out is None else r.knocked_out, _strip(r), causes, r.ended])
+    return (f"<h3>Rounds: {html.escape(run.name)}</h3>" + _table(header, rows)
+            + '<p>Attempts: <span class="s ok">&#10003;</span> success, <span class="s fail">&#10007;</span> '
+              'failure, <span class="s none">&ndash;</span> no grasp found (not an attempt); hover for the '
+              "cause and the planned class.</p>")
 
 
 def _fmt(x, digits: int = 3) -> str:
@@ -363,12 +509,18 @@ def trials_section(runs: list[TrialStats]) -> str:
         rows.append([label] + [get(r) for r in runs])
     reasons = sorted({k for r in runs for k in r.failures})
     rows += [[f"failures: {k}"] + [r.failures.get(k, 0) for r in runs] for k in reasons]
+    rows.insert(0, ["result file"] + [r.source or "-" for r in runs])
+    if not reasons:
+        rows.append(["failures"] + ["none"] * len(runs))
     parts = ["<h2>Clutter-removal trials</h2>",
              "<p>Success rate = successful grasps / grasps executed. Declutter rate = successful grasps / "
              "objects placed, pooled over rounds (GIGA's definition; objects knocked off the table without a "
              "grasp are counted separately, not as cleared). Intervals are 95% Wilson score intervals. All "
              "figures are computed from each run's attempts records.</p>",
              _table(["run"] + [r.name for r in runs], rows)]
+    if not reasons:
+        parts.append('<p class="no-failures">No failures: every grasp executed succeeded and no view lacked a '
+                     "grasp, so there is no failures-by-reason figure.</p>")
     classes = sorted({k for r in runs for k in r.by_class})
     if classes:
         parts += ["<h3>Success by planned class</h3>",
@@ -382,6 +534,7 @@ def trials_section(runs: list[TrialStats]) -> str:
                          [[b] + [dict(r.by_depth_scale)[b].text() for r in with_scale] for b in bins])]
     for r in runs:
         parts += [f'<p class="note">{html.escape(r.name)}: {html.escape(n)}</p>' for n in r.notes]
+    parts += [rounds_table(r) for r in runs if r.rounds_detail]
     return "\n".join(parts)
 
 
@@ -426,19 +579,26 @@ def write_report(paths: list[Path], out: Path, attempts_of: Callable[[Path], Pat
     trials: list[TrialStats] = []
     evals: list[tuple[str, dict]] = []
     stems = [Path(p).stem for p in paths]
-    unique = len(set(stems)) == len(stems)  # else r.json from two folders: columns named folder/r
+    unique = len(set(stems)) == len(stems)  # else r.json from two folders: named folder/r
     for p in paths:
         p = Path(p)
-        name = p.stem if unique else f"{p.parent.name}/{p.stem}"
+        stem = p.stem if unique else f"{p.parent.name}/{p.stem}"
         doc = _read_json(p)
         try:
             kind = result_kind(doc)
         except InputError as e:
             raise InputError(f"{p}: {e}") from None
         if kind == "sim-trials":
-            trials.append(load_trials(p, attempts_of(p), doc, name))
+            run = load_trials(p, attempts_of(p), doc)
+            run.source = p.name if unique else f"{p.parent.name}/{p.name}"
+            trials.append(run)
         else:
-            evals.append((name, doc))
+            evals.append((stem, doc))
+    # Runs are named by what ran; two that ran the same (or say nothing of it) get their files added.
+    names = collections.Counter(r.name for r in trials)
+    for r in trials:
+        if names[r.name] > 1:
+            r.name = f"{r.name} ({r.source})"
     out = Path(out)
     if out.is_dir():
         raise InputError(f"--out {out}: is a folder; give the HTML file to write")
