@@ -99,11 +99,11 @@ def test_recorded_scenes_name_the_renamed_class_and_read_back_with_their_sets(tm
 
 
 def test_objects_wider_than_the_hand_on_every_side_are_named(tmp_path):
-    """A 9 x 10 x 12 cm carton fits the Panda's 8 cm opening on no side, a 5 x 4 x 7 cm one does;
-    least_width is the narrowest side; object_at names what lies at a point."""
+    """A 9 x 10 x 12 cm carton fits the Panda's 8 cm opening on no side, a 5 x 4 x 7 cm one does,
+    and a 12 cm bowl-like cup (a thin wall) does by its rim; object_at names what lies at a point."""
     from mrgpd.config import with_values, Config
     from mrgpd.sim import World
-    from mrgpd.sim.world import least_width
+    from mrgpd.sim.world import fits_hand
 
     root = tmp_path / "cartons"
     root.mkdir()
@@ -112,8 +112,13 @@ def test_objects_wider_than_the_hand_on_every_side_are_named(tmp_path):
     (root / "objects.yaml").write_text("classes:\n  carton:\n    instances:\n"
                                        "      - {name: big, visual: big.obj, split: test}\n"
                                        "      - {name: small, visual: small.obj, split: test}\n")
-    assert least_width(str(root / "big.obj"), 1.0) == pytest.approx(0.09, abs=1e-9)
-    assert least_width(str(root / "small.obj"), 2.0) == pytest.approx(0.08, abs=1e-9)  # scaled
+    assert not fits_hand(str(root / "big.obj"), 1.0, 0.08) and fits_hand(str(root / "big.obj"), 1.0, 0.095)
+    assert fits_hand(str(root / "small.obj"), 1.0, 0.08) and not fits_hand(str(root / "small.obj"), 2.0, 0.079)
+    cup = trimesh.creation.annulus(r_min=0.055, r_max=0.06, height=0.08)  # 12 cm across, 5 mm wall
+    cup.export(root / "cup.obj")
+    assert fits_hand(str(root / "cup.obj"), 1.0, 0.08)
+    trimesh.creation.cylinder(0.06, 0.09).export(root / "drum.obj")  # about as big, solid
+    assert not fits_hand(str(root / "drum.obj"), 1.0, 0.08)
     cfg = with_values(Config(), {"sim.object_set": str(root / "objects.yaml")})
     world = World(cfg, seed=0)
     try:

@@ -54,25 +54,56 @@ def _load_mesh(path: str, scale: float) -> trimesh.Trimesh:
     return mesh
 
 
-def _sphere_directions(n: int) -> np.ndarray:
-    """(n,3) unit vectors spread evenly over a half sphere (Fibonacci): a width needs one of n, -n."""
-    i = np.arange(n) + 0.5
-    z = i / n
-    phi = np.pi * (1 + 5 ** 0.5) * i
-    r = np.sqrt(1 - z ** 2)
-    return np.c_[r * np.cos(phi), r * np.sin(phi), z]
+def _first_hits(mesh: trimesh.Trimesh, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Möller-Trumbore of R rays against all F triangles, in chunks of rays: the distance (R,)
+    to each ray's first hit past 0.1 mm (inf for none) and the face it hits (R,) (-1)."""
+    tri = mesh.triangles  # (F,3,3)
+    v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    t_first = np.full(len(origins), np.inf)
+    face = np.full(len(origins), -1)
+    for lo in range(0, len(origins), 32):
+        o, d = origins[lo:lo + 32, None, :], directions[lo:lo + 32, None, :]
+        p = np.cross(d, e2)
+        det = np.einsum("rfk,fk->rf", p, e1)
+        ok = np.abs(det) > 1e-12
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        s = o - v0
+        u = np.einsum("rfk,rfk->rf", s, p) * inv
+        q = np.cross(s, e1)
+        v = np.einsum("rk,rfk->rf", d[:, 0], q) * inv
+        t = np.einsum("fk,rfk->rf", e2, q) * inv
+        t = np.where(ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-4), t, np.inf)
+        face[lo:lo + 32] = np.where(np.isfinite(t.min(axis=1)), t.argmin(axis=1), -1)
+        t_first[lo:lo + 32] = t.min(axis=1)
+    return t_first, face
 
 
 @lru_cache(maxsize=256)
-def least_width(path: str, scale: float) -> float:
-    """The least width (m) of the mesh at `path` scaled by `scale`: the smallest extent of its
-    convex hull over the hull's face normals (exact where the narrowest side lies against a
-    face: boxes, cylinders, most scans) and 1,024 directions of the sphere. Never below the true
-    least width; a parallel-jaw hand opening less than it fits the object on no side."""
-    hull = _load_mesh(path, scale).convex_hull
-    directions = np.vstack([hull.face_normals, _sphere_directions(1024)])
-    extent = hull.vertices @ directions.T  # (V, D)
-    return float((extent.max(axis=0) - extent.min(axis=0)).min())
+def fits_hand(path: str, scale: float, max_width: float, samples: int = 512) -> bool:
+    """Whether a parallel-jaw hand opening `max_width` (m) fits the mesh at `path` (scaled) on
+    some side: from `samples` surface points (area-weighted, a fixed seed), a line into the
+    object along the inward normal leaves it within `max_width` through a surface facing the
+    other way (within 30 degrees): a wall, rim, handle or side the fingers can close on. A solid
+    wider than the opening on every side has none. Normals that point inwards (some scans) are
+    tried the other way round too."""
+    mesh = _load_mesh(path, scale)
+    rng = np.random.default_rng(0)
+    area = mesh.area_faces / mesh.area_faces.sum()
+    faces = rng.choice(len(mesh.faces), size=samples, p=area)
+    a, b = rng.random((2, samples, 1))
+    flip = a + b > 1
+    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+    tri = mesh.triangles[faces]
+    points = tri[:, 0] + a * (tri[:, 1] - tri[:, 0]) + b * (tri[:, 2] - tri[:, 0])
+    normals = mesh.face_normals[faces]
+    for sign in (1.0, -1.0):
+        inward = -sign * normals
+        t, hit = _first_hits(mesh, points + inward * 1e-4, inward)
+        hit_normals = sign * mesh.face_normals[np.maximum(hit, 0)]
+        opposed = np.einsum("ij,ij->i", hit_normals, normals * sign) < -np.cos(np.radians(30.0))
+        if np.any((hit >= 0) & (t <= max_width) & opposed):
+            return True
+    return False
 
 
 @lru_cache(maxsize=256)
@@ -181,10 +212,11 @@ class World:
 
     def unfit_objects(self) -> list[int]:
         """Instance ids of the objects now in the world that are wider than the hand's opening
-        (`max_width`) on every side (`least_width`): no grasp of this hand can hold them."""
+        (`max_width`) on every side (`fits_hand` on the visual mesh): no grasp of this hand can
+        hold them."""
         return [iid for iid in sorted(self._bodies)
-                if least_width(str(self._bodies[iid].spec.collision), float(self._bodies[iid].spec.scale))
-                > self.gripper.max_width]
+                if not fits_hand(str(self._bodies[iid].spec.visual), float(self._bodies[iid].spec.scale),
+                                 float(self.gripper.max_width))]
 
     def object_at(self, point_world: np.ndarray, within: float = 0.03) -> int:
         """The instance id of the object the world point (3,) lies in, or nearest to within
