@@ -1,5 +1,5 @@
 # A generic parallel-jaw gripper: copy this file, set your hand's numbers, and pass it with
-# `--gripper my_hand.yaml`. Axes (CONTRACTS section 3): z = approach, y = closing direction,
+# `--gripper my_hand.yaml`. Axes (docs/FORMATS.md, "Frames"): z = approach, y = closing direction,
 # x = y cross z, origin = centre of the closing region (midway between the pads, finger_depth / 2
 # back from the fingertips). Every length in metres.
 name: generic

@@ -1,7 +1,7 @@
 # The Franka Panda hand as GIGA/VGN simulate it: the collision meshes of pybullet_data's
 # franka_panda (meshes/collision/hand.obj and finger.obj, the ones panda.urdf uses), and the
 # sampler's boxes fitted to enclose them (tests/test_sim.py checks the enclosure).
-# Grasp frame (CONTRACTS section 3): z = approach, y = closing direction, x = y cross z,
+# Grasp frame (docs/FORMATS.md, "Frames"): z = approach, y = closing direction, x = y cross z,
 # origin = centre of the closing region. In the Panda hand frame the fingers' joints sit at
 # z = 0.0584 (panda.urdf), the fingertips at z = 0.1122 and the palm's front face at z = 0.0660,
 # so the fingers stand 4.63 cm out of the palm; the grasp frame is the hand frame moved

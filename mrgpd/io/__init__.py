@@ -13,11 +13,25 @@ mrgpd.vis3d.
 """
 from __future__ import annotations
 
-from .files import (MAX_JSON_BYTES, MAX_CLOUD_BYTES, MAX_MESH_BYTES, check_file, confined_path, read_bytes_limited, read_json, check_replaceable, atomic_write_bytes, atomic_write_text, npz_bytes, append_text)
-from .images import (png_header, check_image_budget, read_exclude_mask, decode_png, MAX_MASK_BYTES, parse_labels, instance_masks_from_png, read_instance_masks)
+from .files import (MAX_JSON_BYTES, MAX_CLOUD_BYTES, MAX_MESH_BYTES, check_file, confined_path,
+                    read_bytes_limited, read_json, check_replaceable, atomic_write_bytes, atomic_write_text,
+                    npz_bytes, append_text)
+from .images import (png_header, check_image_budget, read_exclude_mask, decode_png, MAX_MASK_BYTES,
+                     parse_labels, instance_masks_from_png, read_instance_masks)
 from .depth import (MAX_RANGE_M, decode_depth, decode_float_depth, DEPTH_NAMES, read_depth_file)
-from .camera import (FOCAL_RANGE, check_intrinsics_sense, parse_camera, parse_table_height, parse_intrinsics, MAX_SKEW, check_camera_matrix)
-from .scenes import (read_rgbd_files, scene_depth_path, parse_objects, MESHES_DIR, mesh_roots, object_set_folders, check_mesh_paths, build_frame, read_scene, write_scene, list_scenes)
+from .camera import (FOCAL_RANGE, check_intrinsics_sense, parse_camera, parse_table_height, parse_intrinsics,
+                     MAX_SKEW, check_camera_matrix)
+from .scenes import (read_rgbd_files, scene_depth_path, parse_objects, MESHES_DIR, mesh_roots,
+                     object_set_folders, check_mesh_paths, build_frame, read_scene, write_scene, list_scenes)
 from .clouds import (CLOUD_SUFFIXES, is_cloud_path, finite_points, check_cloud_scale, read_cloud, write_cloud)
 
-__all__ = ["MAX_JSON_BYTES", "MAX_CLOUD_BYTES", "MAX_MESH_BYTES", "check_file", "confined_path", "read_bytes_limited", "read_json", "check_replaceable", "atomic_write_bytes", "atomic_write_text", "npz_bytes", "append_text", "png_header", "check_image_budget", "read_exclude_mask", "decode_png", "MAX_MASK_BYTES", "parse_labels", "instance_masks_from_png", "read_instance_masks", "MAX_RANGE_M", "decode_depth", "decode_float_depth", "DEPTH_NAMES", "read_depth_file", "FOCAL_RANGE", "check_intrinsics_sense", "parse_camera", "parse_table_height", "parse_intrinsics", "MAX_SKEW", "check_camera_matrix", "read_rgbd_files", "scene_depth_path", "parse_objects", "MESHES_DIR", "mesh_roots", "object_set_folders", "check_mesh_paths", "build_frame", "read_scene", "write_scene", "list_scenes", "CLOUD_SUFFIXES", "is_cloud_path", "finite_points", "check_cloud_scale", "read_cloud", "write_cloud"]
+__all__ = ["MAX_JSON_BYTES", "MAX_CLOUD_BYTES", "MAX_MESH_BYTES", "check_file", "confined_path",
+           "read_bytes_limited", "read_json", "check_replaceable", "atomic_write_bytes", "atomic_write_text",
+           "npz_bytes", "append_text", "png_header", "check_image_budget", "read_exclude_mask", "decode_png",
+           "MAX_MASK_BYTES", "parse_labels", "instance_masks_from_png", "read_instance_masks", "MAX_RANGE_M",
+           "decode_depth", "decode_float_depth", "DEPTH_NAMES", "read_depth_file", "FOCAL_RANGE",
+           "check_intrinsics_sense", "parse_camera", "parse_table_height", "parse_intrinsics", "MAX_SKEW",
+           "check_camera_matrix", "read_rgbd_files", "scene_depth_path", "parse_objects", "MESHES_DIR",
+           "mesh_roots", "object_set_folders", "check_mesh_paths", "build_frame", "read_scene", "write_scene",
+           "list_scenes", "CLOUD_SUFFIXES", "is_cloud_path", "finite_points", "check_cloud_scale",
+           "read_cloud", "write_cloud"]
