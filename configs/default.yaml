@@ -141,7 +141,6 @@ candidates:
   depth_tolerance: 0.03
   depth_tolerance_calibrated: 0.01
   depth_tolerance_top_k: 32
-  guarded_overshoot_tolerances: 1.0   # how many depth tolerances a grasp's guarded_overshoot covers
 descriptors:
   image_size: 60
   channels: 15

@@ -239,10 +239,6 @@ class CandidatesConfig:
     # what the one-scale model leaves (the benchmark's correlated noise of 5 mm, 1 % at 0.6 m).
     depth_tolerance_calibrated: float = 0.01
     depth_tolerance_top_k: int = 32
-    # How many depth tolerances a grasp's `guarded_overshoot` covers (a move that halts at the
-    # first contact may aim past the pose by it): the check holds the pose at 1 +- d, the
-    # overshoot reaches an object up to this many d farther than seen.
-    guarded_overshoot_tolerances: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -562,8 +558,7 @@ _BUDGETS = {
             "packed_attempts": 1000, "success_hold_s": 10.0},
     "perception": {"normal_max_nn": 1000},
     "candidates": {"num_samples": 100_000, "num_orientations": 64, "num_finger_placements": 64,
-                   "min_samples_per_object": 100_000, "depth_tolerance_top_k": 1000,
-                   "guarded_overshoot_tolerances": 10},
+                   "min_samples_per_object": 100_000, "depth_tolerance_top_k": 1000},
     "descriptors": {"image_size": 128, "shadow_resolution": 32},   # images (C,S,S) per candidate, res^3 cells
     "scoring": {"batch_size": 4096, "cpu_threads": 256},
     "segmentation": {"input_width": 2048, "input_height": 2048, "max_detections": 256,

@@ -219,8 +219,7 @@ class GraspPipeline:
         with timer("screening"):
             best, best_tolerant = self.selector.select(cands, objects, geometry.collider, approach_viewpoint,
                                                        depth_tolerance)
-        fraction = (self.cfg.candidates.depth_tolerance if depth_tolerance is None else depth_tolerance) \
-            * self.cfg.candidates.guarded_overshoot_tolerances
+        fraction = self.cfg.candidates.depth_tolerance if depth_tolerance is None else depth_tolerance
         found = {"table_plane": geometry.table_plane, "num_samples": counts.get("samples", 0),
                  "support": geometry.support,
                  "grasps_guarded_overshoot": guarded_overshoot(best.poses, approach_viewpoint, fraction)}
