@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .colours import instance_rgb, score_rgb
 from .errors import InputError
 from .geometry import invert, project, transform_points
 from .gripper import GripperGeometry
@@ -21,27 +22,10 @@ from .types import GraspSet, InstanceMasks, RGBDFrame
 
 # The grasp colour scale, absolute (the same score is the same colour in every picture and 3D
 # view): (score, R, G, B) stops, linear between them, scores clipped to [0, 1].
-SCORE_STOPS = np.array([[0.0, 215, 40, 40], [0.5, 235, 200, 30], [1.0, 40, 170, 60]])
-SCORE_SCALE_TEXT = "grasp colour = score: red 0, yellow 0.5, green 1"
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 NUMBER_SCALE = 0.4     # cv2 font scale of the grasp numbers on the image
 LEGEND_SCALE = 0.42    # and of the legend's rows
 PANEL_RGB = (32, 32, 36)
-
-
-def _colour(i: int) -> tuple[int, int, int]:
-    """A stable, distinct RGB colour per instance id (golden-angle hues)."""
-    hsv = np.uint8([[[int(i * 137.508) % 180, 200, 255]]])
-    return tuple(int(c) for c in cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0])
-
-
-def score_rgb(scores: np.ndarray) -> np.ndarray:
-    """(N,3) uint8 RGB of (N,) grasp scores on the fixed scale SCORE_STOPS (red 0, yellow 0.5,
-    green 1; below 0 or NaN is red, above 1 green): a grasp's colour does not depend on the others."""
-    s = np.nan_to_num(np.asarray(scores, dtype=np.float64).reshape(-1), nan=0.0)
-    s = np.clip(s, 0.0, 1.0)
-    return np.stack([np.interp(s, SCORE_STOPS[:, 0], SCORE_STOPS[:, k]) for k in (1, 2, 3)],
-                    axis=1).round().astype(np.uint8)
 
 
 def gripper_outline(gripper: GripperGeometry, width: float) -> np.ndarray:
@@ -157,7 +141,7 @@ def draw_scene_layout(frame: RGBDFrame, masks: InstanceMasks | None, grasps: Gra
     labels = labels or {}
     if masks is not None:
         for k in range(len(masks)):
-            c = np.array(_colour(int(masks.instance_ids[k])), np.float32)
+            c = np.array(instance_rgb(int(masks.instance_ids[k])), np.float32)
             m = masks.masks[k]
             img[m] = 0.55 * img[m] + 0.45 * c
     img = np.clip(img, 0, 255).astype(np.uint8)
@@ -168,8 +152,8 @@ def draw_scene_layout(frame: RGBDFrame, masks: InstanceMasks | None, grasps: Gra
             m = masks.masks[k].astype(np.uint8)
             contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
             iid = int(masks.instance_ids[k])
-            cv2.drawContours(img, contours, -1, _colour(iid), 1)
-            rows.append((f"{iid} {masks.labels[k]} {masks.scores[k]:.2f}", _colour(iid)))
+            cv2.drawContours(img, contours, -1, instance_rgb(iid), 1)
+            rows.append((f"{iid} {masks.labels[k]} {masks.scores[k]:.2f}", instance_rgb(iid)))
     colours = score_rgb(grasps.scores)
     T_camera_world = invert(frame.T_world_camera)
     anchors = np.full((len(grasps), 2), np.nan)

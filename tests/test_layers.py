@@ -14,7 +14,7 @@ LAYERS = [
     ["segmentation", "candidates", "descriptors", "scoring", "screening", "sim", "perception", "vis", "vis3d",
      "support_plane", "depth_scale"],
     ["types", "geometry", "config", "io", "gripper", "errors", "parallel", "torch_utils", "onnx_files", "formats",
-     "progress"],
+     "progress", "colours"],
 ]
 RANK = {name: i for i, layer in enumerate(LAYERS) for name in layer}
 

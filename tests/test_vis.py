@@ -6,7 +6,8 @@ import numpy as np
 from mrgpd.geometry import CameraIntrinsics
 from mrgpd.gripper import GripperGeometry
 from mrgpd.types import GraspSet, InstanceMasks, RGBDFrame
-from mrgpd.vis import boxes_overlap, draw_scene, draw_scene_layout, place_labels, score_rgb
+from mrgpd.colours import score_rgb
+from mrgpd.vis import boxes_overlap, draw_scene, draw_scene_layout, place_labels
 
 H, W = 120, 160
 

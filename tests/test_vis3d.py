@@ -16,8 +16,8 @@ import trimesh
 from mrgpd.cli import main
 from mrgpd.gripper import GripperGeometry
 from mrgpd.types import poses_from_json
-from mrgpd.vis3d import (ROOT_NODE, T_GLTF_WORLD, VIEWER_JS, glb_from_html, gripper_mesh, gripper_wireframe,
-                         html_page, score_colours)
+from mrgpd.formats.glb import ROOT_NODE, T_GLTF_WORLD, gripper_mesh, gripper_wireframe, score_colours
+from mrgpd.vis3d import VIEWER_JS, glb_from_html, html_page
 
 FIXTURE = Path(__file__).parent / "fixtures" / "scene_packed"
 FAST = ["segmentation.kind=oracle", "scoring.kind=antipodal", "candidates.num_samples=200"]

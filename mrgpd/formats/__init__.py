@@ -6,6 +6,8 @@ each naming the message definitions it mirrors:
     moveit    moveit_msgs/Grasp and the planning scene's moveit_msgs/CollisionObject entries
     graspnet  graspnetAPI's GraspGroup array (N,17)
     gpd       gpd_ros/GraspConfigList
+    glb       the 3D view's scene as binary glTF 2.0, +y up (not imported here: it loads trimesh,
+              0.7 s, which the CLI's start does not need; `from mrgpd.formats.glb import ...`)
 
 Poses are in the caller's frame ('world' or 'camera'; each header names it by its ROS frame id,
 config `output.world_frame_id` / `output.camera_frame_id`); the hand frames come from the gripper
