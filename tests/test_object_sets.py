@@ -66,6 +66,7 @@ def test_weights_share_the_draws_and_class_maps_rename(tmp_path):
     ([{"file": OURS, "classes": {"teacup": "mug"}}], "teacup names no class"),
     ([{"file": OURS, "classes": {"mug": ""}}], "'classes'"),
     ([{"file": "none/objects.yaml"}], "not found"),
+    ([OURS] * 65, "over the limit of 64"),
 ])
 def test_bad_entries_are_one_line_errors(entry, needle):
     with pytest.raises(InputError) as e:

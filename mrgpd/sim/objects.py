@@ -36,6 +36,7 @@ from ..io import MAX_MESH_BYTES, check_file
 REPO_ROOT = Path(__file__).resolve().parents[2]
 MESHES_DIR = REPO_ROOT / "meshes"
 SPLITS = ("train", "test", "unseen", "random_train")
+MAX_OBJECT_SETS = 64  # sets drawn together: each is read and checked, meshes and all
 
 
 @dataclass(frozen=True)
@@ -188,6 +189,8 @@ class ObjectSets:
     def __init__(self, entries: list) -> None:
         if not entries:
             raise InputError("sim.object_set: an empty list (give one objects.yaml or more)")
+        if len(entries) > MAX_OBJECT_SETS:
+            raise InputError(f"sim.object_set: {len(entries)} object sets, over the limit of {MAX_OBJECT_SETS}")
         self.sets: list[tuple[ObjectSet, float, dict]] = []
         for n, entry in enumerate(entries):
             where = f"sim.object_set[{n}]"
