@@ -55,14 +55,16 @@ def _load_mesh(path: str, scale: float) -> trimesh.Trimesh:
 
 
 def _first_hits(mesh: trimesh.Trimesh, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Möller-Trumbore of R rays against all F triangles, in chunks of rays: the distance (R,)
+    """Möller-Trumbore of R rays against all F triangles, in chunks of rays (memory bounded for
+    any F): the distance (R,)
     to each ray's first hit past 0.1 mm (inf for none) and the face it hits (R,) (-1)."""
     tri = mesh.triangles  # (F,3,3)
     v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     t_first = np.full(len(origins), np.inf)
     face = np.full(len(origins), -1)
-    for lo in range(0, len(origins), 32):
-        o, d = origins[lo:lo + 32, None, :], directions[lo:lo + 32, None, :]
+    chunk = max(1, min(32, 2_000_000 // max(1, len(tri))))  # (chunk, F) arrays of ~2M entries at most
+    for lo in range(0, len(origins), chunk):
+        o, d = origins[lo:lo + chunk, None, :], directions[lo:lo + chunk, None, :]
         p = np.cross(d, e2)
         det = np.einsum("rfk,fk->rf", p, e1)
         ok = np.abs(det) > 1e-12
@@ -73,8 +75,8 @@ def _first_hits(mesh: trimesh.Trimesh, origins: np.ndarray, directions: np.ndarr
         v = np.einsum("rk,rfk->rf", d[:, 0], q) * inv
         t = np.einsum("fk,rfk->rf", e2, q) * inv
         t = np.where(ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-4), t, np.inf)
-        face[lo:lo + 32] = np.where(np.isfinite(t.min(axis=1)), t.argmin(axis=1), -1)
-        t_first[lo:lo + 32] = t.min(axis=1)
+        face[lo:lo + chunk] = np.where(np.isfinite(t.min(axis=1)), t.argmin(axis=1), -1)
+        t_first[lo:lo + chunk] = t.min(axis=1)
     return t_first, face
 
 
