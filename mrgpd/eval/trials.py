@@ -127,7 +127,8 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
                 break
             T_world_grasp, width = grasps.poses[0], float(grasps.widths[0])
             knocked_before = world.knocked_out
-            aimed_at = world.object_at(T_world_grasp[:3, 3])  # the object at the closing region, before the move
+            # The object at the closing region, before the move: asked only where some object is unfit.
+            aimed_at = world.object_at(T_world_grasp[:3, 3]) if unfit else 0
             aim_past = 0.0 if result.guarded_overshoot is None else float(result.guarded_overshoot[0])
             outcome = world.execute_grasp(T_world_grasp, width, aim_past)
             # The planner's instance ids are its own (a segmenter's numbering); `label` is

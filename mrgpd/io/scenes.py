@@ -80,6 +80,13 @@ def mesh_roots(dataset: Path, object_sets=()) -> list[Path]:
     return [Path(dataset), MESHES_DIR, Path(pybullet_data.getDataPath()), *object_sets]
 
 
+def object_set_path(ref: str | Path | None) -> Path:
+    """The objects.yaml a `sim.object_set` entry names: meshes/objects.yaml when empty, a relative
+    path from the repository root."""
+    path = Path(ref) if ref else MESHES_DIR / "objects.yaml"
+    return path if path.is_absolute() else MESHES_DIR.parent / path
+
+
 def object_set_folders(object_set) -> list[Path]:
     """The folders of the objects.yaml files that config `sim.object_set` names (a path, or a list
     of paths and {file: ...} mappings; relative ones from the repository root, as
@@ -87,8 +94,7 @@ def object_set_folders(object_set) -> list[Path]:
     that are neither are left to mrgpd.sim.objects' own message."""
     entries = object_set if isinstance(object_set, (list, tuple)) else [object_set]
     files = [e.get("file") if isinstance(e, dict) else e for e in entries]
-    return [(p if p.is_absolute() else MESHES_DIR.parent / p).parent
-            for p in (Path(f) for f in files if isinstance(f, str) and f)]
+    return [object_set_path(f).parent for f in files if isinstance(f, str) and f]
 
 
 def check_mesh_paths(objects: list[ObjectInfo], dataset: Path, source: str, object_sets=()) -> None:

@@ -31,7 +31,7 @@ import pybullet_data
 
 from ..config import read_yaml_file
 from ..errors import InputError
-from ..io import MAX_MESH_BYTES, check_file
+from ..io import MAX_MESH_BYTES, check_file, object_set_path
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 MESHES_DIR = REPO_ROOT / "meshes"
@@ -115,9 +115,7 @@ class ObjectSet:
     """The object sets of one objects.yaml."""
 
     def __init__(self, path: str | Path | None = None) -> None:
-        path = Path(path) if path else MESHES_DIR / "objects.yaml"
-        if not path.is_absolute():
-            path = REPO_ROOT / path
+        path = object_set_path(path)
         if not path.exists():
             raise InputError(f"{path}: object set not found (run scripts/make_object_meshes.py)")
         doc = read_yaml_file(path, "object set")  # bounded, no aliases, a mapping (mrgpd.config)
@@ -154,7 +152,15 @@ class ObjectSet:
 
     @lru_cache(maxsize=16)
     def instances(self, split: str) -> tuple[ObjectSpec, ...]:
-        """All instances of `split` (see the module docstring), in a fixed order."""
+        """All instances of `split` (see the module docstring), in a fixed order; none is an error."""
+        out = self.instances_or_none(split)
+        if not out:
+            raise InputError(f"split '{split}': no object instances in {self.path}")
+        return out
+
+    def instances_or_none(self, split: str) -> tuple[ObjectSpec, ...]:
+        """`instances`, but a split this set holds nothing of gives (); an unknown split name is
+        still an InputError."""
         out: list[ObjectSpec] = []
         for part in split.split("+"):
             if part in ("train", "test"):
@@ -165,8 +171,6 @@ class ObjectSet:
                 out += self._random_urdfs(*self._random["train"], "random_train") if self._random else []
             else:
                 raise InputError(f"split '{part}': expected one of {', '.join(SPLITS)} (joined with '+')")
-        if not out:
-            raise InputError(f"split '{split}': no object instances in {self.path}")
         return tuple(out)
 
     def sample(self, split: str, k: int, rng: np.random.Generator) -> list[ObjectSpec]:
@@ -213,15 +217,7 @@ class ObjectSets:
         return list(dict.fromkeys(_renamed(label, m) for s, _, m in self.sets for label in s.classes))
 
     def _of_split(self, split: str) -> list[tuple[ObjectSet, float, dict]]:
-        out = []
-        for entry in self.sets:
-            try:
-                entry[0].instances(split)
-            except InputError as e:
-                if "no object instances" not in str(e):
-                    raise  # a split name that is no split at all
-                continue
-            out.append(entry)
+        out = [entry for entry in self.sets if entry[0].instances_or_none(split)]
         if not out:
             raise InputError(f"split '{split}': no object instances in {self.path}")
         return out
