@@ -97,6 +97,13 @@ def test_recorded_scenes_name_the_renamed_class_and_read_back_with_their_sets(tm
     # Without them, a scene naming meshes elsewhere is refused, saying where they may lie.
     with pytest.raises(InputError, match="sim.object_set"):
         io.read_scene(out / "scene_00000")
+    # Segmentation training reads the same scenes with the configured sets (and names them without).
+    from mrgpd.segmentation.datasets import SceneFolderSource
+    names = ["box", "jar", "object"]
+    sample = SceneFolderSource(out, names, io.object_set_folders(load_config(None, [spec]).sim.object_set)).load(0)
+    assert len(sample.labels) == len(objects)
+    with pytest.raises(InputError, match="sim.object_set"):
+        SceneFolderSource(out, names).load(0)
 
 
 def test_objects_wider_than_the_hand_on_every_side_are_named(tmp_path):

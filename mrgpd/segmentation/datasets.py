@@ -65,10 +65,11 @@ class SceneFolderSource:
     Scenes without ground truth (instances.png and objects.json) are left out and counted
     in `skipped` (e.g. one still being written by `mrgpd record`). Every object class must
     be in `class_names` (background excluded), or the scene's objects.json is named in an
-    `InputError`.
+    `InputError`. `object_sets`: further folders the scenes' meshes may lie in
+    (`io.object_set_folders(cfg.sim.object_set)`, as `io.read_scene` takes them).
     """
 
-    def __init__(self, roots: list[str | Path] | str | Path, class_names: list[str]) -> None:
+    def __init__(self, roots: list[str | Path] | str | Path, class_names: list[str], object_sets=()) -> None:
         roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
         scenes = [s for r in roots for s in list_scenes(r)]
         self.scenes: list[Path] = [s for s in scenes if (s / "instances.png").exists() and (s / "objects.json").exists()]
@@ -77,6 +78,7 @@ class SceneFolderSource:
             raise InputError(f"{roots[0]}: no scenes with ground truth (instances.png and objects.json)")
         self.class_names = list(class_names)
         self._index, self._generic = class_index(self.class_names)
+        self.object_sets = list(object_sets)
 
     def __len__(self) -> int:
         return len(self.scenes)
@@ -88,7 +90,7 @@ class SceneFolderSource:
 
     def load(self, i: int) -> Sample:
         path = self.scenes[i]
-        frame = read_scene(path)
+        frame = read_scene(path, object_sets=self.object_sets)
         if frame.instances is None:
             raise InputError(f"{path / 'instances.png'}: missing; training scenes need ground-truth instances")
         classes = {o.instance_id: o.label for o in frame.objects}

@@ -37,7 +37,7 @@ import torch
 
 from ..config import Config, with_values
 from ..errors import InputError
-from ..io import append_text, atomic_write_text, list_scenes, read_scene
+from ..io import append_text, atomic_write_text, list_scenes, object_set_folders, read_scene
 from ..progress import progress_bar
 from ..torch_utils import autocast, fp32_state, load_file, pick_device, save_atomic
 from . import GENERIC_CLASS
@@ -215,10 +215,10 @@ def ds_size(sources: list) -> int:
     return int(sum(len(s) for s in sources))
 
 
-def build_sources(opts: TrainOptions, class_names: list[str]) -> list:
+def build_sources(opts: TrainOptions, class_names: list[str], cfg: Config) -> list:
     sources = []
     if opts.data:
-        sources.append(SceneFolderSource(opts.data, class_names))
+        sources.append(SceneFolderSource(opts.data, class_names, object_set_folders(cfg.sim.object_set)))
     if opts.coco:
         if not opts.images:
             raise InputError("--coco needs --images (the folder its file_name entries are relative to)")
@@ -243,7 +243,7 @@ def validate(model, class_names: list[str], cfg: Config, scenes: list[Path]) -> 
     preds, gts = [], []
     t0 = time.perf_counter()
     for path in scenes:
-        frame = read_scene(path)
+        frame = read_scene(path, cfg.runtime.max_image_pixels, object_set_folders(cfg.sim.object_set))
         preds.append(seg.segment(frame))
         gts.append(oracle.segment(frame))
     metrics = evaluate_segmentation(preds, gts, class_names)
@@ -350,7 +350,7 @@ def _training_data(opts: TrainOptions, cfg: Config, class_names: list[str], arch
     """(loader of the batches of steps start..opts.steps, data summary for the log, validation
     scenes). The item of each step is fixed by the seed, so a resumed run sees what an
     uninterrupted one would."""
-    sources = build_sources(opts, class_names)
+    sources = build_sources(opts, class_names, cfg)
     val_scenes = validation_scenes(opts.val, cfg.train_seg.val_scenes) if opts.val else []
     data_info = {"train_images": ds_size(sources), "skipped_scenes": sum(getattr(s, "skipped", 0) for s in sources),
                  "val_scenes": len(val_scenes), "start_step": start}
