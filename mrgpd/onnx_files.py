@@ -15,15 +15,18 @@ weights, a changed export or another threshold make a new file, never a stale hi
 
 Files are written atomically (mrgpd.io.atomic_write_bytes: a temporary file opened
 O_EXCL|O_NOFOLLOW, then a rename; a symbolic link in the file's place is refused) and a cached
-file is read only when it is a regular file, not a link; ONNX Runtime is given its bytes, never
-the path.
+file is read only when it is a regular file, not a link, and ONNX Runtime is given its checked
+path. Beside each cached Mask R-CNN file the cache keeps ONNX Runtime's optimised graph of it
+(`optimised_path`), made on its first use, from which later sessions open.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+import shutil
 import stat
+import tempfile
 from pathlib import Path
 from typing import Callable
 
@@ -102,27 +105,72 @@ def model_path(path: str | Path, cached: bool) -> Path:
     return path
 
 
-def open_session(model: Path, threads: int, where: str, blocked_layout: bool) -> ort.InferenceSession:
-    """An ONNX Runtime CPU session of the ONNX file `model` (checked by `model_path`), `threads`
-    intra-op threads (at least 1), no spinning: idle pool threads would busy-wait on cores that
-    the other stages and other jobs need. `blocked_layout`: ORT's full optimisation level, whose
-    layout pass keeps a blocked (NCHWc) copy of the convolutions' weights: the scorer's batches
-    of small images run 1.4-2x faster with it (16 against 23-39 ms for 128, 2 threads), the Mask
-    R-CNN no faster (0.23 s either way) and 100 MB bigger, so it goes without. A file ONNX
-    Runtime cannot load is a one-line InputError naming `where`."""
+def _session_options(threads: int, level: ort.GraphOptimizationLevel) -> ort.SessionOptions:
     so = ort.SessionOptions()
     so.intra_op_num_threads = max(1, int(threads))
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if blocked_layout
-                                   else ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED)
+    so.graph_optimization_level = level
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    # No arena and no memory-pattern plan: each run's buffers go back when it ends instead of
+    # staying reserved for the next (a detect process 730 -> 570 MB; the runs no slower here).
+    so.enable_cpu_mem_arena = False
+    so.enable_mem_pattern = False
     so.log_severity_level = 3  # errors only: a run's failure is raised to the caller anyway
+    return so
+
+
+def _load(model: Path, so: ort.SessionOptions, where: str) -> ort.InferenceSession:
     try:
         return ort.InferenceSession(str(model), so, providers=["CPUExecutionProvider"])
     except Exception as e:  # ORT raises its own classes for a corrupt or foreign file
         first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
         raise InputError(f"{where}: not an ONNX model ONNX Runtime can run ({first})") from None
+
+
+def optimised_path(model: Path) -> Path:
+    """Where the cache keeps ONNX Runtime's own optimised graph of the cached file `model`:
+    beside it, named by ORT's version (another version optimises anew)."""
+    return model.with_name(f"{model.stem}.ort{ort.__version__}-extended.onnx")
+
+
+def _optimised(model: Path, where: str) -> Path:
+    """The cached file `model`'s graph after ORT's EXTENDED optimisations (fusions and constant
+    folding, none tied to the CPU's instruction set, unlike the ALL level's layout pass), made
+    once: a session on such a file needs no optimisation pass and opens 3-4x faster (the Mask
+    R-CNN: 0.3 against 1.0-1.2 s). ORT writes the file itself, by name, so it writes into a
+    fresh private folder of the cache (mkdtemp: nothing there to follow or replace), and the
+    file is then renamed into place."""
+    out = optimised_path(model)
+    if is_cached(out):
+        return model_path(out, cached=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".opt-", dir=model.parent))
+    try:
+        so = _session_options(1, ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED)
+        so.optimized_model_filepath = str(tmp / "model.onnx")
+        _load(model, so, where)
+        os.replace(tmp / "model.onnx", out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def open_session(model: Path, threads: int, where: str, blocked_layout: bool,
+                 cached: bool = False) -> ort.InferenceSession:
+    """An ONNX Runtime CPU session of the ONNX file `model` (checked by `model_path`), `threads`
+    intra-op threads (at least 1), no spinning: idle pool threads would busy-wait on cores that
+    the other stages and other jobs need. `blocked_layout`: ORT's full optimisation level, whose
+    layout pass keeps a blocked (NCHWc) copy of the convolutions' weights: the scorer's batches
+    of small images run 1.4-2x faster with it (16 against 23-39 ms for 128, 2 threads), the Mask
+    R-CNN no faster (0.23 s either way) and 100 MB bigger, so it goes without. Without it, a
+    `cached` file (one of the cache's) is opened from its optimised graph (`_optimised`), made
+    on first use. A file ONNX Runtime cannot load is a one-line InputError naming `where`."""
+    if blocked_layout:
+        return _load(model, _session_options(threads, ort.GraphOptimizationLevel.ORT_ENABLE_ALL), where)
+    if cached:
+        return _load(_optimised(model, where), _session_options(threads, ort.GraphOptimizationLevel.ORT_DISABLE_ALL),
+                     where)
+    return _load(model, _session_options(threads, ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED), where)
 
 
 def model_metadata(session: ort.InferenceSession, network: str, where: str) -> dict:

@@ -115,6 +115,9 @@ def _targets_filter(objects: list[ObjectCloud], target) -> list[ObjectCloud]:
     return [o for o in objects if o.label in wanted]
 
 
+IMAGE_BATCHES_AT_ONCE = 4   # scorer batches imaged and scored together (the pipeline's memory bound)
+
+
 def _in_torch_threads(method):
     """`method` run with torch's threads at self.cfg.runtime.threads, put back after."""
     @functools.wraps(method)
@@ -209,14 +212,22 @@ class GraspPipeline:
         with timer("screening"):
             cands = self.selector.screen(cands, scene, masks, objects)
 
-        with timer("descriptors"):
-            images = None
-            if getattr(self.scorer, "needs_images", True):
-                images = self.describer.describe(scene, cands, camera_world)
-
-        with timer("scoring"):
-            scores = self.scorer.score(images, cands, scene) if len(cands) else np.zeros(0)
-            cands = cands.with_scores(scores)
+        # Images are made and scored a few scorer batches at a time: a grasp's score depends on
+        # its image alone, and all the images at once (54 kB a grasp) raised a frame's peak
+        # memory by 80-190 MB.
+        scores = np.zeros(len(cands))
+        needs_images = getattr(self.scorer, "needs_images", True)
+        step = IMAGE_BATCHES_AT_ONCE * max(1, int(getattr(self.scorer, "batch_size", 128)))
+        timer.add("descriptors", 0.0)
+        timer.add("scoring", 0.0)
+        for s in range(0, len(cands), step):
+            part = cands[s:s + step]
+            with timer("descriptors"):
+                images = self.describer.describe(scene, part, camera_world) if needs_images else None
+            with timer("scoring"):
+                scores[s:s + step] = self.scorer.score(images, part, scene)
+            del images
+        cands = cands.with_scores(scores)
 
         with timer("screening"):
             best, best_tolerant = self.selector.select(cands, objects, geometry.collider, approach_viewpoint,

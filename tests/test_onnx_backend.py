@@ -211,6 +211,25 @@ def test_a_link_in_the_cache_is_never_followed(tmp_path, monkeypatch):
     assert OnnxCNNScorer(weights).onnx_path == target and target.is_file() and not target.is_symlink()
 
 
+def test_the_mask_rcnn_opens_from_the_optimised_graph_kept_beside_its_file(shipped_onnx, scene, tmp_path):
+    """The first session saved ORT's optimised graph beside the cached file; later ones open from it
+    (the masks above were its), and a link in its place is refused, never followed."""
+    optimised = onnx_files.optimised_path(shipped_onnx.onnx_path)
+    assert optimised.is_file() and not optimised.is_symlink()
+    assert not list(optimised.parent.glob(".opt-*"))  # the private folder ORT wrote in is gone
+    again = OnnxMaskRCNNSegmenter(with_values(Config(), {**FP32, "runtime.backend": "onnx"}))
+    np.testing.assert_array_equal(again.segment(scene).masks, shipped_onnx.segment(scene).masks)
+    moved = tmp_path / "optimised.onnx"
+    optimised.rename(moved)
+    optimised.symlink_to(moved)
+    try:
+        with pytest.raises(InputError, match="not a regular file"):
+            OnnxMaskRCNNSegmenter(with_values(Config(), {**FP32, "runtime.backend": "onnx"}))
+    finally:
+        optimised.unlink()
+        moved.rename(optimised)
+
+
 def test_the_onnx_backend_runs_fp32_on_the_cpu_only():
     for key, value in (("runtime.precision", "bf16"), ("runtime.device", "cuda")):
         with pytest.raises(InputError, match=key):

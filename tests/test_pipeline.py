@@ -57,6 +57,23 @@ def test_threads_change_the_speed_not_the_grasps():
         assert np.allclose(a.scores, b.scores, atol=1e-6)
 
 
+def test_images_scored_a_few_batches_at_a_time_give_the_scores_of_one_pass(monkeypatch):
+    """The pipeline images and scores its candidates IMAGE_BATCHES_AT_ONCE scorer batches at a
+    time (a memory bound): with chunks of 32 the scores and chosen grasps are those of one chunk."""
+    import mrgpd.pipeline as pipeline_module
+    frame = io.read_scene(FIXTURE)
+    cfg = load_config(None, ["segmentation.kind=oracle", "candidates.num_samples=300", "runtime.threads=1",
+                             "scoring.batch_size=32"])
+    runs = []
+    for at_once in (1, 10_000):
+        monkeypatch.setattr(pipeline_module, "IMAGE_BATCHES_AT_ONCE", at_once)
+        runs.append(GraspPipeline(cfg).run(frame))
+    chunked, whole = runs
+    assert len(whole.candidates) > 3 * 32   # several chunks
+    for a, b in ((chunked.candidates, whole.candidates), (chunked.grasps, whole.grasps)):
+        assert np.array_equal(a.poses, b.poses) and np.array_equal(a.scores, b.scores)
+
+
 def test_stages_passed_in_are_the_ones_run_and_torch_threads_are_put_back():
     """GraspPipeline(cfg, sampler=..., selector=...) runs the stages it is given: a selector made
     with screening off chooses what a pipeline configured with screening off chooses, and the

@@ -64,14 +64,12 @@ class OnnxMaskRCNNSegmenter:
         onnx_files.check_cpu_fp32(cfg.runtime.precision, cfg.runtime.device)
         self.cfg = cfg
         seg = cfg.segmentation
-        if onnx_path is None:
-            path = derive_onnx(Path(weights or seg.weights or SHIPPED_WEIGHTS), seg)
-            model = onnx_files.model_path(path, cached=True)
-        else:
-            path = Path(onnx_path)
-            model = onnx_files.model_path(path, cached=False)
+        cached = onnx_path is None
+        path = derive_onnx(Path(weights or seg.weights or SHIPPED_WEIGHTS), seg) if cached else Path(onnx_path)
+        model = onnx_files.model_path(path, cached=cached)
         self.onnx_path = path
-        self.session = onnx_files.open_session(model, cfg.runtime.threads, str(path), blocked_layout=False)
+        self.session = onnx_files.open_session(model, cfg.runtime.threads, str(path), blocked_layout=False,
+                                               cached=cached)
         meta = onnx_files.model_metadata(self.session, NETWORK, str(path))
         baked = meta.get("settings", {})
         for key, value in baked_settings(seg).items():
