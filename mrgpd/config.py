@@ -239,6 +239,10 @@ class CandidatesConfig:
     # what the one-scale model leaves (the benchmark's correlated noise of 5 mm, 1 % at 0.6 m).
     depth_tolerance_calibrated: float = 0.01
     depth_tolerance_top_k: int = 32
+    # A second check at this multiple of the fraction in use (> 1; 0: off): grasps that pass it
+    # come before those that pass only the first (a view's scale error beyond d is common: a
+    # third of the benchmark's Gamma draws lie beyond 3 %).
+    depth_tolerance_wide_factor: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -558,7 +562,8 @@ _BUDGETS = {
             "packed_attempts": 1000, "success_hold_s": 10.0},
     "perception": {"normal_max_nn": 1000},
     "candidates": {"num_samples": 100_000, "num_orientations": 64, "num_finger_placements": 64,
-                   "min_samples_per_object": 100_000, "depth_tolerance_top_k": 1000},
+                   "min_samples_per_object": 100_000, "depth_tolerance_top_k": 1000,
+                   "depth_tolerance_wide_factor": 10.0},
     "descriptors": {"image_size": 128, "shadow_resolution": 32},   # images (C,S,S) per candidate, res^3 cells
     "scoring": {"batch_size": 4096, "cpu_threads": 256},
     "segmentation": {"input_width": 2048, "input_height": 2048, "max_detections": 256,

@@ -44,11 +44,18 @@ class GraspSelector:
         fraction = self.candidates.depth_tolerance if fraction is None else fraction
         tolerant, backoff = tolerant_among_best(scored, objects, collider, viewpoint, self.gripper, self.candidates,
                                                 fraction, threads=self.threads)
+        wide = np.zeros(len(scored), bool)
+        factor = self.candidates.depth_tolerance_wide_factor
+        if factor > 1.0:
+            wide, wide_backoff = tolerant_among_best(scored, objects, collider, viewpoint, self.gripper,
+                                                     self.candidates, factor * fraction, threads=self.threads)
+            tolerant |= wide
+            backoff = np.where(wide, wide_backoff, backoff)
         clear, clear_backoff = clear_of_table(scored, objects, collider.table_plane, viewpoint, self.gripper,
                                               self.candidates, fraction)
         backoff = np.where(tolerant, backoff, np.where(clear, clear_backoff, 0.0))
         if np.any(backoff > 0):
             scored = GraspSet(backed_off(scored.poses, backoff), scored.widths, scored.scores, scored.instance_ids,
                               scored.frame)
-        best, tier = select_best_per_target(scored, prefer=np.where(tolerant, 2, clear.astype(np.int64)))
-        return best, tier == 2
+        best, tier = select_best_per_target(scored, prefer=np.where(wide, 3, np.where(tolerant, 2, clear.astype(np.int64))))
+        return best, tier >= 2
