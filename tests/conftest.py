@@ -32,14 +32,13 @@ def shared_file(shared):
         return path
     return get
 
-if os.environ.get("EXP_ONE_THREAD"):
-    import torch
-    import mrgpd.torch_utils as _tu
-    from contextlib import contextmanager
-    _orig = _tu.torch_threads
-    @contextmanager
-    def _one(threads):
-        with _orig(1):
-            yield
-    _tu.torch_threads = _one
-    torch.set_num_threads(1)
+
+@pytest.fixture(scope="session", autouse=True)
+def private_onnx_cache(tmp_path_factory):
+    """Every test derives its ONNX files into a cache of its session's own, never the user's:
+    the small networks tests train would pile up there, and no test may pass on a file an earlier
+    run left. Processes the tests start inherit it through the environment."""
+    root = tmp_path_factory.mktemp("mrgpd_cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MRGPD_CACHE", str(root))
+        yield root

@@ -38,19 +38,20 @@ class GraspSelector:
         """(best grasp per target, best first; (T,) bool: depth-tolerant) from scored candidates.
         `viewpoint`: where range errors run along (None: no depth-tolerance check); `fraction`:
         the range scale error checked either way (default candidates.depth_tolerance). Each target's
-        grasp is its best tolerant one, else its best one whose hand clears the table at every
-        scale checked, else its best; given at the pose that passed (backed off along its approach
-        where it had to be)."""
+        grasp is its best one tolerant at candidates.depth_tolerance_wide_factor times that (when
+        the factor is over 1), else its best tolerant one, else its best one whose hand clears the
+        table at every scale checked, else its best; given at the pose that passed (backed off
+        along its approach where it had to be)."""
         fraction = self.candidates.depth_tolerance if fraction is None else fraction
-        tolerant, backoff = tolerant_among_best(scored, objects, collider, viewpoint, self.gripper, self.candidates,
-                                                fraction, threads=self.threads)
-        wide = np.zeros(len(scored), bool)
         factor = self.candidates.depth_tolerance_wide_factor
-        if factor > 1.0:
-            wide, wide_backoff = tolerant_among_best(scored, objects, collider, viewpoint, self.gripper,
-                                                     self.candidates, factor * fraction, threads=self.threads)
-            tolerant |= wide
-            backoff = np.where(wide, wide_backoff, backoff)
+        wide, backoff = np.zeros(len(scored), bool), np.zeros(len(scored))
+        if factor > 1.0:   # the wide check first; the plain one only for targets it left without a grasp
+            wide, backoff = tolerant_among_best(scored, objects, collider, viewpoint, self.gripper,
+                                                self.candidates, factor * fraction, threads=self.threads)
+        rest = np.flatnonzero(~np.isin(scored.instance_ids, scored.instance_ids[wide]))
+        tolerant = wide.copy()
+        tolerant[rest], backoff[rest] = tolerant_among_best(scored[rest], objects, collider, viewpoint, self.gripper,
+                                                            self.candidates, fraction, threads=self.threads)
         clear, clear_backoff = clear_of_table(scored, objects, collider.table_plane, viewpoint, self.gripper,
                                               self.candidates, fraction)
         backoff = np.where(tolerant, backoff, np.where(clear, clear_backoff, 0.0))
