@@ -10,8 +10,8 @@ had several (`sim-trials --seeds`), and the
 success of the attempts binned by `depth_noise_scale`, the simulated camera's whole-image
 depth factor for the view planned on (the planner never sees it), the success of the chosen
 grasps that passed the depth-tolerance check and of those that did not, how many grasps went
-to unexplained clusters (label "object"), and the objects left when a round ended on
-"nothing found".
+to unexplained clusters (label "object"), the success and failure causes by the target's true
+class, and the objects left when a round ended on "nothing found".
 """
 from __future__ import annotations
 
@@ -77,6 +77,17 @@ def report(path: Path) -> list[str]:
         parts.append(f"aimed at unexplained clusters {len(unexplained)}, "
                      f"success {sum(a['success'] for a in unexplained)}")
         lines.append("  chosen grasps: " + "; ".join(parts))
+    by_class = collections.defaultdict(list)
+    for a in tried:
+        by_class[a["label"]].append(a)
+    if tried:
+        cells = []
+        for label in sorted(by_class):
+            group = by_class[label]
+            fails = collections.Counter(a["reason"] for a in group if not a["success"])
+            why = f" [{', '.join(f'{r} {n}' for r, n in fails.most_common())}]" if fails else ""
+            cells.append(f"{label} {sum(a['success'] for a in group)}/{len(group)}{why}")
+        lines.append("  success by the target's true class: " + "; ".join(cells))
     left = collections.Counter(label for a in attempts if a["reason"] == "no_grasp"
                                for label in a.get("labels_left", []))
     if left:

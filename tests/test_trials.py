@@ -93,6 +93,12 @@ def check_the_records_and_the_report(doc, records, path):
     done = run_script("trials_report.py", path)
     assert done.returncode == 0 and "success by depth-noise scale" in done.stdout, done.stderr
     assert "attempts/min per worker" in done.stdout
+    tried = [r for r in records if r["reason"] != "no_grasp"]
+    if tried:   # each tried target's true class, with its successes over its attempts
+        line = next(x for x in done.stdout.splitlines() if "success by the target's true class" in x)
+        label = tried[0]["label"]
+        ok = sum(r["success"] for r in tried if r["label"] == label)
+        assert f"{label} {ok}/{sum(r['label'] == label for r in tried)}" in line
 
 
 @pytest.mark.slow
