@@ -194,3 +194,23 @@ def test_the_table_fallback_backs_a_hand_off_only_while_it_still_holds_its_targe
     clear, backoff = clear_of_table(grasps, objects, TABLE, CAMERA, GRIPPER, greedy, 0.03)
     assert not clear[0] and backoff[0] == 0.0
     assert clear_of_table(grasps, objects, None, CAMERA, GRIPPER, cfg, 0.03)[0].all()   # no table: nothing to clear
+
+
+def test_a_grasp_tolerant_at_the_wide_factor_comes_before_a_better_scored_one_tolerant_at_d():
+    """The thin box's two grasps at d = 1.5 %: both tolerant, so the better-scored one (closing
+    across the 3 cm side) is chosen. With candidates.depth_tolerance_wide_factor = 2 the check at
+    3 % comes first, which only the other passes: it is chosen, still flagged tolerant."""
+    from mrgpd.config import ScreeningConfig
+    from mrgpd.screening import GraspSelector
+    points = thin_box()
+    collider = SceneCollider(points, TABLE)
+    objects = [ObjectCloud(1, "box", points, None, np.full(len(points), -1))]
+    grasps = two_grasps()
+    cfg = CandidatesConfig()
+    np.testing.assert_array_equal(depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg, 0.015)[0],
+                                  [True, True])
+    plain, flags = GraspSelector(ScreeningConfig(), cfg, GRIPPER).select(grasps, objects, collider, CAMERA, 0.015)
+    assert plain.scores.tolist() == [0.9] and flags.tolist() == [True]
+    wide_cfg = dataclasses.replace(cfg, depth_tolerance_wide_factor=2.0)
+    wide, flags = GraspSelector(ScreeningConfig(), wide_cfg, GRIPPER).select(grasps, objects, collider, CAMERA, 0.015)
+    assert wide.scores.tolist() == [0.8] and flags.tolist() == [True]
