@@ -78,8 +78,8 @@ def report(path: Path) -> list[str]:
                      f"success {sum(a['success'] for a in unexplained)}")
         lines.append("  chosen grasps: " + "; ".join(parts))
     by_class = collections.defaultdict(list)
-    for a in tried:
-        by_class[a["label"]].append(a)
+    for a in tried:   # the object lifted, or else gone for (files before target_label: the lifted one's)
+        by_class[a.get("target_label", a["label"]) or "(none)"].append(a)
     if tried:
         cells = []
         for label in sorted(by_class):

@@ -96,9 +96,10 @@ def check_the_records_and_the_report(doc, records, path):
     tried = [r for r in records if r["reason"] != "no_grasp"]
     if tried:   # each tried target's true class, with its successes over its attempts
         line = next(x for x in done.stdout.splitlines() if "success by the target's true class" in x)
-        label = tried[0]["label"]
-        ok = sum(r["success"] for r in tried if r["label"] == label)
-        assert f"{label} {ok}/{sum(r['label'] == label for r in tried)}" in line
+        assert all(r["target_label"] == r["label"] for r in tried if r["success"])
+        label = tried[0]["target_label"]
+        ok = sum(r["success"] for r in tried if r["target_label"] == label)
+        assert f"{label} {ok}/{sum(r['target_label'] == label for r in tried)}" in line
 
 
 @pytest.mark.slow

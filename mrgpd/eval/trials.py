@@ -127,17 +127,19 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
                 break
             T_world_grasp, width = grasps.poses[0], float(grasps.widths[0])
             knocked_before = world.knocked_out
-            # The object at the closing region, before the move: asked only where some object is unfit.
-            aimed_at = world.object_at(T_world_grasp[:3, 3]) if unfit else 0
+            # The object at the closing region, before the move: what a grasp that held nothing went for.
+            aimed_at = world.object_at(T_world_grasp[:3, 3])
             aim_past = 0.0 if result.guarded_overshoot is None else float(result.guarded_overshoot[0])
             outcome = world.execute_grasp(T_world_grasp, width, aim_past)
             # The planner's instance ids are its own (a segmenter's numbering); `label` is
-            # the simulator's name of the object actually lifted, when one was, and
-            # `planned_label` the class the planner took its target for.
+            # the simulator's name of the object actually lifted, when one was, `target_label`
+            # that of the object lifted or else gone for, and `planned_label` the class the
+            # planner took its target for.
             held, target_id = int(outcome.instance_id), int(grasps.instance_ids[0])
             planned = result.labels
             rec.update(success=bool(outcome.success), reason=outcome.reason,
                        instance_id=target_id, label=labels.get(held, ""),
+                       target_label=labels.get(held or aimed_at, ""),
                        planned_label=planned.get(target_id, ""),
                        held_instance_id=held,
                        score=float(grasps.scores[0]), width=width,
