@@ -141,7 +141,7 @@ candidates:
   depth_tolerance: 0.03
   depth_tolerance_calibrated: 0.01
   depth_tolerance_top_k: 32
-  depth_tolerance_wide_factor: 0.0
+  depth_tolerance_wide: 0.06
 descriptors:
   image_size: 60
   channels: 15

@@ -239,10 +239,9 @@ class CandidatesConfig:
     # what the one-scale model leaves (the benchmark's correlated noise of 5 mm, 1 % at 0.6 m).
     depth_tolerance_calibrated: float = 0.01
     depth_tolerance_top_k: int = 32
-    # A second check at this multiple of the fraction in use (> 1; 0: off): grasps that pass it
-    # come before those that pass only the first (a view's scale error beyond d is common: a
-    # third of the benchmark's Gamma draws lie beyond 3 %).
-    depth_tolerance_wide_factor: float = 0.0
+    # Views no table calibrated: grasps tolerant at this wider fraction come before those tolerant
+    # only at depth_tolerance (a third of the benchmark's Gamma draws lie beyond 3 %); 0: off.
+    depth_tolerance_wide: float = 0.06
 
 
 @dataclass(frozen=True)
@@ -551,7 +550,7 @@ _POSITIVE = {
 }
 _FRACTIONS = {"gp_rate", "success_min_gap_frac", "table_min_fraction", "score_thresh", "mask_thresh", "nms_thresh",
               "min_exclusive_fraction", "iou_i", "iou_j", "depth_tolerance",
-              "depth_tolerance_calibrated", "low_res_scale", "unexplained_join_fraction"}
+              "depth_tolerance_calibrated", "low_res_scale", "unexplained_join_fraction", "depth_tolerance_wide"}
 # Upper budgets of the keys that size an allocation or a loop, checked before anything is
 # allocated (a --set typo of 10**9 orientations would ask for gigabytes). Generous: several times
 # the defaults and the published set-ups (GPD, VGN/GIGA, torchvision), never unbounded.
@@ -562,8 +561,7 @@ _BUDGETS = {
             "packed_attempts": 1000, "success_hold_s": 10.0},
     "perception": {"normal_max_nn": 1000},
     "candidates": {"num_samples": 100_000, "num_orientations": 64, "num_finger_placements": 64,
-                   "min_samples_per_object": 100_000, "depth_tolerance_top_k": 1000,
-                   "depth_tolerance_wide_factor": 10.0},
+                   "min_samples_per_object": 100_000, "depth_tolerance_top_k": 1000},
     "descriptors": {"image_size": 128, "shadow_resolution": 32},   # images (C,S,S) per candidate, res^3 cells
     "scoring": {"batch_size": 4096, "cpu_threads": 256},
     "segmentation": {"input_width": 2048, "input_height": 2048, "max_detections": 256,

@@ -188,7 +188,8 @@ class GraspPipeline:
                        approach_viewpoint: np.ndarray | None, support: SupportPlane | None = None,
                        up: np.ndarray | None = None, workspace=None,
                        depth_tolerance: float | None = None,
-                       overshoot_fraction: float | None = None) -> tuple[GraspSet, np.ndarray, GraspSet, dict]:
+                       overshoot_fraction: float | None = None,
+                       wide_tolerance: float | None = None) -> tuple[GraspSet, np.ndarray, GraspSet, dict]:
         """Candidates on each object, screening (or nearest-object assignment), images and scores
         of the survivors, then the best per target, depth-tolerant ones first; each stage timed by
         `timer`. `camera_world` (3,) is where the view was taken from (occlusion channels);
@@ -197,7 +198,8 @@ class GraspPipeline:
         scene's support plane (None: found here, with `up`). Grasps centred outside the `workspace`
         box (world frame) are dropped. `depth_tolerance`: the range scale error the best are checked
         against (default candidates.depth_tolerance); `overshoot_fraction` the one their guarded
-        overshoot covers (default: depth_tolerance). Returns (best, its depth-tolerant flags, candidates,
+        overshoot covers (default: depth_tolerance); `wide_tolerance` the wider one checked first
+        (default candidates.depth_tolerance_wide). Returns (best, its depth-tolerant flags, candidates,
         {"table_plane", "num_samples", "support", "grasps_guarded_overshoot"})."""
         counts: dict = {}
         with timer("candidates"):
@@ -231,7 +233,7 @@ class GraspPipeline:
 
         with timer("screening"):
             best, best_tolerant = self.selector.select(cands, objects, geometry.collider, approach_viewpoint,
-                                                       depth_tolerance)
+                                                       depth_tolerance, wide_tolerance)
         fraction = self.cfg.candidates.depth_tolerance if depth_tolerance is None else depth_tolerance
         fraction = fraction if overshoot_fraction is None else overshoot_fraction
         found = {"table_plane": geometry.table_plane, "num_samples": counts.get("samples", 0),
@@ -295,7 +297,8 @@ class GraspPipeline:
             # No guarded overshoot after a calibration against the stated table: the depth then needs
             # no reach past the pose, and aiming 2 x 1 % past it emptied GIGA's closes on thin upright
             # objects (packed with the table, seed 3, 13 rounds: 55/62 with it, 62/62 without).
-            0.0 if depth_scale.applied else None)
+            0.0 if depth_scale.applied else None,
+            0.0 if depth_scale.applied else None)   # the wide check only where no table calibrated the view
         if target is not None and not isinstance(target, str):
             order = _order_by_targets(best, tolerant, objects, list(target))
             best, tolerant = best[order], tolerant[order]

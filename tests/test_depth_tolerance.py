@@ -98,7 +98,8 @@ def test_a_hand_pushed_onto_the_object_is_backed_off_until_a_nearer_scene_spares
     # The selector gives the backed-off pose.
     from mrgpd.screening import GraspSelector
     from mrgpd.config import ScreeningConfig
-    best, flags = GraspSelector(ScreeningConfig(), cfg, GRIPPER).select(grasps, objects, collider, CAMERA, 0.03)
+    best, flags = GraspSelector(ScreeningConfig(), cfg, GRIPPER).select(grasps, objects, collider, CAMERA, 0.03,
+                                                                        wide_fraction=0.0)
     assert flags[0]
     np.testing.assert_allclose(best.poses[0, :3, 3], grasps.poses[0, :3, 3] - backoff[0] * grasps.poses[0, :3, 2])
 
@@ -198,8 +199,8 @@ def test_the_table_fallback_backs_a_hand_off_only_while_it_still_holds_its_targe
 
 def test_a_grasp_tolerant_at_the_wide_factor_comes_before_a_better_scored_one_tolerant_at_d():
     """The thin box's two grasps at d = 1.5 %: both tolerant, so the better-scored one (closing
-    across the 3 cm side) is chosen. With candidates.depth_tolerance_wide_factor = 2 the check at
-    3 % comes first, which only the other passes: it is chosen, still flagged tolerant."""
+    across the 3 cm side) is chosen. With a wide fraction of 3 % checked first, which only the
+    other passes, it is chosen, still flagged tolerant."""
     from mrgpd.config import ScreeningConfig
     from mrgpd.screening import GraspSelector
     points = thin_box()
@@ -209,8 +210,10 @@ def test_a_grasp_tolerant_at_the_wide_factor_comes_before_a_better_scored_one_to
     cfg = CandidatesConfig()
     np.testing.assert_array_equal(depth_tolerant(grasps, objects, collider, CAMERA, GRIPPER, cfg, 0.015)[0],
                                   [True, True])
-    plain, flags = GraspSelector(ScreeningConfig(), cfg, GRIPPER).select(grasps, objects, collider, CAMERA, 0.015)
+    selector = GraspSelector(ScreeningConfig(), cfg, GRIPPER)
+    plain, flags = selector.select(grasps, objects, collider, CAMERA, 0.015, wide_fraction=0.0)
     assert plain.scores.tolist() == [0.9] and flags.tolist() == [True]
-    wide_cfg = dataclasses.replace(cfg, depth_tolerance_wide_factor=2.0)
-    wide, flags = GraspSelector(ScreeningConfig(), wide_cfg, GRIPPER).select(grasps, objects, collider, CAMERA, 0.015)
+    wide, flags = selector.select(grasps, objects, collider, CAMERA, 0.015, wide_fraction=0.03)
     assert wide.scores.tolist() == [0.8] and flags.tolist() == [True]
+    # The default wide fraction, candidates.depth_tolerance_wide (6 %), it passes too.
+    assert selector.select(grasps, objects, collider, CAMERA, 0.015)[0].scores.tolist() == [0.8]

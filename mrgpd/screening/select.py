@@ -34,20 +34,22 @@ class GraspSelector:
         return assign_nearest_object(grasps, objects)  # the ablation, and clouds without masks
 
     def select(self, scored: GraspSet, objects: list[ObjectCloud], collider: SceneCollider,
-               viewpoint: np.ndarray | None, fraction: float | None = None) -> tuple[GraspSet, np.ndarray]:
+               viewpoint: np.ndarray | None, fraction: float | None = None,
+               wide_fraction: float | None = None) -> tuple[GraspSet, np.ndarray]:
         """(best grasp per target, best first; (T,) bool: depth-tolerant) from scored candidates.
         `viewpoint`: where range errors run along (None: no depth-tolerance check); `fraction`:
-        the range scale error checked either way (default candidates.depth_tolerance). Each target's
-        grasp is its best one tolerant at candidates.depth_tolerance_wide_factor times that (when
-        the factor is over 1), else its best tolerant one, else its best one whose hand clears the
-        table at every scale checked, else its best; given at the pose that passed (backed off
-        along its approach where it had to be)."""
+        the range scale error checked either way (default candidates.depth_tolerance);
+        `wide_fraction` a wider one checked first where it is larger (default
+        candidates.depth_tolerance_wide; the pipeline gives 0 for a calibrated view). Each
+        target's grasp is its best one tolerant at the wide fraction, else its best tolerant one,
+        else its best one whose hand clears the table at every scale checked, else its best; given
+        at the pose that passed (backed off along its approach where it had to be)."""
         fraction = self.candidates.depth_tolerance if fraction is None else fraction
-        factor = self.candidates.depth_tolerance_wide_factor
+        wide_fraction = self.candidates.depth_tolerance_wide if wide_fraction is None else wide_fraction
         wide, backoff = np.zeros(len(scored), bool), np.zeros(len(scored))
-        if factor > 1.0:   # the wide check first; the plain one only for targets it left without a grasp
+        if wide_fraction > fraction:   # the wide check first; the plain one for targets it left without a grasp
             wide, backoff = tolerant_among_best(scored, objects, collider, viewpoint, self.gripper,
-                                                self.candidates, factor * fraction, threads=self.threads)
+                                                self.candidates, wide_fraction, threads=self.threads)
         rest = np.flatnonzero(~np.isin(scored.instance_ids, scored.instance_ids[wide]))
         tolerant = wide.copy()
         tolerant[rest], backoff[rest] = tolerant_among_best(scored[rest], objects, collider, viewpoint, self.gripper,
