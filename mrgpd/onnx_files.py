@@ -33,7 +33,7 @@ from typing import Callable
 import onnxruntime as ort
 
 from .errors import InputError
-from .io import check_file, confined_path, read_bytes_limited
+from .io import atomic_write_text, check_file, confined_path, read_bytes_limited
 
 #: the custom metadata key of our ONNX files: a JSON object (network, version, settings, ...)
 METADATA_KEY = "mrgpd"
@@ -56,12 +56,53 @@ def file_sha256(path: str | Path) -> str:
     return hashlib.sha256(read_bytes_limited(path, MAX_ONNX_BYTES, "weights")).hexdigest()
 
 
+#: the cache's record of the weights files it has hashed (`weights_sha256`)
+DIGESTS_FILE = "weights-sha256.json"
+MAX_DIGESTS = 256
+
+
+def _stat_key(path: Path) -> str:
+    """What identifies a file's content without reading it: device, inode, size, and the
+    modification and status-change times in ns (any write moves the change time, which no
+    call can set back)."""
+    st = os.stat(path)
+    return f"{st.st_dev}:{st.st_ino}:{st.st_size}:{st.st_mtime_ns}:{st.st_ctime_ns}"
+
+
+def weights_sha256(path: str | Path) -> str:
+    """`file_sha256` of a weights file, remembered in the cache folder by the file's `_stat_key`:
+    a process that opens the same weights again skips reading and hashing them (88 MB for the
+    Mask R-CNN: 0.18 s of a detect's start). A rewritten file has another key and is hashed anew;
+    an unreadable or foreign record is ignored and rewritten."""
+    path = Path(path)
+    if not path.is_file():
+        return file_sha256(path)   # the bounded reader's one-line error: missing, a FIFO, a device
+    key, record = f"{path.resolve()}|{_stat_key(path)}", cache_dir() / DIGESTS_FILE
+    try:
+        known = json.loads(read_bytes_limited(record, 1 << 20, "digests")) if is_cached(record) else {}
+    except (InputError, ValueError):
+        known = {}
+    known = known if isinstance(known, dict) else {}
+    hit = known.get(key)
+    if isinstance(hit, str) and len(hit) == 64:
+        return hit
+    digest = file_sha256(path)
+    known = {k: v for k, v in known.items() if not k.startswith(f"{path.resolve()}|")}
+    known[key] = digest
+    try:
+        record.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(record, json.dumps(dict(list(known.items())[-MAX_DIGESTS:]), indent=0))
+    except (InputError, OSError):
+        pass   # a cache folder we cannot write: hash each time
+    return digest
+
+
 def derived_path(network: str, weights: str | Path, export_version: int, settings: dict) -> Path:
     """Where the ONNX file of `network` ('maskrcnn', 'scorer') derived from `weights` lives:
     cache_dir() / '<network>-<weights sha256, 16>-<digest of version and settings, 12>.onnx'."""
     digest = hashlib.sha256(json.dumps({"version": int(export_version), "settings": settings},
                                        sort_keys=True).encode()).hexdigest()
-    return cache_dir() / f"{network}-{file_sha256(weights)[:16]}-{digest[:12]}.onnx"
+    return cache_dir() / f"{network}-{weights_sha256(weights)[:16]}-{digest[:12]}.onnx"
 
 
 def is_cached(path: Path) -> bool:
@@ -197,5 +238,5 @@ def check_cpu_fp32(precision: str, device: str) -> None:
                          "or runtime.backend=torch)")
 
 
-__all__ = ["cache_dir", "file_sha256", "derived_path", "derived_file", "model_path", "open_session",
+__all__ = ["cache_dir", "file_sha256", "weights_sha256", "derived_path", "derived_file", "model_path", "open_session",
            "model_metadata", "check_cpu_fp32", "METADATA_KEY"]

@@ -309,3 +309,30 @@ def test_detect_by_default_runs_onnx_without_importing_torch(cache, shipped_onnx
     assert run.returncode == 0, run.stderr[-2000:]
     doc = json.loads((tmp_path / "d.json").read_text())
     assert len(doc["grasps"]) == 4
+
+
+def test_the_weights_digest_is_remembered_by_the_files_stat_and_a_rewrite_is_hashed_anew(tmp_path, monkeypatch):
+    monkeypatch.setenv("MRGPD_CACHE", str(tmp_path / "c"))
+    weights = tmp_path / "w.pt"
+    weights.write_bytes(b"first weights")
+    assert onnx_files.weights_sha256(weights) == onnx_files.file_sha256(weights)
+    record = onnx_files.cache_dir() / onnx_files.DIGESTS_FILE
+    assert record.is_file()
+    calls = []
+    real = onnx_files.file_sha256
+    monkeypatch.setattr(onnx_files, "file_sha256", lambda p: calls.append(p) or real(p))
+    assert onnx_files.weights_sha256(weights) == real(weights) and calls == []   # remembered
+    weights.write_bytes(b"other weights")           # same path, new content: a new stat key
+    assert onnx_files.weights_sha256(weights) == real(weights) and len(calls) == 1
+    assert len(__import__("json").loads(record.read_text())) == 1   # the old entry replaced
+    # A foreign record is ignored and rewritten; a link in its place is never followed or replaced.
+    record.write_text("[1, 2]")
+    assert onnx_files.weights_sha256(weights) == real(weights)
+    elsewhere = tmp_path / "elsewhere.json"
+    elsewhere.write_text("{}")
+    record.unlink()
+    record.symlink_to(elsewhere)
+    assert onnx_files.weights_sha256(weights) == real(weights)
+    assert record.is_symlink() and elsewhere.read_text() == "{}"
+    with pytest.raises(InputError, match="not found|no such"):
+        onnx_files.weights_sha256(tmp_path / "missing.pt")
