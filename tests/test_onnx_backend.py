@@ -202,7 +202,7 @@ def test_a_link_in_the_cache_is_never_followed(tmp_path, monkeypatch):
     monkeypatch.setenv("MRGPD_CACHE", str(tmp_path / "c"))
     weights = default_weights_path(15)
     target = onnx_files.derived_path("scorer", weights, SCORER_EXPORT_VERSION, {})
-    target.parent.mkdir(parents=True)
+    target.parent.mkdir(parents=True, exist_ok=True)   # the weights' digest record may have made it
     real = export_scorer(weights, tmp_path / "elsewhere.onnx")
     target.symlink_to(real)
     with pytest.raises(InputError, match="not a regular file"):
