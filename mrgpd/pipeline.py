@@ -187,20 +187,19 @@ class GraspPipeline:
                        timer: StageTimer, seed: int, camera_world: np.ndarray,
                        approach_viewpoint: np.ndarray | None, support: SupportPlane | None = None,
                        up: np.ndarray | None = None, workspace=None,
-                       depth_tolerance: float | None = None,
-                       overshoot_fraction: float | None = None,
-                       wide_tolerance: float | None = None) -> tuple[GraspSet, np.ndarray, GraspSet, dict]:
+                       calibrated: bool = False) -> tuple[GraspSet, np.ndarray, GraspSet, dict]:
         """Candidates on each object, screening (or nearest-object assignment), images and scores
         of the survivors, then the best per target, depth-tolerant ones first; each stage timed by
         `timer`. `camera_world` (3,) is where the view was taken from (occlusion channels);
         `approach_viewpoint` limits approach directions to a cone around the line of sight and is
         where range errors run along (None: any approach, no depth-tolerance check). `support`: the
         scene's support plane (None: found here, with `up`). Grasps centred outside the `workspace`
-        box (world frame) are dropped. `depth_tolerance`: the range scale error the best are checked
-        against (default candidates.depth_tolerance); `overshoot_fraction` the one their guarded
-        overshoot covers (default: depth_tolerance); `wide_tolerance` the wider one checked first
-        (default candidates.depth_tolerance_wide). Returns (best, its depth-tolerant flags, candidates,
-        {"table_plane", "num_samples", "support", "grasps_guarded_overshoot"})."""
+        box (world frame) are dropped. `calibrated`: the view's depth scale was measured against a
+        stated table, so the best are checked against candidates.depth_tolerance_calibrated alone
+        and get no guarded overshoot; else against candidates.depth_tolerance_wide, then
+        depth_tolerance, whose range error their overshoot covers. Returns (best, its
+        depth-tolerant flags, candidates, {"table_plane", "num_samples", "support",
+        "grasps_guarded_overshoot"})."""
         counts: dict = {}
         with timer("candidates"):
             geometry = self.sampler.scene_geometry(scene.points, seed, approach_viewpoint, support=support, up=up)
@@ -231,14 +230,17 @@ class GraspPipeline:
             del images
         cands = cands.with_scores(scores)
 
-        with timer("screening"):
+        c = self.cfg.candidates
+        fraction = c.depth_tolerance_calibrated if calibrated else c.depth_tolerance
+        with timer("screening"):   # the wide check only where no table calibrated the view
             best, best_tolerant = self.selector.select(cands, objects, geometry.collider, approach_viewpoint,
-                                                       depth_tolerance, wide_tolerance)
-        fraction = self.cfg.candidates.depth_tolerance if depth_tolerance is None else depth_tolerance
-        fraction = fraction if overshoot_fraction is None else overshoot_fraction
+                                                       fraction, 0.0 if calibrated else c.depth_tolerance_wide)
+        # No guarded overshoot after a calibration against the stated table: the depth then needs
+        # no reach past the pose, and aiming 2 x 1 % past it emptied GIGA's closes on thin upright
+        # objects (packed with the table, seed 3, 13 rounds: 55/62 with it, 62/62 without).
+        overshoot = guarded_overshoot(best.poses, approach_viewpoint, 0.0 if calibrated else fraction)
         found = {"table_plane": geometry.table_plane, "num_samples": counts.get("samples", 0),
-                 "support": geometry.support,
-                 "grasps_guarded_overshoot": guarded_overshoot(best.poses, approach_viewpoint, fraction)}
+                 "support": geometry.support, "grasps_guarded_overshoot": overshoot}
         return best, best_tolerant, cands.sorted_by_score(), found
 
     @_in_torch_threads
@@ -290,15 +292,9 @@ class GraspPipeline:
                                                  self.gripper.max_width)
             objects = _targets_filter(object_clouds(frame, masks, self.cfg.perception, scene), target)
             objects = restrict_targets(objects, workspace, exclude, frame.shape, self.cfg.perception.min_object_points)
-        c = self.cfg.candidates
         best, tolerant, cands, found = self._grasp_objects(
             scene, objects, masks, timer, seed, camera_world, camera_world, support, UP_WORLD, workspace,
-            c.depth_tolerance_calibrated if depth_scale.applied else c.depth_tolerance,
-            # No guarded overshoot after a calibration against the stated table: the depth then needs
-            # no reach past the pose, and aiming 2 x 1 % past it emptied GIGA's closes on thin upright
-            # objects (packed with the table, seed 3, 13 rounds: 55/62 with it, 62/62 without).
-            0.0 if depth_scale.applied else None,
-            0.0 if depth_scale.applied else None)   # the wide check only where no table calibrated the view
+            calibrated=depth_scale.applied)
         if target is not None and not isinstance(target, str):
             order = _order_by_targets(best, tolerant, objects, list(target))
             best, tolerant = best[order], tolerant[order]
