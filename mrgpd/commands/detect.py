@@ -102,7 +102,7 @@ def run(args, cfg) -> int:
         frame = None
     else:
         if args.input is not None:
-            frame = io.read_scene(path, cfg.runtime.max_image_pixels, io.object_set_folders(cfg.sim.object_set))
+            frame = io.read_configured_scene(path, cfg)
         else:
             frame = io.read_rgbd_files(args.color, args.depth, args.intrinsics, args.depth_scale,
                                        cfg.runtime.max_image_pixels)

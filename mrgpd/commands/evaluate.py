@@ -37,7 +37,7 @@ def _screen_scenes(scenes, cfg, segmentation_only: bool):
     counts = {"instance_masks": 0, "object_poses": 0}
     for path in scenes:
         try:
-            frame = io.read_scene(path, cfg.runtime.max_image_pixels, io.object_set_folders(cfg.sim.object_set))
+            frame = io.read_configured_scene(path, cfg)
             if not segmentation_only:
                 frame_in_world(frame)  # a frame without extrinsics and no trusted plane: skipped here
         except InputError as e:

@@ -367,7 +367,7 @@ def evaluate_scenes(scene_paths, cfg: Config, pipeline, vis_dir=None, progress=N
     grasps=False evaluates the segmentation alone (no grasp stage, no ground-truth meshes)."""
     tally = _Tally()
     for path in scene_paths:
-        frame = io.read_scene(path, cfg.runtime.max_image_pixels, io.object_set_folders(cfg.sim.object_set))
+        frame = io.read_configured_scene(path, cfg)
         if grasps:
             _grasp_scene(path, frame, cfg, pipeline, tally, vis_dir)
         else:

@@ -169,6 +169,12 @@ def build_frame(bgr: np.ndarray, depth_raw: np.ndarray, camera: dict, names: dic
                      world_from_support=world_from_support, table_height=table_height)
 
 
+def read_configured_scene(path: str | Path, cfg) -> RGBDFrame:
+    """`read_scene` as config `cfg` (a mrgpd.config.Config) allows it: images of at most
+    runtime.max_image_pixels, meshes in the folders of sim.object_set too."""
+    return read_scene(path, cfg.runtime.max_image_pixels, object_set_folders(cfg.sim.object_set))
+
+
 def read_scene(path: str | Path, max_pixels: int | None = None, object_sets=()) -> RGBDFrame:
     """Read a recorded scene folder (docs/FORMATS.md) into an `RGBDFrame`.
 

@@ -37,7 +37,7 @@ import torch
 
 from ..config import Config, with_values
 from ..errors import InputError
-from ..io import append_text, atomic_write_text, list_scenes, object_set_folders, read_scene
+from ..io import append_text, atomic_write_text, list_scenes, object_set_folders, read_configured_scene
 from ..progress import progress_bar
 from ..torch_utils import autocast, fp32_state, load_file, pick_device, save_atomic
 from . import GENERIC_CLASS
@@ -243,7 +243,7 @@ def validate(model, class_names: list[str], cfg: Config, scenes: list[Path]) -> 
     preds, gts = [], []
     t0 = time.perf_counter()
     for path in scenes:
-        frame = read_scene(path, cfg.runtime.max_image_pixels, object_set_folders(cfg.sim.object_set))
+        frame = read_configured_scene(path, cfg)
         preds.append(seg.segment(frame))
         gts.append(oracle.segment(frame))
     metrics = evaluate_segmentation(preds, gts, class_names)
