@@ -77,7 +77,8 @@ def weights_sha256(path: str | Path) -> str:
     path = Path(path)
     if not path.is_file():
         return file_sha256(path)   # the bounded reader's one-line error: missing, a FIFO, a device
-    key, record = f"{path.resolve()}|{_stat_key(path)}", cache_dir() / DIGESTS_FILE
+    prefix = f"{path.resolve()}|"
+    key, record = prefix + _stat_key(path), cache_dir() / DIGESTS_FILE
     try:
         known = json.loads(read_bytes_limited(record, 1 << 20, "digests")) if is_cached(record) else {}
     except (InputError, ValueError):
@@ -87,7 +88,7 @@ def weights_sha256(path: str | Path) -> str:
     if isinstance(hit, str) and len(hit) == 64:
         return hit
     digest = file_sha256(path)
-    known = {k: v for k, v in known.items() if not k.startswith(f"{path.resolve()}|")}
+    known = {k: v for k, v in known.items() if not k.startswith(prefix)}
     known[key] = digest
     try:
         record.parent.mkdir(parents=True, exist_ok=True)

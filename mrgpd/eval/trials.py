@@ -136,10 +136,11 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
             # that of the object lifted or else gone for, and `planned_label` the class the
             # planner took its target for.
             held, target_id = int(outcome.instance_id), int(grasps.instance_ids[0])
+            went_for = held or aimed_at
             planned = result.labels
             rec.update(success=bool(outcome.success), reason=outcome.reason,
                        instance_id=target_id, label=labels.get(held, ""),
-                       target_label=labels.get(held or aimed_at, ""),
+                       target_label=labels.get(went_for, ""),
                        planned_label=planned.get(target_id, ""),
                        held_instance_id=held,
                        score=float(grasps.scores[0]), width=width,
@@ -151,7 +152,7 @@ def run_round(cfg: Config, spec: TrialSpec, seed: int, plan: PlanFn, round_index
                        aim_past_m=aim_past if world.cfg.sim.use_guarded_overshoot else 0.0,
                        camera_position=np.asarray(frame.T_world_camera)[:3, 3].tolist(),
                        knocked_out=world.knocked_out - knocked_before,
-                       target_fits_hand=(held or aimed_at) not in unfit,
+                       target_fits_hand=went_for not in unfit,
                        attempt_time_s=time.perf_counter() - t_attempt)  # render, plan and execute
             attempts.append(rec)
             failures = 0 if outcome.success else failures + 1
