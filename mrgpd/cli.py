@@ -63,20 +63,37 @@ def _quiet_openmp() -> None:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+#: what the optional `train` extra installs (pyproject.toml): only training and the torch backend need it
+TRAINING_STACK = ("torch", "torchvision")
+
+
+def _needs_training_stack(e: ModuleNotFoundError) -> bool:
+    return (e.name or "").split(".")[0] in TRAINING_STACK
+
+
 def main(argv: list[str] | None = None) -> int:
     _quiet_openmp()
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser(_named_command(argv))
-    args = parser.parse_args(argv)
-    if not args.command:
-        parser.print_help()
-        return 2
-    module = _load(args._module)
+    command = _named_command(argv) or "?"
     try:
+        parser = build_parser(_named_command(argv))
+        args = parser.parse_args(argv)
+        if not args.command:
+            parser.print_help()
+            return 2
+        module = _load(args._module)
         cfg = load_config(args.config, args.overrides)
         return int(module.run(args, cfg) or 0)
     except InputError as e:
-        print(f"mrgpd {args.command}: error: {e}", file=sys.stderr)
+        print(f"mrgpd {command}: error: {e}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as e:
+        if not _needs_training_stack(e):
+            raise
+        # Inference runs on ONNX Runtime without torch; training, the torch backend and the
+        # exports need it (the `train` extra).
+        print(f"mrgpd {command}: error: this needs {e.name.split('.')[0]}, which is not installed "
+              f"(pip install 'mrgpd[train]', or runtime.backend=onnx for inference)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

@@ -2,11 +2,13 @@
 
 One format is shipped, the other derived. The package carries each network once, as the fp16
 torch weights file in mrgpd/weights/ that training writes and the torch backend reads; the fp32
-ONNX file that ONNX Runtime runs is made from it with torch, once, on first use, and kept in a
-cache folder. Shipping the ONNX files too would grow the repository by a second copy of every
-network, twice the size (fp32: 177 MB for the Mask R-CNN), rewritten with every retraining and
-free to drift from the .pt it was made from; derived, it cannot. Running needs no torch; deriving
-does, once per weights file (a machine without torch is given the cache folder, or the files).
+ONNX file that ONNX Runtime runs is made from it once, on first use, and kept in a cache folder.
+Shipping the ONNX files too would grow the repository by a second copy of every network, twice
+the size (fp32: 177 MB for the Mask R-CNN), rewritten with every retraining and free to drift
+from the .pt it was made from; derived, it cannot. Neither running nor deriving needs torch:
+the weights are read with numpy (mrgpd.pt_files) and put into the shipped graph template of
+their network (mrgpd.onnx_templates, 0.5 MB); torch is needed only for weights of a structure
+no template was cut for yet (a user's own classes), once.
 
 The cache folder is `$MRGPD_CACHE`, else `$XDG_CACHE_HOME/mrgpd`, else `~/.cache/mrgpd`; the
 files lie in its `onnx/` folder, named by the network, the sha256 of the weights file and a
@@ -33,7 +35,9 @@ from typing import Callable
 import onnxruntime as ort
 
 from .errors import InputError
-from .io import atomic_write_text, check_file, confined_path, read_bytes_limited
+from .io import atomic_write_bytes, atomic_write_text, check_file, confined_path, read_bytes_limited
+from .onnx_templates import fill_template, save_template, shipped_template, template_key, template_name
+from .pt_files import float32_state, read_pt
 
 #: the custom metadata key of our ONNX files: a JSON object (network, version, settings, ...)
 METADATA_KEY = "mrgpd"
@@ -119,17 +123,32 @@ def is_cached(path: Path) -> bool:
 
 
 def derived_file(network: str, weights: str | Path, export_version: int, settings: dict,
-                 export: Callable[[Path], object]) -> Path:
-    """The cached ONNX file of `network` for `weights` (derived_path), made first by
-    `export(path)` (which writes it atomically) when it is not there yet."""
+                 structure_of: Callable[[dict], dict], cut_template: Callable[[], object]) -> Path:
+    """The cached ONNX file of `network` for `weights` (derived_path), made first where it is not
+    there yet: the weights file is read with numpy (mrgpd.pt_files), `structure_of(its dict)` says
+    what the graph depends on (an InputError for a file not of this network), and the template
+    of that structure (mrgpd.onnx_templates: shipped, else one cut into the cache's templates/
+    folder before) is filled with its tensors. Only where there is no such template is torch
+    needed: `cut_template()` exports and cuts one, kept in the cache for the next weights."""
     path = derived_path(network, weights, export_version, settings)
-    if not is_cached(path):
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            problem = f"{path.parent}: cannot make the ONNX cache folder ({e.strerror}; set MRGPD_CACHE)"
-            raise InputError(problem) from None
-        export(path)
+    if is_cached(path):
+        return path
+    try:
+        (path.parent / "templates").mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"{path.parent}: cannot make the ONNX cache folder ({e.strerror}; set MRGPD_CACHE)") from None
+    blob = read_pt(weights, f"{network} weights")
+    structure = structure_of(blob)
+    state = blob.get("state_dict")
+    if not isinstance(state, dict):
+        raise InputError(f"{weights}: not an mrgpd {network} weights file (no state_dict)")
+    key = template_key(network, export_version, settings, structure)
+    template = shipped_template(network, key)
+    if template is None:
+        template = path.parent / "templates" / template_name(network, key)
+        if not is_cached(template):
+            save_template(cut_template(), template)
+    atomic_write_bytes(path, fill_template(template, float32_state(state), str(weights)))
     return path
 
 

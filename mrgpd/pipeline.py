@@ -122,7 +122,7 @@ def _in_torch_threads(method):
     """`method` run with torch's threads at self.cfg.runtime.threads, put back after."""
     @functools.wraps(method)
     def run_in_threads(self, *args, **kwargs):
-        if "torch" not in sys.modules:  # no network stage was built (each loads torch when it is): none to thread
+        if sys.modules.get("torch") is None:  # no torch stage was built (each loads torch when it is): none to thread
             return method(self, *args, **kwargs)
         from .torch_utils import torch_threads  # lazy: it imports torch, which a network stage has loaded by now
 

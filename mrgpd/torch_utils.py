@@ -9,6 +9,7 @@ import torch
 
 from .errors import InputError
 from .io import atomic_write_bytes, read_bytes_limited
+from .pt_files import MAX_TORCH_FILE_BYTES
 
 
 def pick_device(device: str) -> torch.device:
@@ -75,6 +76,30 @@ def fp32_state(state_dict: dict) -> dict:
     return {k: (v.float() if v.is_floating_point() else v) for k, v in state_dict.items()}
 
 
+def distinct_state(state_dict: dict, seed: int = 0, relative: float = 1e-3) -> dict:
+    """A float32 copy of a state dict with each floating value scaled by 1 + `relative` * N(0,1)
+    noise and each zero replaced by `relative` * N(0,1) (seeded): no two tensors share their
+    values any more (a fresh network's norms are all ones, its biases all zeros), while every
+    non-zero value keeps its sign, so variances stay positive. What ONNX templates are cut from
+    (mrgpd.onnx_templates.make_template), so that each initializer names one tensor."""
+    g = torch.Generator().manual_seed(int(seed))
+    out = {}
+    for k, v in state_dict.items():
+        v = v.detach().cpu()
+        if v.is_floating_point():
+            v = v.float()
+            v = torch.where(v == 0, relative * torch.randn(v.shape, generator=g),
+                            v * (1.0 + relative * torch.randn(v.shape, generator=g)))
+        out[k] = v
+    return out
+
+
+def numpy_state(state_dict: dict) -> dict:
+    """A state dict's tensors as numpy arrays (floating ones in float32), as mrgpd.pt_files reads them."""
+    return {k: (v.detach().cpu().float().numpy() if v.is_floating_point() else v.detach().cpu().numpy())
+            for k, v in state_dict.items()}
+
+
 def save_atomic(obj, path: str | Path) -> Path:
     """torch.save into memory, then `mrgpd.io.atomic_write_bytes`: a crash never leaves half a
     file, and a symbolic link, device or FIFO at `path` is refused, not written through."""
@@ -84,10 +109,6 @@ def save_atomic(obj, path: str | Path) -> Path:
     torch.save(obj, buf)
     atomic_write_bytes(path, buf.getvalue())
     return path
-
-
-# A checkpoint of the Mask R-CNN with its optimizer state is about 0.5 GB.
-MAX_TORCH_FILE_BYTES = 4 * 1024 ** 3
 
 
 def load_file(path: str | Path, fmt: str | tuple[str, ...], what: str, hint: str) -> dict:

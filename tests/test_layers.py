@@ -13,8 +13,8 @@ LAYERS = [
     ["pipeline", "results"],
     ["segmentation", "candidates", "descriptors", "scoring", "screening", "sim", "perception", "vis", "vis3d",
      "support_plane", "depth_scale"],
-    ["types", "geometry", "config", "io", "gripper", "errors", "parallel", "torch_utils", "onnx_files", "formats",
-     "progress", "colours"],
+    ["types", "geometry", "config", "io", "gripper", "errors", "parallel", "torch_utils", "onnx_files", "onnx_templates",
+     "pt_files", "formats", "progress", "colours"],
 ]
 RANK = {name: i for i, layer in enumerate(LAYERS) for name in layer}
 

@@ -36,9 +36,11 @@ def add_arguments(parser) -> None:
 
 def _one(job):
     cfg, seed, index, per_class, max_cands, execute, samples = job
-    import torch
-
-    torch.set_num_threads(1)
+    try:  # one thread per worker where torch is installed (the torch backend); none is needed
+        import torch
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
     from ..graspdata import scene_samples  # lazy: it loads PyBullet and the stages, which the parser does not need
 
     return scene_samples(cfg, seed, index, per_class, max_cands, execute, samples)

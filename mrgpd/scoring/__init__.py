@@ -18,6 +18,8 @@ from .heuristic import AntipodalHeuristicScorer
 
 #: the shipped scorer weights (here, not in cnn.py: the ONNX Runtime backend needs the path without torch)
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+#: the 'format' field of our scorer weights files (torch-free here too)
+WEIGHTS_FORMAT = "mrgpd-scorer-1"
 
 
 def default_weights_path(channels: int) -> Path:

@@ -24,9 +24,8 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 from ..errors import InputError
 from ..parallel import map_in_threads
 from ..torch_utils import autocast, fp16_state, fp32_state, load_file, pick_device, resolve_precision, save_atomic
-from . import WEIGHTS_DIR, default_weights_path  # noqa: F401  (defined torch-free there; imported from here too)
+from . import WEIGHTS_DIR, WEIGHTS_FORMAT, default_weights_path  # noqa: F401  (torch-free there; from here too)
 
-WEIGHTS_FORMAT = "mrgpd-scorer-1"
 
 
 class LeNetScorerNet(nn.Module):

@@ -17,6 +17,8 @@ from torch import nn
 
 from ..io import atomic_write_bytes
 from ..onnx_files import METADATA_KEY
+from ..onnx_templates import make_template
+from ..torch_utils import distinct_state, numpy_state
 from .cnn import fused_for_inference, load_net
 from .cnn_onnx import EXPORT_VERSION, NETWORK
 
@@ -34,10 +36,9 @@ class ProbabilityGraph(nn.Module):
         return torch.sigmoid(self.net(images))
 
 
-def export_onnx(weights_path: str | Path, out_path: str | Path) -> Path:
-    """Write the fp32 ONNX file of the scorer weights file `weights_path` to `out_path`
-    (atomically), with our metadata (channels, image size). Returns `out_path`."""
-    net, _ = load_net(weights_path)
+def export_model(net: nn.Module) -> onnx.ModelProto:
+    """The fp32 ONNX model of a scorer network (cnn.LeNetScorerNet, eval mode), BatchNorm folded,
+    with our metadata (channels, image size)."""
     fused = fused_for_inference(net).to(memory_format=torch.contiguous_format).eval()
     graph = ProbabilityGraph(fused).eval()
     example = torch.zeros(2, net.channels, net.image_size, net.image_size)
@@ -51,9 +52,24 @@ def export_onnx(weights_path: str | Path, out_path: str | Path) -> Path:
     meta = {"network": NETWORK, "version": EXPORT_VERSION, "channels": int(net.channels),
             "image_size": int(net.image_size), "torch": torch.__version__}
     onnx.helper.set_model_props(proto, {METADATA_KEY: json.dumps(meta)})
+    return proto
+
+
+def export_onnx(weights_path: str | Path, out_path: str | Path) -> Path:
+    """Write the fp32 ONNX file of the scorer weights file `weights_path` to `out_path`
+    (atomically), as `export_model` makes it. Returns `out_path`."""
+    net, _ = load_net(weights_path)
     out = Path(out_path)
-    atomic_write_bytes(out, proto.SerializeToString())
+    atomic_write_bytes(out, export_model(net).SerializeToString())
     return out
 
 
-__all__ = ["export_onnx", "ProbabilityGraph", "OPSET"]
+def cut_template(weights_path: str | Path) -> onnx.ModelProto:
+    """The ONNX template (mrgpd.onnx_templates) of the weights file's structure: the model exported
+    from its weights made distinct (torch_utils.distinct_state), cut to the graph and its weight map."""
+    net, _ = load_net(weights_path)
+    net.load_state_dict(distinct_state(net.state_dict()))
+    return make_template(export_model(net.eval()), numpy_state(net.state_dict()))
+
+
+__all__ = ["export_onnx", "export_model", "cut_template", "ProbabilityGraph", "OPSET"]

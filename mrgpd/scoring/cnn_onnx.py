@@ -14,24 +14,42 @@ import numpy as np
 from .. import onnx_files
 from ..errors import InputError
 from ..parallel import map_in_threads
+from . import WEIGHTS_FORMAT
 
 NETWORK = "scorer"
 #: the export's version, in every derived file's name: raise it whenever the exported graph changes
 EXPORT_VERSION = 1
 
 
-def derive_onnx(weights: str | Path) -> Path:
-    """The cached ONNX file of the scorer weights file `weights`, exported once (torch) where it
-    is not there yet."""
-    def export(path: Path) -> None:
-        try:  # lazy: torch, only to derive the file once (running it needs none)
-            from .cnn_export import export_onnx
-        except ImportError as e:
-            raise InputError(f"{weights}: its ONNX file is not in the cache yet ({path}) and deriving it needs "
-                             f"torch ({e}); install torch once, or set MRGPD_CACHE to a folder holding it") from None
-        export_onnx(weights, path)
+def weights_structure(blob: dict) -> dict:
+    """What the exported graph depends on in a scorer weights file's dict: its format,
+    architecture, channels and image size; an InputError for another file."""
+    sizes = ("channels", "image_size")
+    if blob.get("format") != WEIGHTS_FORMAT or not all(isinstance(blob.get(k), int) for k in sizes):
+        raise InputError(f"not an mrgpd scorer weights file (format is not {WEIGHTS_FORMAT})")
+    return {"format": WEIGHTS_FORMAT, "arch": str(blob.get("arch")), "channels": int(blob["channels"]),
+            "image_size": int(blob["image_size"])}
 
-    return onnx_files.derived_file(NETWORK, weights, EXPORT_VERSION, {}, export)
+
+def derive_onnx(weights: str | Path) -> Path:
+    """The cached ONNX file of the scorer weights file `weights`, made once where it is not there
+    yet (onnx_files.derived_file: from the template of its structure; torch only to cut a
+    template where none fits)."""
+    def cut():
+        try:  # lazy: torch, only for weights of a structure no template was cut for
+            from .cnn_export import cut_template
+        except ImportError as e:
+            raise InputError(f"{weights}: no ONNX template fits these weights (their channels or image size), and "
+                             f"cutting one needs torch ({e}): pip install 'mrgpd[train]' once") from None
+        return cut_template(weights)
+
+    def structure(blob: dict) -> dict:
+        try:
+            return weights_structure(blob)
+        except InputError as e:
+            raise InputError(f"{weights}: {e}") from None
+
+    return onnx_files.derived_file(NETWORK, weights, EXPORT_VERSION, {}, structure, cut)
 
 
 def float_images(images) -> np.ndarray:

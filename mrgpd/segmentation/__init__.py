@@ -25,6 +25,8 @@ SEGMENTER_KINDS = ("maskrcnn", "oracle", "geometric")
 GENERIC_CLASS = "object"
 #: the shipped Mask R-CNN weights (here, not in maskrcnn.py: the ONNX Runtime backend needs the path without torch)
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "maskrcnn_preact50.pt"
+#: the 'format' field of our Mask R-CNN weights files (torch-free here too, for the same reason)
+WEIGHTS_FORMAT = "mrgpd-maskrcnn-preact50-v1"
 
 
 @runtime_checkable

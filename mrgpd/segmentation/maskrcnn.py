@@ -27,12 +27,10 @@ from ..config import Config, SegmentationConfig
 from ..errors import InputError
 from ..torch_utils import autocast, fp16_state, fp32_state, load_file, pick_device, resolve_precision, save_atomic
 from ..types import InstanceMasks, RGBDFrame
-from . import GENERIC_CLASS, SHIPPED_WEIGHTS
+from . import GENERIC_CLASS, SHIPPED_WEIGHTS, WEIGHTS_FORMAT
 from .backbone import EXPANSION, PreActResNetFPN, norm_factory, stage_layout, standardize_convs
 from .detections import masks_from_detections
 from .inputs import channel_names, check_mode, encode_input, mean_std
-
-WEIGHTS_FORMAT = "mrgpd-maskrcnn-preact50-v1"
 
 # Architecture settings stored with the weights (everything that changes tensor shapes or what
 # the network computes). Weights files from before a key existed have the value in LEGACY_ARCH.

@@ -27,6 +27,8 @@ from torch import nn
 from ..config import SegmentationConfig
 from ..io import atomic_write_bytes
 from ..onnx_files import METADATA_KEY
+from ..onnx_templates import make_template
+from ..torch_utils import distinct_state, numpy_state
 from . import SHIPPED_WEIGHTS
 from .backbone import WSConv2d
 from .inputs import channel_names
@@ -104,17 +106,13 @@ def example_input(channels: int, height: int, width: int) -> torch.Tensor:
     return torch.from_numpy(np.clip(img, 0, 1).astype(np.float32))
 
 
-def export_onnx(weights_path: str | Path | None, out_path: str | Path, seg: SegmentationConfig | None = None) -> Path:
-    """Write the fp32 ONNX file of the Mask R-CNN weights file `weights_path` (None: the shipped
-    one) to `out_path` (atomically), with `seg`'s inference settings (default: the defaults)
-    traced in (maskrcnn_onnx.BAKED_KEYS) and our metadata: class names, input mode, depth
-    channels, settings. Returns `out_path`."""
-    seg = seg or SegmentationConfig()
-    path = Path(weights_path or SHIPPED_WEIGHTS)
-    payload = load_weights(path)
+def export_model(payload: dict, seg: SegmentationConfig, where: str) -> onnx.ModelProto:
+    """The fp32 ONNX model of a Mask R-CNN weights file's contents `payload` (maskrcnn.load_weights),
+    with `seg`'s inference settings traced in (maskrcnn_onnx.BAKED_KEYS) and our metadata: class
+    names, input mode, depth channels, settings. `where` names the weights in errors."""
     arch = full_arch(payload["arch"])
     model = maskrcnn_with_weights(len(payload["class_names"]) + 1, seg, payload["arch"], payload["state_dict"],
-                                  str(path)).eval()
+                                  where).eval()
     fold_weight_standardisation(model)
     graph = ExportGraph(model).eval()
     example = example_input(len(channel_names(arch["input"], arch["depth_normals"])), seg.input_height,
@@ -133,9 +131,28 @@ def export_onnx(weights_path: str | Path | None, out_path: str | Path, seg: Segm
             "input": arch["input"], "depth_normals": bool(arch["depth_normals"]),
             "depth_range": float(arch["depth_range"]), "settings": baked_settings(seg), "torch": torch.__version__}
     onnx.helper.set_model_props(proto, {METADATA_KEY: json.dumps(meta)})
+    return proto
+
+
+def export_onnx(weights_path: str | Path | None, out_path: str | Path, seg: SegmentationConfig | None = None) -> Path:
+    """Write the fp32 ONNX file of the Mask R-CNN weights file `weights_path` (None: the shipped
+    one) to `out_path` (atomically), as `export_model` makes it (default settings unless `seg`).
+    Returns `out_path`."""
+    path = Path(weights_path or SHIPPED_WEIGHTS)
+    proto = export_model(load_weights(path), seg or SegmentationConfig(), str(path))
     out = Path(out_path)
     atomic_write_bytes(out, proto.SerializeToString())
     return out
 
 
-__all__ = ["export_onnx", "fold_weight_standardisation", "PaddedMaskHead", "ExportGraph", "OPSET"]
+def cut_template(weights_path: str | Path, seg: SegmentationConfig) -> onnx.ModelProto:
+    """The ONNX template (mrgpd.onnx_templates) of the weights file's structure and `seg`'s baked
+    settings: the model exported from its weights made distinct (torch_utils.distinct_state),
+    cut to the graph and the map of its weights."""
+    payload = load_weights(weights_path)
+    payload["state_dict"] = distinct_state(payload["state_dict"])
+    return make_template(export_model(payload, seg, str(weights_path)), numpy_state(payload["state_dict"]))
+
+
+__all__ = ["export_onnx", "export_model", "cut_template", "fold_weight_standardisation", "PaddedMaskHead",
+           "ExportGraph", "OPSET"]

@@ -20,7 +20,7 @@ from .. import onnx_files
 from ..config import Config, SegmentationConfig
 from ..errors import InputError
 from ..types import InstanceMasks, RGBDFrame
-from . import GENERIC_CLASS, SHIPPED_WEIGHTS
+from . import GENERIC_CLASS, SHIPPED_WEIGHTS, WEIGHTS_FORMAT
 from .detections import masks_from_detections, paste_masks
 from .inputs import check_mode, encode_input_array
 
@@ -37,18 +37,35 @@ def baked_settings(seg: SegmentationConfig) -> dict:
     return {k: getattr(seg, k) for k in BAKED_KEYS}
 
 
+def weights_structure(blob: dict) -> dict:
+    """What the exported graph depends on in a Mask R-CNN weights file's dict (besides the baked
+    settings): its format, architecture and class names; an InputError for another file."""
+    if blob.get("format") != WEIGHTS_FORMAT or not isinstance(blob.get("class_names"), list) \
+            or not isinstance(blob.get("arch"), dict):
+        raise InputError(f"not an mrgpd Mask R-CNN weights file (format is not {WEIGHTS_FORMAT})")
+    return {"format": WEIGHTS_FORMAT, "arch": blob["arch"], "class_names": [str(c) for c in blob["class_names"]]}
+
+
 def derive_onnx(weights: str | Path, seg: SegmentationConfig) -> Path:
     """The cached ONNX file of the Mask R-CNN weights file `weights` for `seg`'s baked settings,
-    exported once (torch) where it is not there yet."""
-    def export(path: Path) -> None:
-        try:  # lazy: torch, only to derive the file once (running it needs none)
-            from .maskrcnn_export import export_onnx
+    made once where it is not there yet (onnx_files.derived_file: from the template of its
+    structure; torch only to cut a template where none fits)."""
+    def cut():
+        try:  # lazy: torch, only for weights of a structure no template was cut for
+            from .maskrcnn_export import cut_template
         except ImportError as e:
-            raise InputError(f"{weights}: its ONNX file is not in the cache yet ({path}) and deriving it needs "
-                             f"torch ({e}); install torch once, or set MRGPD_CACHE to a folder holding it") from None
-        export_onnx(weights, path, seg)
+            raise InputError(f"{weights}: no shipped ONNX template fits these weights and settings (other classes "
+                             f"or architecture, or segmentation.{{{','.join(BAKED_KEYS)}}} changed), and cutting "
+                             f"one needs torch ({e}): pip install 'mrgpd[train]' once") from None
+        return cut_template(weights, seg)
 
-    return onnx_files.derived_file(NETWORK, weights, EXPORT_VERSION, baked_settings(seg), export)
+    def structure(blob: dict) -> dict:
+        try:
+            return weights_structure(blob)
+        except InputError as e:
+            raise InputError(f"{weights}: {e}") from None
+
+    return onnx_files.derived_file(NETWORK, weights, EXPORT_VERSION, baked_settings(seg), structure, cut)
 
 
 class OnnxMaskRCNNSegmenter:
