@@ -35,6 +35,7 @@ from ..gripper import GripperGeometry
 from .local_frame import LocalFrames, ball_pairs_grouped
 
 _INF = np.float32(np.inf)
+_SLACK = 1e-6  # m: the depth cut-offs that skip points err this much towards visiting them
 
 
 @dataclass(frozen=True)
@@ -268,32 +269,40 @@ def _crop(frames: HandFrames, points, tree, radius, gripper, cfg) -> _HandPoints
         return None
     u = np.einsum("ij,ij->i", d, frames.normal[owner])
     v = np.einsum("ij,ij->i", d, frames.binormal[owner])
-    c, s = np.cos(frames.angles)[owner], np.sin(frames.angles)[owner]
-    z_all = -(u[:, None] * c + v[:, None] * s)  # (Lp,O)
-    y_all = v[:, None] * c - u[:, None] * s
-    # Angle-major order, h = angle * S + sample: pairs come grouped by sample, so each
-    # hypothesis's points form one contiguous segment (for reduceat) after a transpose.
-    yy = np.ascontiguousarray(y_all.T, dtype=np.float32).ravel()
-    zz = np.ascontiguousarray(z_all.T, dtype=np.float32).ravel()
-    xs = np.tile(np.abs(x) <= gripper.hand_height / 2 + r, O)
-    hh = (np.arange(O)[:, None] * S + owner[None, :]).ravel()
-    ok_all = frames.angle_ok[owner].T.ravel()
-    m = ok_all & (np.abs(yy) <= W + ft + r) & (zz >= t0 - fd - pd - r) & (zz <= fd + r)
-    yy, zz, xs, hh = yy[m], zz[m], xs[m], hh[m]
-    if len(hh) == 0:
+    # Angle-major (O,Lp) layout, hypothesis h = angle * S + sample: the pairs come grouped by
+    # sample, so each hypothesis's points form one contiguous run of the flattened arrays.
+    cos_t, sin_t = np.cos(frames.angles).T[:, owner], np.sin(frames.angles).T[:, owner]
+    z_all = (-(u[None, :] * cos_t + v[None, :] * sin_t)).astype(np.float32)
+    y_all = (v[None, :] * cos_t - u[None, :] * sin_t).astype(np.float32)
+    del cos_t, sin_t
+    m = frames.angle_ok.T[:, owner]
+    m &= np.abs(y_all) <= W + ft + r
+    m &= z_all >= t0 - fd - pd - r
+    m &= z_all <= fd + r
+    # Points per hypothesis (O,S): one pass over the mask, summed over each sample's pairs.
+    sample_starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+    counts = np.zeros((O, S), np.int64)
+    counts[:, owner[sample_starts]] = np.add.reduceat(m, sample_starts, axis=1, dtype=np.int64)
+    counts = counts.ravel()
+    hyp = np.flatnonzero(counts)              # (H,) hypothesis ids that have points
+    if len(hyp) == 0:
         return None
-    starts = np.flatnonzero(np.r_[True, hh[1:] != hh[:-1]])
-    hyp = hh[starts]                          # (H,) hypothesis ids that have points
-    seg = np.repeat(np.arange(len(hyp)), np.diff(np.r_[starts, len(hh)]))
+    yy, zz = y_all[m], z_all[m]
+    xs = np.broadcast_to(np.abs(x) <= gripper.hand_height / 2 + r, m.shape)[m]
+    seg = np.repeat(np.arange(len(hyp)), counts[hyp])
     return _HandPoints(yy, zz, xs, seg, hyp)
 
 
 def _collision_and_contact(hp: _HandPoints, cy, gripper, cfg):
     """Steps 2 and 3a, collision and where the push meets a point, per (hypothesis, placement):
-    blocked (H,P), a finger or the palm holds a point with the fingertips at init_bite; contact
-    (H,P) float64, the fingertip depth at which the push first touches a point (inf: none); and
-    |y - placement| (P,L) of the fingers' slab points, which the closing region reuses. One pass
-    over the (placement, point) pairs serves both, as GPD's finger_hand does."""
+    blocked (H,P), a finger or the palm holds a point with the fingertips at init_bite; and
+    contact (H,P) float64, the fingertip depth at which the push first touches a point (inf: none
+    before the fingers' full length, where the push ends anyway; also inf for hypotheses blocked
+    at every placement, which no step after uses). As GPD's finger_hand, over
+    the (placement, point) pairs, but each pass only over the points that can matter to it: a
+    point blocks only inside the hand's volume at init_bite, and stops the push only where it
+    lies ahead of a finger (in the fingers' slab) or of the palm by less than the finger length
+    (a contact at or beyond it changes nothing: the push is capped there, _push)."""
     H = len(hp.hyp)
     P = len(cy)
     r = cfg.point_radius
@@ -301,33 +310,36 @@ def _collision_and_contact(hp: _HandPoints, cy, gripper, cfg):
     t0 = cfg.init_bite
     yy, zz, xs, seg = hp.y, hp.z, hp.in_slab, hp.seg
     a_in, a_out = np.float32(W / 2 - r), np.float32(W / 2 + ft + r)
-    # Hand volume at the start (fingertips at t0) and what the push can run into, per point.
-    z_fing0 = (zz >= t0 - fd - r) & (zz <= t0 + r)
-    z_palm0 = (zz >= t0 - fd - pd - r) & (zz <= t0 - fd + r)
-    stop_f = np.where(zz > t0 + r, zz - np.float32(r), _INF)          # tip depth at finger contact
-    stop_p = np.where(zz > t0 - fd + r, zz + np.float32(fd - r), _INF)  # tip depth at palm contact
     blocked0 = np.zeros((P, H), bool)
     lim = np.full((P, H), _INF)
-    # Points in the fingers' slab (|x| <= hand_height / 2) meet fingers, palm and closing
-    # region; the rest of the palm's slab meets only the palm and skips the other work.
-    slab = np.flatnonzero(xs)
-    ady_slab = None
-    for sel, in_slab in ((slab, True), (np.flatnonzero(~xs), False)):
-        if len(sel) == 0:
-            continue
+    # Blocking at the start (fingertips at t0): the palm's volume, any slab; the fingers', theirs.
+    z_fing0 = (zz >= t0 - fd - r) & (zz <= t0 + r) & xs
+    z_palm0 = (zz >= t0 - fd - pd - r) & (zz <= t0 - fd + r)
+    sel = np.flatnonzero(z_fing0 | z_palm0)
+    if len(sel):
         st, rows = _segments(seg[sel])
         ady = np.abs(yy[sel][None, :] - cy[:, None])
-        palm = ady <= a_out
-        blk = palm & z_palm0[sel]
-        stop = np.where(palm, stop_p[sel], _INF)
-        if in_slab:
-            finger = palm & (ady >= a_in)
-            blk |= finger & z_fing0[sel]
-            np.minimum(stop, np.where(finger, stop_f[sel], _INF), out=stop)
-            ady_slab = ady
-        blocked0[:, rows] |= np.logical_or.reduceat(blk, st, axis=1)
-        lim[:, rows] = np.minimum(lim[:, rows], np.minimum.reduceat(stop, st, axis=1))
-    return blocked0.T, lim.T.astype(np.float64), ady_slab
+        lo = np.where(z_palm0[sel], np.float32(-1.0), a_in)  # the palm spans the fingers' gap, a finger not
+        blk = (ady <= a_out) & (ady >= lo[None, :])
+        blocked0[:, rows] = np.logical_or.reduceat(blk, st, axis=1)
+        del ady, blk
+    # The push: fingertip depth at first contact, a finger's (zz - r, points past the tips) or
+    # the palm's (zz + fd - r, points past its face); only those below the finger length count
+    # (the cut-offs 1 um generous: a stop within float32 rounding of the cap is computed as
+    # before), and only for hypotheses with a placement free at the start.
+    finger_stop = xs & (zz > t0 + r) & (zz < fd + r + _SLACK)
+    palm_stop = (zz > t0 - fd + r) & (zz < r + _SLACK)
+    free = ~blocked0.all(axis=0)
+    sel = np.flatnonzero((finger_stop | palm_stop) & free[seg])
+    if len(sel):
+        st, rows = _segments(seg[sel])
+        ady = np.abs(yy[sel][None, :] - cy[:, None])
+        fing = finger_stop[sel]  # the two ranges of depth do not overlap: one kind of stop per point
+        lo = np.where(fing, a_in, np.float32(-1.0))
+        stop_at = np.where(fing, zz[sel] - np.float32(r), zz[sel] + np.float32(fd - r))
+        stop = np.where((ady <= a_out) & (ady >= lo[None, :]), stop_at[None, :], _INF)
+        lim[:, rows] = np.minimum.reduceat(stop, st, axis=1)
+    return blocked0.T, lim.T.astype(np.float64)
 
 
 def _push(blocked, contact, origins, R, cy, table_plane, gripper, cfg):
@@ -345,9 +357,12 @@ def _push(blocked, contact, origins, R, cy, table_plane, gripper, cfg):
     return t_fin, ok, at_table
 
 
-def _closing_region(hp: _HandPoints, ady_slab, t_fin, gripper, cfg):
+def _closing_region(hp: _HandPoints, cy, t_fin, ok, gripper, cfg):
     """Step 4, closing region: per (hypothesis, placement) (H,P), the points between the fingers
-    once pushed: their count, their y extent (y_lo, y_hi) and the one nearest the palm (z_lo)."""
+    once pushed: their count, their y extent (y_lo, y_hi) and the one nearest the palm (z_lo),
+    where `ok` (H,P) (free, and the push reached init_bite); elsewhere 0, inf, -inf, inf. Only
+    the points of hypotheses with such a placement are visited (in clutter about a third), and
+    of those, the ones in the fingers' slab within the depths a push can reach."""
     H, P = t_fin.shape
     r = cfg.point_radius
     W, fd = gripper.max_width, gripper.finger_depth
@@ -356,16 +371,19 @@ def _closing_region(hp: _HandPoints, ady_slab, t_fin, gripper, cfg):
     y_lo = np.full((H, P), _INF)
     y_hi = np.full((H, P), -_INF)
     z_lo = np.full((H, P), _INF)  # the closing point nearest the palm: how deep the object sits in the hand
-    slab = np.flatnonzero(hp.in_slab)
-    if len(slab):
-        st, rows = _segments(hp.seg[slab])
-        ys, zs = hp.y[slab][None, :], hp.z[slab][None, :]
-        tf = t_fin.T[:, hp.seg[slab]]  # (P,L) fingertip depth of each point's hypothesis
-        close = ady_slab < a_in
+    zz = hp.z
+    # t_fin lies in [init_bite, finger_depth]: the region [t_fin - fd, t_fin] within [t0 - fd, fd].
+    live = ok.any(axis=1)
+    sel = np.flatnonzero(hp.in_slab & live[hp.seg] & (zz >= cfg.init_bite - fd - _SLACK) & (zz <= fd + _SLACK))
+    if len(sel):
+        st, rows = _segments(hp.seg[sel])
+        ys, zs = hp.y[sel][None, :], zz[sel][None, :]
+        tf = t_fin.T[:, hp.seg[sel]]  # (P,L) fingertip depth of each point's hypothesis
+        close = np.abs(ys - cy[:, None]) < a_in
         close &= zs >= tf - np.float32(fd)
         close &= zs <= tf
         del tf
-        n_close[rows] = np.add.reduceat(close.astype(np.float32), st, axis=1).T.astype(np.int64)
+        n_close[rows] = np.add.reduceat(close, st, axis=1, dtype=np.int64).T
         y_lo[rows] = np.minimum.reduceat(np.where(close, ys, _INF), st, axis=1).T
         y_hi[rows] = np.maximum.reduceat(np.where(close, ys, -_INF), st, axis=1).T
         z_lo[rows] = np.minimum.reduceat(np.where(close, zs, _INF), st, axis=1).T
@@ -376,7 +394,8 @@ def _pick(ok, y_lo, y_hi, cy):
     """Step 5, pick: one placement per hypothesis, the feasible one best centred on its closing
     points. Returns the hypothesis rows that have one and, for them, the placement index and the
     closing points' mid y."""
-    mid = (y_lo + y_hi) / 2
+    with np.errstate(invalid="ignore"):  # inf - inf where a placement holds no closing point: not ok
+        mid = (y_lo + y_hi) / 2
     off = np.where(ok, np.abs(mid - cy[None, :]), np.inf)
     best = np.argmin(off, axis=1)
     has = np.isfinite(off[np.arange(len(ok)), best])
@@ -416,15 +435,14 @@ def _search_chunk(frames: HandFrames, points, tree, radius, gripper, cfg, table_
     # (P,L) layout: each placement's row is contiguous, so the per-hypothesis reductions
     # (reduceat along axis 1) run over contiguous memory.
     cy = np.linspace(-W / 2, W / 2, P + 2)[1:-1].astype(np.float32)  # placements (P,)
-    blocked, contact, ady_slab = _collision_and_contact(hp, cy, gripper, cfg)
+    blocked, contact = _collision_and_contact(hp, cy, gripper, cfg)
 
     s_idx, o_idx = hp.hyp % S, hp.hyp // S
     R = hypothesis_rotations(frames)[s_idx, o_idx]  # (H,3,3)
     origins = frames.origins[s_idx]
     t_fin, ok, at_table = _push(blocked, contact, origins, R, cy, table_plane, gripper, cfg)
 
-    n_close, y_lo, y_hi, z_lo = _closing_region(hp, ady_slab, t_fin, gripper, cfg)
-    del ady_slab
+    n_close, y_lo, y_hi, z_lo = _closing_region(hp, cy, t_fin, ok, gripper, cfg)
     ok &= n_close >= cfg.min_points_closing
     depth_in_hand = t_fin - z_lo
     ok &= (depth_in_hand >= cfg.min_grasp_depth) | (at_table & (depth_in_hand >= cfg.min_grasp_depth_at_table))
