@@ -50,6 +50,9 @@ def _rebuild_tensor(storage: np.ndarray, offset: int, size, stride, *_rest) -> n
     last = int(offset) + sum((n - 1) * s for n, s in zip(size, stride))
     if last >= len(storage) or any(s < 0 for s in stride):
         raise ValueError("a tensor reaching past its storage")
+    if int(np.prod(size, dtype=object)) > len(storage):
+        # a broadcast (stride 0) tensor: weights never are one, and its copy could be any size
+        raise ValueError("a tensor with more values than its storage")
     view = np.lib.stride_tricks.as_strided(storage[int(offset):], size, [s * storage.itemsize for s in stride],
                                            writeable=False)
     return np.array(view, order="C")  # a copy; unlike ascontiguousarray, a 0-d tensor stays 0-d
@@ -99,7 +102,7 @@ def read_pt(path: str | Path, what: str) -> dict:
         root = pickles[0].split("/")[0]
         blob = _WeightsUnpickler(archive.read(pickles[0]), archive, root).load()
     except (pickle.UnpicklingError, zipfile.BadZipFile, ValueError, KeyError, EOFError, TypeError,
-            AttributeError, IndexError, OverflowError) as e:
+            AttributeError, IndexError, OverflowError, MemoryError, RecursionError) as e:
         raise InputError(f"{path}: not a {what} file we can read ({type(e).__name__}: {str(e)[:120]})") from None
     if not isinstance(blob, dict):
         raise InputError(f"{path}: not a {what} file (it holds a {type(blob).__name__}, not a dict)")

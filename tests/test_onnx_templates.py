@@ -69,6 +69,12 @@ class _Runs:
         return (os.system, ("touch pwned",))
 
 
+def test_a_broadcast_tensor_of_any_size_is_refused_not_allocated(tmp_path):
+    torch.save({"w": torch.zeros(1).expand(10 ** 6, 10 ** 6)}, tmp_path / "w.pt")   # stride 0: 8 TB as an array
+    with pytest.raises(InputError, match="more values than its storage"):
+        read_pt(tmp_path / "w.pt", "weights")
+
+
 def test_a_weights_file_that_names_a_function_is_refused_and_runs_nothing(tmp_path):
     path = tmp_path / "evil.pt"
     with zipfile.ZipFile(path, "w") as z:
