@@ -66,8 +66,8 @@ def parse_objects(data, source: str) -> list[ObjectInfo]:
 
 
 # Where objects.json's meshes may lie: relative entries name files in the repository's meshes/
-# (as mrgpd.sim.objects.MESHES_DIR; not imported, it loads PyBullet); absolute ones what
-# `mrgpd record` writes, pybullet_data's random_urdfs, or files in the dataset's own folder.
+# (the one definition; mrgpd.sim.objects reads it from here); absolute ones what `mrgpd record`
+# writes, pybullet_data's random_urdfs, or files in the dataset's own folder.
 MESHES_DIR = Path(__file__).resolve().parents[2] / "meshes"
 
 

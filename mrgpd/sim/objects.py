@@ -31,10 +31,8 @@ import pybullet_data
 
 from ..config import read_yaml_file
 from ..errors import InputError
-from ..io import MAX_MESH_BYTES, check_file, object_set_path
+from ..io import MAX_MESH_BYTES, MESHES_DIR, check_file, object_set_path
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-MESHES_DIR = REPO_ROOT / "meshes"
 SPLITS = ("train", "test", "unseen", "random_train")
 MAX_OBJECT_SETS = 64  # sets drawn together: each is read and checked, meshes and all
 
