@@ -19,6 +19,8 @@ from collections import defaultdict
 from pathlib import Path
 
 TERMS = ("loss", "loss_classifier", "loss_box_reg", "loss_mask", "loss_objectness", "loss_rpn_box_reg")
+#: fields of a "val" record that are counts or times, not rates: not drawn on the 0-1 axis
+VAL_COUNTS = ("images", "gt_instances", "pred_instances", "seconds_per_image")
 
 
 def read_log(path: Path, until: int | None = None) -> tuple[dict, dict]:
@@ -40,7 +42,7 @@ def read_log(path: Path, until: int | None = None) -> tuple[dict, dict]:
             if isinstance(r.get(k), (int, float)):
                 losses[k].append((step, float(r[k])))
         for k, v in (r.get("val") or {}).items():
-            if isinstance(v, (int, float)):
+            if isinstance(v, (int, float)) and k not in VAL_COUNTS:
                 val[k].append((step, float(v)))
     return losses, val
 
