@@ -74,9 +74,10 @@ def _needs_training_stack(e: ModuleNotFoundError) -> bool:
 def main(argv: list[str] | None = None) -> int:
     _quiet_openmp()
     argv = sys.argv[1:] if argv is None else list(argv)
-    command = _named_command(argv) or "?"
+    named = _named_command(argv)
+    command = named or "?"
     try:
-        parser = build_parser(_named_command(argv))
+        parser = build_parser(named)
         args = parser.parse_args(argv)
         if not args.command:
             parser.print_help()

@@ -126,7 +126,8 @@ def derived_file(network: str, weights: str | Path, export_version: int, setting
                  structure_of: Callable[[dict], dict], cut_template: Callable[[], object]) -> Path:
     """The cached ONNX file of `network` for `weights` (derived_path), made first where it is not
     there yet: the weights file is read with numpy (mrgpd.pt_files), `structure_of(its dict)` says
-    what the graph depends on (an InputError for a file not of this network), and the template
+    what the graph depends on (an InputError for a file not of this network, given here the
+    weights' path), and the template
     of that structure (mrgpd.onnx_templates: shipped, else one cut into the cache's templates/
     folder before) is filled with its tensors. Only where there is no such template is torch
     needed: `cut_template()` exports and cuts one, kept in the cache for the next weights."""
@@ -138,7 +139,10 @@ def derived_file(network: str, weights: str | Path, export_version: int, setting
     except OSError as e:
         raise InputError(f"{path.parent}: cannot make the ONNX cache folder ({e.strerror}; set MRGPD_CACHE)") from None
     blob = read_pt(weights, f"{network} weights")
-    structure = structure_of(blob)
+    try:
+        structure = structure_of(blob)
+    except InputError as e:
+        raise InputError(f"{weights}: {e}") from None
     state = blob.get("state_dict")
     if not isinstance(state, dict):
         raise InputError(f"{weights}: not an mrgpd {network} weights file (no state_dict)")

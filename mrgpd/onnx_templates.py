@@ -115,25 +115,25 @@ def _close(x: np.ndarray, a: np.ndarray) -> bool:
 def _candidates(state: dict[str, np.ndarray]) -> dict[int, list]:
     """Every (rule, make) a floating initializer may be made of, by the size of its value: each
     float32 tensor copied, each 4-d one standardised, each conv with each BatchNorm of its width
-    folded (`make()` computes the value, only when asked)."""
+    folded (`make()` computes the value with `_apply`, only when asked)."""
     floats = {k: v for k, v in state.items() if isinstance(v, np.ndarray) and v.dtype == np.float32}
     bns = [k[:-len(".running_var")] for k in floats if k.endswith(".running_var")]
     bns = [b for b in bns if all(f"{b}.{p}" in floats for p in ("weight", "bias", "running_mean"))]
-    by_size: dict[int, list] = {}
+    rules: list[tuple[int, dict]] = []   # (size of the value, rule)
     for k, v in floats.items():
-        by_size.setdefault(v.size, []).append(({"how": "copy", "key": k}, lambda k=k: floats[k]))
+        rules.append((v.size, {"how": "copy", "key": k}))
         if v.ndim != 4:
             continue
-        by_size[v.size].append(({"how": "standardise", "key": k}, lambda k=k: _standardise(floats[k])))
+        rules.append((v.size, {"how": "standardise", "key": k}))
         if not k.endswith(".weight"):
             continue
         for bn in bns:
             if floats[f"{bn}.running_var"].shape[0] == v.shape[0]:
                 r = {"conv": k[:-len(".weight")], "bn": bn}
-                by_size[v.size].append(({"how": "conv_bn_weight", **r},
-                                        lambda r=r: _conv_bn_weight(floats, r["conv"], r["bn"])))
-                by_size.setdefault(v.shape[0], []).append(({"how": "conv_bn_bias", **r},
-                                                           lambda r=r: _conv_bn_bias(floats, r["conv"], r["bn"])))
+                rules += [(v.size, {"how": "conv_bn_weight", **r}), (v.shape[0], {"how": "conv_bn_bias", **r})]
+    by_size: dict[int, list] = {}
+    for size, rule in rules:
+        by_size.setdefault(size, []).append((rule, lambda rule=rule: _apply(rule, floats)))
     return by_size
 
 

@@ -23,8 +23,7 @@ from .camera import (FOCAL_RANGE, check_intrinsics_sense, parse_camera, parse_ta
                      MAX_SKEW, check_camera_matrix)
 from .scenes import (read_rgbd_files, scene_depth_path, parse_objects, MESHES_DIR, mesh_roots,
                      object_set_path, object_set_folders, check_mesh_paths, build_frame, read_scene,
-                     read_configured_scene,
-                     write_scene, list_scenes)
+                     read_configured_scene, write_scene, list_scenes)
 from .clouds import (CLOUD_SUFFIXES, is_cloud_path, finite_points, check_cloud_scale, read_cloud, write_cloud)
 
 __all__ = ["MAX_JSON_BYTES", "MAX_CLOUD_BYTES", "MAX_MESH_BYTES", "check_file", "confined_path",
@@ -35,6 +34,5 @@ __all__ = ["MAX_JSON_BYTES", "MAX_CLOUD_BYTES", "MAX_MESH_BYTES", "check_file", 
            "check_intrinsics_sense", "parse_camera", "parse_table_height", "parse_intrinsics", "MAX_SKEW",
            "check_camera_matrix", "read_rgbd_files", "scene_depth_path", "parse_objects", "MESHES_DIR",
            "mesh_roots", "object_set_path", "object_set_folders", "check_mesh_paths", "build_frame",
-           "read_scene", "read_configured_scene", "write_scene", "list_scenes", "CLOUD_SUFFIXES", "is_cloud_path", "finite_points",
-           "check_cloud_scale",
-           "read_cloud", "write_cloud"]
+           "read_scene", "read_configured_scene", "write_scene", "list_scenes", "CLOUD_SUFFIXES", "is_cloud_path",
+           "finite_points", "check_cloud_scale", "read_cloud", "write_cloud"]

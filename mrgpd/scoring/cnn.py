@@ -27,7 +27,6 @@ from ..torch_utils import autocast, fp16_state, fp32_state, load_file, pick_devi
 from . import WEIGHTS_DIR, WEIGHTS_FORMAT, default_weights_path  # noqa: F401  (torch-free there; from here too)
 
 
-
 class LeNetScorerNet(nn.Module):
     """(B, C, S, S) float images in [0, 1] -> (B,) logits of "this grasp succeeds"."""
 

@@ -43,13 +43,7 @@ def derive_onnx(weights: str | Path) -> Path:
                              f"cutting one needs torch ({e}): pip install 'mrgpd[train]' once") from None
         return cut_template(weights)
 
-    def structure(blob: dict) -> dict:
-        try:
-            return weights_structure(blob)
-        except InputError as e:
-            raise InputError(f"{weights}: {e}") from None
-
-    return onnx_files.derived_file(NETWORK, weights, EXPORT_VERSION, {}, structure, cut)
+    return onnx_files.derived_file(NETWORK, weights, EXPORT_VERSION, {}, weights_structure, cut)
 
 
 def float_images(images) -> np.ndarray:

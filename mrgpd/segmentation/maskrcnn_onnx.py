@@ -59,13 +59,7 @@ def derive_onnx(weights: str | Path, seg: SegmentationConfig) -> Path:
                              f"one needs torch ({e}): pip install 'mrgpd[train]' once") from None
         return cut_template(weights, seg)
 
-    def structure(blob: dict) -> dict:
-        try:
-            return weights_structure(blob)
-        except InputError as e:
-            raise InputError(f"{weights}: {e}") from None
-
-    return onnx_files.derived_file(NETWORK, weights, EXPORT_VERSION, baked_settings(seg), structure, cut)
+    return onnx_files.derived_file(NETWORK, weights, EXPORT_VERSION, baked_settings(seg), weights_structure, cut)
 
 
 class OnnxMaskRCNNSegmenter:
