@@ -36,8 +36,6 @@ import onnxruntime as ort
 
 from .errors import InputError
 from .io import atomic_write_bytes, atomic_write_text, check_file, confined_path, read_bytes_limited
-from .onnx_templates import fill_template, save_template, shipped_template, template_key, template_name
-from .pt_files import float32_state, read_pt
 
 #: the custom metadata key of our ONNX files: a JSON object (network, version, settings, ...)
 METADATA_KEY = "mrgpd"
@@ -134,6 +132,9 @@ def derived_file(network: str, weights: str | Path, export_version: int, setting
     path = derived_path(network, weights, export_version, settings)
     if is_cached(path):
         return path
+    # Lazy: `import onnx` (for the templates) costs 1.0-1.4 s of a process's start, and a hit needs none of it.
+    from .onnx_templates import fill_template, save_template, shipped_template, template_key, template_name
+    from .pt_files import float32_state, read_pt
     try:
         (path.parent / "templates").mkdir(parents=True, exist_ok=True)
     except OSError as e:

@@ -295,12 +295,13 @@ from mrgpd.cli import main
 rc = main(["detect", sys.argv[1], "--json", sys.argv[2]])
 assert rc == 0, rc
 assert "torch" not in sys.modules, sorted(m for m in sys.modules if m.startswith("torch"))[:5]
+assert "onnx" not in sys.modules, "onnx (the templates' library, 1 s to import) imported with the files in the cache"
 """
 
 
 def test_detect_by_default_runs_onnx_without_importing_torch(cache, shipped_onnx, tmp_path):
     """The default config's `mrgpd detect` (runtime.backend: onnx) plans the shipped scene with
-    both networks on ONNX Runtime, and torch is never imported (the files are in the cache)."""
+    both networks on ONNX Runtime, and neither torch nor onnx is imported (the files are in the cache)."""
     assert Config().runtime.backend == "onnx"
     load_scorer(Config())  # the default scorer's file in the cache too
     env = dict(os.environ, MRGPD_CACHE=str(cache), OMP_NUM_THREADS="1")

@@ -7,8 +7,8 @@ is then still grasped, instead of ending a clutter-removal round with "nothing f
 
 For depth frames and for bare point clouds (docs/FORMATS.md, "Point clouds": `.pcd`/`.ply` input is
 never segmented by Mask R-CNN). The table is the support plane (mrgpd.support_plane); what
-lies above it is clustered with Open3D's DBSCAN (Euclidean clustering with a density
-floor). Clustering runs on voxel centroids, not raw points, so its cost does not grow
+lies above it is clustered with DBSCAN (Euclidean clustering with a density floor; `dbscan`,
+Open3D's `cluster_dbscan` in numpy and scipy, the same labels). Clustering runs on voxel centroids, not raw points, so its cost does not grow
 with the image resolution; every point inherits its voxel's cluster.
 
 A cluster that is a wall (`wall_clusters`: within cfg.wall_thickness of one plane that
@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from ..config import Config, SegmentationConfig
@@ -112,19 +114,54 @@ def wall_clusters(points: np.ndarray, labels: np.ndarray, clusters: np.ndarray, 
     return out
 
 
+def dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
+    """DBSCAN labels (N,) int64 of (N,3) `points` (metres): Open3D's `cluster_dbscan`, the same
+    labels, vectorised. A point is core when at least `min_points` points (itself included) lie
+    within `eps` of it; clusters are the connected groups of core points (linked within eps),
+    numbered 0.. in the order of their lowest point index, as Open3D's scan finds them; a non-core
+    point within eps of a core point joins the lowest-numbered such cluster (the one whose
+    expansion reaches it first there); the rest are noise, -1.
+
+    Ours rather than Open3D's: importing open3d costs a process 1.0-1.7 s and about 100 MB, on
+    every frame whose masks leave points to cluster."""
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    n = len(points)
+    labels = np.full(n, -1, np.int64)
+    if n == 0:
+        return labels
+    pairs = cKDTree(points).query_pairs(eps, output_type="ndarray")            # (P,2), i < j
+    core = 1 + np.bincount(pairs.reshape(-1), minlength=n) >= min_points
+    core_idx = np.flatnonzero(core)
+    if len(core_idx) == 0:
+        return labels
+    position = np.full(n, -1, np.int64)
+    position[core_idx] = np.arange(len(core_idx))
+    linked = pairs[core[pairs[:, 0]] & core[pairs[:, 1]]]
+    graph = coo_matrix((np.ones(len(linked), np.int8), (position[linked[:, 0]], position[linked[:, 1]])),
+                       shape=(len(core_idx), len(core_idx)))
+    count, component = connected_components(graph, directed=False)
+    _, first = np.unique(component, return_index=True)   # core_idx ascending: each one's lowest index
+    rank = np.empty(count, np.int64)
+    rank[np.argsort(core_idx[first], kind="stable")] = np.arange(count)
+    labels[core_idx] = rank[component]
+    # Border points: the lowest cluster among their core neighbours.
+    lowest = np.full(n, count, np.int64)
+    for a, b in ((0, 1), (1, 0)):
+        edge = core[pairs[:, a]] & ~core[pairs[:, b]]
+        np.minimum.at(lowest, pairs[edge, b], labels[pairs[edge, a]])
+    border = ~core & (lowest < count)
+    labels[border] = lowest[border]
+    return labels
+
+
 def _cluster_voxels(points: np.ndarray, cfg: SegmentationConfig) -> tuple[np.ndarray, np.ndarray]:
     """DBSCAN on voxel centroids: (voxel labels (V,), inverse (N,) voxel of each point)."""
-    import open3d as o3d  # lazy: 1.3 s to import, for the clustering only
-
     _, inverse, counts = np.unique(voxel_keys(points, cfg.cluster_voxel), return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
     centroids = np.zeros((len(counts), 3))
     np.add.at(centroids, inverse, points)
     centroids /= counts[:, None]
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(centroids))
-    voxel_labels = np.asarray(pcd.cluster_dbscan(eps=cfg.cluster_eps, min_points=cfg.cluster_density,
-                                                 print_progress=False), dtype=np.int64)
-    return voxel_labels, inverse
+    return dbscan(centroids, cfg.cluster_eps, cfg.cluster_density), inverse
 
 
 class GeometricSegmenter:
