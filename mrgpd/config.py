@@ -242,6 +242,12 @@ class CandidatesConfig:
     # Views no table calibrated: grasps tolerant at this wider fraction come before those tolerant
     # only at depth_tolerance (a third of the benchmark's Gamma draws lie beyond 3 %); 0: off.
     depth_tolerance_wide: float = 0.06
+    # Views no table calibrated: a tolerant grasp must also, with the scene the whole fraction
+    # farther than measured (the hand then shallowest on its target), still close one pad on
+    # antipodal_min_contacts observed points of its target whose normals face that pad within
+    # friction_deg (GPD's half grasp): a shallow hand holds the target's top face and nothing to
+    # squeeze. False: the closing region's point count alone, as before.
+    depth_tolerance_far_contacts: bool = True
 
 
 @dataclass(frozen=True)

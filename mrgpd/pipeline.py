@@ -197,7 +197,8 @@ class GraspPipeline:
         box (world frame) are dropped. `calibrated`: the view's depth scale was measured against a
         stated table, so the best are checked against candidates.depth_tolerance_calibrated alone
         and get no guarded overshoot; else against candidates.depth_tolerance_wide, then
-        depth_tolerance, whose range error their overshoot covers. Returns (best, its
+        depth_tolerance (with candidates.depth_tolerance_far_contacts' half-grasp test), whose
+        range error their overshoot covers. Returns (best, its
         depth-tolerant flags, candidates, {"table_plane", "num_samples", "support",
         "grasps_guarded_overshoot"})."""
         counts: dict = {}
@@ -234,7 +235,8 @@ class GraspPipeline:
         fraction = c.depth_tolerance_calibrated if calibrated else c.depth_tolerance
         with timer("screening"):   # the wide check only where no table calibrated the view
             best, best_tolerant = self.selector.select(cands, objects, geometry.collider, approach_viewpoint,
-                                                       fraction, 0.0 if calibrated else c.depth_tolerance_wide)
+                                                       fraction, 0.0 if calibrated else c.depth_tolerance_wide,
+                                                       far_contacts=c.depth_tolerance_far_contacts and not calibrated)
         # No guarded overshoot after a calibration against the stated table: the depth then needs
         # no reach past the pose, and aiming 2 x 1 % past it emptied GIGA's closes on thin upright
         # objects (packed with the table, seed 3, 13 rounds: 55/62 with it, 62/62 without).

@@ -217,3 +217,43 @@ def test_a_grasp_tolerant_at_the_wide_factor_comes_before_a_better_scored_one_to
     assert wide.scores.tolist() == [0.8] and flags.tolist() == [True]
     # The default wide fraction, candidates.depth_tolerance_wide (6 %), it passes too.
     assert selector.select(grasps, objects, collider, CAMERA, 0.015)[0].scores.tolist() == [0.8]
+
+
+def test_a_hand_that_a_farther_scene_leaves_on_the_top_face_lacks_the_far_contacts_grade():
+    """An 8 cm tall box seen from straight above, 1 cm (x) by 3 cm (y), its top and its two y
+    faces observed with their normals. Two top-down grasps closing across y: one with its
+    fingertips 1.65 cm below the top, one 3 cm. With the scene 3 % farther (the hand 1.56 cm up
+    the line of sight) the first one's fingertips are 0.9 mm below the top and its closing region
+    holds the top face alone, no point facing a pad: tolerant on its point count (grade 1), not
+    with the far-scene half-grasp test (grade 2). The deeper one still meets both faces there
+    and has grade 2."""
+    xs, ys, zs = np.arange(-0.005, 0.0051, 0.002), np.arange(-0.015, 0.0151, 0.002), np.arange(0.0, 0.0781, 0.002)
+    top = np.stack(np.meshgrid(xs, ys, [0.08], indexing="ij"), -1).reshape(-1, 3)
+    sides = [np.stack(np.meshgrid(xs, [y], zs, indexing="ij"), -1).reshape(-1, 3) for y in (-0.015, 0.015)]
+    points = np.concatenate([top] + sides)
+    normals = np.concatenate([np.tile([0.0, 0.0, 1.0], (len(top), 1)), np.tile([0.0, -1.0, 0.0], (len(sides[0]), 1)),
+                              np.tile([0.0, 1.0, 0.0], (len(sides[1]), 1))])
+    camera_above = np.array([0.0, 0.0, 0.6])
+    collider = SceneCollider(points, TABLE)
+    objects = [ObjectCloud(1, "box", points, normals, np.full(len(points), -1))]
+    half_depth = GRIPPER.closing_region_half_extents()[2]                  # the closing region's reach from the centre
+    poses = np.stack([make_transform(R_CLOSE_ALONG_Y, [0.0, 0.0, 0.08 - tip + half_depth]) for tip in (0.0165, 0.03)])
+    grasps = GraspSet(poses, [0.03, 0.03], [0.9, 0.8], [1, 1])
+    cfg = CandidatesConfig()
+    counted, _ = depth_tolerant(grasps, objects, collider, camera_above, GRIPPER, cfg, 0.03)
+    np.testing.assert_array_equal(counted, [True, True])
+    graded, backoff = depth_tolerant(grasps, objects, collider, camera_above, GRIPPER, cfg, 0.03, far_contacts=True)
+    np.testing.assert_array_equal(graded, [1, 2])      # 2: the far-scene half grasp too
+    np.testing.assert_array_equal(backoff, [0.0, 0.0])
+    np.testing.assert_array_equal(tolerant_among_best(grasps, objects, collider, camera_above, GRIPPER, cfg, 0.03,
+                                                      far_contacts=True)[0], [1, 2])
+    # Through the selector: the better-scored shallow grasp is no longer the one preferred; it
+    # stays tolerant, ranked below the other.
+    from mrgpd.screening import GraspSelector
+    from mrgpd.config import ScreeningConfig
+    best, flags = GraspSelector(ScreeningConfig(), cfg, GRIPPER).select(grasps, objects, collider, camera_above, 0.03,
+                                                                        wide_fraction=0.0, far_contacts=True)
+    assert flags[0] and best.scores[0] == 0.8
+    best, _ = GraspSelector(ScreeningConfig(), cfg, GRIPPER).select(grasps, objects, collider, camera_above, 0.03,
+                                                                    wide_fraction=0.0)
+    assert best.scores[0] == 0.9

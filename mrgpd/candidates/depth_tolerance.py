@@ -13,7 +13,13 @@ is *tolerant* when, for every scale in [1 - d, 1 + d] (in steps no longer than a
 thickness, so no obstacle thinner than a finger lies unseen between two checked positions),
 (1) the open hand comes in along its approach and reaches the pose without touching the
 observed scene or the table, and (2) its closing region, fully open, still holds
-`min_points_closing` points of its target. The hand search pushes each hand forward to the
+`min_points_closing` points of its target; optionally (`far_contacts`, for views no table
+calibrated) (3) with the scene the whole fraction farther than measured, where the hand sits
+shallowest on its target, one pad still meets `antipodal_min_contacts` observed points of the
+target whose normals face it within the friction cone (GPD's half grasp; `faces_target`). On the
+100 recorded test scenes without a table, 27 of the 34 chosen grasps that failed on the true
+meshes were free but closed on no antipodal contact, most of them with the scene farther than
+measured: the hand held the target's top face. The hand search pushes each hand forward to the
 first contact, so a scene that is nearer than measured would meet the palm or the fingertips:
 where the pose itself fails, it is backed off along its approach by half and then all of the
 largest shift's part along the approach, and the first back-off that passes is the grasp
@@ -32,6 +38,7 @@ from ..geometry import backed_off
 from ..gripper import GripperGeometry
 from ..parallel import map_in_threads, split_ranges
 from ..types import GraspSet, ObjectCloud
+from .antipodal import antipodal_test
 from .collision import SceneCollider, boxes_below_plane
 from .local_frame import ball_pairs_unordered
 
@@ -104,28 +111,54 @@ def holds_target(poses: np.ndarray, target_ids: np.ndarray, points: dict[int, np
     return held
 
 
+def faces_target(poses: np.ndarray, target_ids: np.ndarray, objects: dict[int, ObjectCloud], gripper: GripperGeometry,
+                 cfg: CandidatesConfig) -> np.ndarray:
+    """(N,) True where, at each pose (N,4,4), at least one pad meets cfg.antipodal_min_contacts
+    observed points of its target (`objects`: instance id -> cloud with normals) whose normals
+    face that pad within cfg.friction_deg (mrgpd.candidates.antipodal: a half or a full grasp on
+    what the view saw). A target without normals is not judged (True). One frame, metres."""
+    out = np.zeros(len(poses), bool)
+    for iid in np.unique(target_ids):
+        sel = np.flatnonzero(target_ids == iid)
+        o = objects.get(int(iid))
+        if o is None or len(o.points) == 0:
+            continue
+        if o.normals is None:
+            out[sel] = True
+            continue
+        res = antipodal_test(poses[sel], np.asarray(o.points, np.float64), np.asarray(o.normals, np.float64), gripper,
+                             cfg.friction_deg, cfg.antipodal_min_contacts, cfg.contact_thresh)
+        out[sel] = (res.left >= cfg.antipodal_min_contacts) | (res.right >= cfg.antipodal_min_contacts)
+    return out
+
+
 BACKOFF_LEVELS = 2   # back-offs tried after the pose itself: half and all of the shift along the approach
 
 
 def depth_tolerant(grasps: GraspSet, objects: list[ObjectCloud], collider: SceneCollider, viewpoint: np.ndarray,
-                   gripper: GripperGeometry, cfg: CandidatesConfig, fraction: float) -> tuple[np.ndarray, np.ndarray]:
-    """((N,) bool, (N,) m): whether each grasp, at its pose or backed off along its approach,
-    passes both tests of the module docstring at every range scale in [1 - fraction, 1 + fraction]
-    about `viewpoint` (3,), its target being the object cloud with its instance id (a grasp whose
-    target is not among `objects` is not tolerant); and the back-off (m) that passed (0 where none
-    did). All inputs in one frame, metres."""
+                   gripper: GripperGeometry, cfg: CandidatesConfig, fraction: float,
+                   far_contacts: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """((N,) int8 grade, (N,) m back-off): whether each grasp, at its pose or backed off along its
+    approach, passes the first two tests of the module docstring at every range scale in
+    [1 - fraction, 1 + fraction] about `viewpoint` (3,) (grade 1), and, with `far_contacts`, the
+    third too (grade 2; 0: neither), its target being the object cloud with its instance id (a
+    grasp whose target is not among `objects` is not tolerant); and the back-off (m) that gave its
+    grade (0 where none did). One pass gives both grades: a grade-1 grasp is backed off further
+    only in search of grade 2. All inputs in one frame, metres."""
     n = len(grasps)
-    tolerant, backoff = np.zeros(n, bool), np.zeros(n)
+    grade, backoff = np.zeros(n, np.int8), np.zeros(n)
     if n == 0:
-        return tolerant, backoff
+        return grade, backoff
+    top = 2 if far_contacts else 1
     poses = np.asarray(grasps.poses, dtype=np.float64)
     offsets = range_scale_offsets(poses, viewpoint, fraction, gripper.finger_thickness)  # (K,N,3)
     K = len(offsets)
     # The largest shift's part along the approach (towards the palm when the scene is nearer).
     along = np.abs(np.einsum("knj,nj->kn", offsets, poses[:, :3, 2])).max(axis=0)
     points = {o.instance_id: np.asarray(o.points, np.float64) for o in objects if len(o.points)}
+    clouds = {o.instance_id: o for o in objects}
     for level in range(BACKOFF_LEVELS + 1):
-        rows = np.flatnonzero(~tolerant & np.isin(grasps.instance_ids, list(points)))
+        rows = np.flatnonzero((grade < top) & np.isin(grasps.instance_ids, list(points)))
         if level > 0:
             rows = rows[along[rows] > 0]
         if len(rows) == 0:
@@ -140,28 +173,38 @@ def depth_tolerant(grasps: GraspSet, objects: list[ObjectCloud], collider: Scene
             shifted[:, :3, 3] += offsets[:, rows[sel]].reshape(-1, 3)
             free = collider.approach_free(shifted, gripper, cfg.approach_distance).reshape(K, len(sel))
             held[sel] = free.all(axis=0)
-        tolerant[rows[held]] = True
-        backoff[rows[held]] = b[held]
-    return tolerant, backoff
+        got = np.where(held, 1, 0).astype(np.int8)
+        if far_contacts and held.any():   # the hand moved towards the camera: the scene farther than measured
+            sel = np.flatnonzero(held)
+            far = moved[sel].copy()
+            far[:, :3, 3] += offsets[-1, rows[sel]]   # range_scale_offsets' last row: -fraction (p - c)
+            got[sel[faces_target(far, grasps.instance_ids[rows[sel]], clouds, gripper, cfg)]] = 2
+        better = got > grade[rows]
+        grade[rows[better]] = got[better]
+        backoff[rows[better]] = b[better]
+    return grade, backoff
 
 
 def tolerant_among_best(grasps: GraspSet, objects: list[ObjectCloud], collider: SceneCollider,
                         viewpoint: np.ndarray | None, gripper: GripperGeometry, cfg: CandidatesConfig,
-                        fraction: float | None = None, threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """((N,) bool, (N,) m): depth-tolerant grasps among each target's cfg.depth_tolerance_top_k
-    best-scored ones, such that the best-scored tolerant grasp of every target that has one is
-    marked, and each one's back-off along its approach; all False when the range scale error
-    `fraction` (default cfg.depth_tolerance) is 0 or there is no viewpoint.
+                        fraction: float | None = None, threads: int = 1,
+                        far_contacts: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """((N,) int8 grade, (N,) m): depth_tolerant's grade of grasps among each target's
+    cfg.depth_tolerance_top_k best-scored ones, such that the best-scored grasp of each grade
+    of every target that has one is graded, and each one's back-off along its approach; all 0
+    when the range scale error `fraction` (default cfg.depth_tolerance) is 0 or there is no
+    viewpoint. `far_contacts`: grade 2 for depth_tolerant's third test.
 
     A target's grasps are checked best first in widening rank blocks (4, 12, top_k), stopping
-    at the first block that holds a tolerant one: the grasp chosen is the one a check of all
-    top_k would choose, at a fraction of its cost. Grasps left unchecked are False. `threads`
+    at the first block that holds one of the top grade: the grasps chosen are the ones a check
+    of all top_k would choose, at a fraction of its cost. Grasps left unchecked are 0. `threads`
     parts of a block are checked side by side (each verdict depends on its grasp alone)."""
     n = len(grasps)
-    out, backoff = np.zeros(n, bool), np.zeros(n)
+    grade, backoff = np.zeros(n, np.int8), np.zeros(n)
     fraction = cfg.depth_tolerance if fraction is None else fraction
     if n == 0 or fraction <= 0.0 or viewpoint is None:
-        return out, backoff
+        return grade, backoff
+    top = 2 if far_contacts else 1
     order = np.lexsort((-grasps.scores, grasps.instance_ids))   # by target, best first within each
     ids_sorted = grasps.instance_ids[order]
     first = np.r_[0, np.flatnonzero(np.diff(ids_sorted)) + 1]
@@ -175,14 +218,15 @@ def tolerant_among_best(grasps: GraspSet, objects: list[ObjectCloud], collider: 
             rows = order[block]
             parts = split_ranges(len(rows), threads, min_part=8)
             verdicts = map_in_threads(lambda j: depth_tolerant(grasps[rows[parts[j][0]:parts[j][1]]], objects, collider,
-                                                               viewpoint, gripper, cfg, fraction), len(parts), threads)
-            out[rows] = np.concatenate([v[0] for v in verdicts])
+                                                               viewpoint, gripper, cfg, fraction, far_contacts),
+                                      len(parts), threads)
+            grade[rows] = np.concatenate([v[0] for v in verdicts])
             backoff[rows] = np.concatenate([v[1] for v in verdicts])
             found = np.zeros(len(first), bool)
-            found[target_of[block][out[rows]]] = True
+            found[target_of[block][grade[rows] >= top]] = True
             open_target &= ~found
         lo = hi
-    return out, backoff
+    return grade, backoff
 
 
 def clear_of_table(grasps: GraspSet, objects: list[ObjectCloud], table_plane: np.ndarray | None,

@@ -35,7 +35,7 @@ class GraspSelector:
 
     def select(self, scored: GraspSet, objects: list[ObjectCloud], collider: SceneCollider,
                viewpoint: np.ndarray | None, fraction: float | None = None,
-               wide_fraction: float | None = None) -> tuple[GraspSet, np.ndarray]:
+               wide_fraction: float | None = None, far_contacts: bool = False) -> tuple[GraspSet, np.ndarray]:
         """(best grasp per target, best first; (T,) bool: depth-tolerant) from scored candidates.
         `viewpoint`: where range errors run along (None: no depth-tolerance check); `fraction`:
         the range scale error checked either way (default candidates.depth_tolerance);
@@ -43,22 +43,35 @@ class GraspSelector:
         candidates.depth_tolerance_wide; the pipeline gives 0 for a calibrated view). Each
         target's grasp is its best one tolerant at the wide fraction, else its best tolerant one,
         else its best one whose hand clears the table at every scale checked, else its best; given
-        at the pose that passed (backed off along its approach where it had to be)."""
+        at the pose that passed (backed off along its approach where it had to be). `far_contacts`:
+        the tolerant ones that also pass the half-grasp test with the scene farther than measured
+        (mrgpd.candidates.depth_tolerance; the pipeline asks it for views no table calibrated) come
+        before those tolerant without it at the same fraction. Targets are ranked by that
+        preference, then by score."""
         fraction = self.candidates.depth_tolerance if fraction is None else fraction
         wide_fraction = self.candidates.depth_tolerance_wide if wide_fraction is None else wide_fraction
-        wide, backoff = np.zeros(len(scored), bool), np.zeros(len(scored))
-        if wide_fraction > fraction:   # the wide check first; the plain one for targets it left without a grasp
-            wide, backoff = tolerant_among_best(scored, objects, collider, viewpoint, self.gripper,
-                                                self.candidates, wide_fraction, threads=self.threads)
-        rest = np.flatnonzero(~np.isin(scored.instance_ids, scored.instance_ids[wide]))
-        tolerant = wide.copy()
-        tolerant[rest], backoff[rest] = tolerant_among_best(scored[rest], objects, collider, viewpoint, self.gripper,
-                                                            self.candidates, fraction, threads=self.threads)
+        # The wide fraction before the plain one, the plain one only for the targets the wide one
+        # left without a tolerant grasp; at each, the grasps that also pass the far-scene contacts
+        # (grade 2, where asked) before those that do not (a target none of whose grasps passes
+        # that test keeps a collision-free tolerant one, ranked below the targets that have one).
+        fractions = (wide_fraction, fraction) if wide_fraction > fraction else (fraction,)
+        grades = 2 if far_contacts else 1
+        tier, backoff = np.zeros(len(scored), np.int64), np.zeros(len(scored))
+        for level, f in enumerate(fractions):
+            rest = np.flatnonzero(~np.isin(scored.instance_ids, scored.instance_ids[tier > 0]))
+            if len(rest) == 0:
+                break
+            grade, b = tolerant_among_best(scored[rest], objects, collider, viewpoint, self.gripper, self.candidates, f,
+                                           threads=self.threads, far_contacts=far_contacts)
+            ok = grade > 0
+            tier[rest[ok]] = 1 + (len(fractions) - 1 - level) * grades + grade[ok]
+            backoff[rest[ok]] = b[ok]
+        tolerant = tier > 0
         clear, clear_backoff = clear_of_table(scored, objects, collider.table_plane, viewpoint, self.gripper,
                                               self.candidates, fraction)
         backoff = np.where(tolerant, backoff, np.where(clear, clear_backoff, 0.0))
         if np.any(backoff > 0):
             scored = GraspSet(backed_off(scored.poses, backoff), scored.widths, scored.scores, scored.instance_ids,
                               scored.frame)
-        best, tier = select_best_per_target(scored, prefer=np.where(wide, 3, np.where(tolerant, 2, clear.astype(np.int64))))
-        return best, tier >= 2
+        best, best_tier = select_best_per_target(scored, prefer=np.where(tolerant, tier, clear.astype(np.int64)))
+        return best, best_tier >= 2
