@@ -266,7 +266,7 @@ class GraspPipeline:
         with timer("cloud"):  # before anything reads the depth: every stage sees the calibrated one
             frame, depth_scale = calibrate_frame(frame, self.cfg.perception, table_prior)
         if self.cfg.runtime.threads > 1:
-            # The scene cloud needs no masks: it is made (numpy and Open3D, mostly one core) while
+            # The scene cloud needs no masks: it is made (numpy and scipy, mostly one core) while
             # the Mask R-CNN runs; "cloud" is then what is left of it after the masks, plus the crops.
             with ThreadPoolExecutor(max_workers=1) as pool:
                 with timer("segmentation"):

@@ -109,16 +109,22 @@ def labelled_box_grasps() -> tuple[GraspSet, np.ndarray]:
 
 
 @pytest.mark.parametrize("channels", [15, 3])
-def test_shipped_weights_classify_a_labelled_set(channels):
-    """Accuracy at 0.5 on a balanced labelled set, computed here (not the training run's figure)."""
+def test_shipped_weights_rank_a_labelled_set(channels):
+    """The ranking of a balanced labelled set, computed here (not the training run's figure):
+    the planner ranks candidates by score and thresholds none, so what is held is the order.
+    Every good grasp scores at least 0.85 and above every grasp over bare table; the area under
+    the ROC curve is at least 0.95. The 15-channel scorer trained beside household objects
+    (session 20) gives the eight empty hands over bare table 0.53-0.72 (the earlier one 0.22-0.37),
+    hands the sampler never makes (it needs target points between the fingers): at 0.5 its
+    accuracy on this set is 0.62, so a score is a rank here, not a probability."""
     cfg = with_values(Config(), {"descriptors.channels": channels, "runtime.precision": "fp32"})
     grasps, labels = labelled_box_grasps()
     scores = load_scorer(cfg).score(fixture_images(cfg, grasps), grasps)
-    accuracy = np.mean((scores >= 0.5) == labels)
-    # Measured at this commit: 24/24 with either weights file (good ones 0.85-1.0, bad ones
-    # at most 0.44); the floor is the old held-out requirement.
-    assert accuracy > 0.7, (accuracy, np.round(scores, 2))
-    assert scores[labels == 1].min() > scores[labels == 0][:8].max()  # every good grasp above bare table
+    good, bad = scores[labels == 1], scores[labels == 0]
+    auc = np.mean(good[:, None] > bad[None, :])
+    assert auc >= 0.95, (auc, np.round(scores, 2))
+    assert good.min() >= 0.85, np.round(scores, 2)
+    assert good.min() > bad[:8].max()  # every good grasp above bare table
 
 
 @pytest.mark.parametrize("channels,precision,backend", [(15, "bf16", "torch"), (15, "fp32", "torch"), (3, "bf16", "torch"),
