@@ -132,9 +132,9 @@ def derived_file(network: str, weights: str | Path, export_version: int, setting
     path = derived_path(network, weights, export_version, settings)
     if is_cached(path):
         return path
-    # Lazy: `import onnx` (for the templates) costs 1.0-1.4 s of a process's start, and a hit needs none of it.
-    from .onnx_templates import fill_template, save_template, shipped_template, template_key, template_name
-    from .pt_files import float32_state, read_pt
+    from .onnx_templates import (fill_template, save_template, shipped_template,  # lazy: imports onnx, 1.0-1.4 s;
+                                 template_key, template_name)                     # a cache hit needs none of it
+    from .pt_files import float32_state, read_pt  # lazy: only a cache miss reads the weights
     try:
         (path.parent / "templates").mkdir(parents=True, exist_ok=True)
     except OSError as e:
