@@ -142,7 +142,7 @@ candidates:
   depth_tolerance_calibrated: 0.01
   depth_tolerance_top_k: 32
   depth_tolerance_wide: 0.06
-  depth_tolerance_far_contacts: true
+  depth_tolerance_far_contacts: false
 descriptors:
   image_size: 60
   channels: 15

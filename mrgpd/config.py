@@ -242,12 +242,14 @@ class CandidatesConfig:
     # Views no table calibrated: grasps tolerant at this wider fraction come before those tolerant
     # only at depth_tolerance (a third of the benchmark's Gamma draws lie beyond 3 %); 0: off.
     depth_tolerance_wide: float = 0.06
-    # Views no table calibrated: a tolerant grasp must also, with the scene the whole fraction
-    # farther than measured (the hand then shallowest on its target), still close one pad on
-    # antipodal_min_contacts observed points of its target whose normals face that pad within
-    # friction_deg (GPD's half grasp): a shallow hand holds the target's top face and nothing to
-    # squeeze. False: the closing region's point count alone, as before.
-    depth_tolerance_far_contacts: bool = True
+    # Views no table calibrated, when true: at each fraction the tolerant grasps that also, with
+    # the scene the whole fraction farther than measured (the hand then shallowest on its target),
+    # close one pad on antipodal_min_contacts observed target points whose normals face it within
+    # friction_deg (GPD's half grasp) come first; a shallow hand holds a top face and nothing to
+    # squeeze. Off by default: with the scorer shipped since session 20 it gains no top-1 offline
+    # (0.67 either way, collision-free 0.825 -> 0.811); with the earlier one it took top-1 from
+    # 0.66 to 0.72 (docs/RESULTS.md, "The far-scene contacts").
+    depth_tolerance_far_contacts: bool = False
 
 
 @dataclass(frozen=True)
