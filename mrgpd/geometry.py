@@ -284,6 +284,16 @@ def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return (idx[:, 0] * span[1] + idx[:, 1]) * span[2] + idx[:, 2]
 
 
+def voxel_centroids(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """The mean of the (N,3) points in each occupied voxel of edge `voxel_size` (m), in
+    voxel_keys' order: ((V,3) centroids, (N,) the voxel of each point)."""
+    _, inverse, counts = np.unique(voxel_keys(points, voxel_size), return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    centroids = np.zeros((len(counts), 3))
+    np.add.at(centroids, inverse, points)
+    return centroids / counts[:, None], inverse
+
+
 def voxel_downsample(points: np.ndarray, voxel_size: float,
                      normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """One point per occupied voxel (the first one met), so each kept point is a real

@@ -197,8 +197,8 @@ class GraspPipeline:
         box (world frame) are dropped. `calibrated`: the view's depth scale was measured against a
         stated table, so the best are checked against candidates.depth_tolerance_calibrated alone
         and get no guarded overshoot; else against candidates.depth_tolerance_wide, then
-        depth_tolerance (with candidates.depth_tolerance_far_contacts' half-grasp test), whose
-        range error their overshoot covers. Returns (best, its
+        depth_tolerance (with candidates.depth_tolerance_far_contacts' half-grasp test where it
+        is on), whose range error their overshoot covers. Returns (best, its
         depth-tolerant flags, candidates, {"table_plane", "num_samples", "support",
         "grasps_guarded_overshoot"})."""
         counts: dict = {}

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from mrgpd import io
-from mrgpd.geometry import voxel_keys
+from mrgpd.geometry import voxel_centroids
 from mrgpd.perception import depth_to_points
 from mrgpd.segmentation.geometric import dbscan
 
@@ -56,11 +56,7 @@ def test_the_labels_are_open3ds():
         eps, min_points = float(rng.uniform(0.004, 0.02)), int(rng.integers(1, 12))
         np.testing.assert_array_equal(dbscan(p, eps, min_points), reference(p, eps, min_points))
     points, _ = depth_to_points(io.read_scene(SCENE))
-    points = points[np.all(np.isfinite(points), axis=1)]
-    _, inverse, counts = np.unique(voxel_keys(points, 0.003), return_inverse=True, return_counts=True)
-    centroids = np.zeros((len(counts), 3))
-    np.add.at(centroids, inverse.reshape(-1), points)
-    centroids /= counts[:, None]
+    centroids, _ = voxel_centroids(points[np.all(np.isfinite(points), axis=1)], 0.003)
     labels = dbscan(centroids, 0.01, 5)
     assert labels.max() >= 1
     np.testing.assert_array_equal(labels, reference(centroids, 0.01, 5))

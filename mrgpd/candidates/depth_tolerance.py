@@ -135,6 +135,11 @@ def faces_target(poses: np.ndarray, target_ids: np.ndarray, objects: dict[int, O
 BACKOFF_LEVELS = 2   # back-offs tried after the pose itself: half and all of the shift along the approach
 
 
+def top_grade(far_contacts: bool) -> int:
+    """The highest grade depth_tolerant gives: 2 with the far-scene contacts' test, else 1."""
+    return 2 if far_contacts else 1
+
+
 def depth_tolerant(grasps: GraspSet, objects: list[ObjectCloud], collider: SceneCollider, viewpoint: np.ndarray,
                    gripper: GripperGeometry, cfg: CandidatesConfig, fraction: float,
                    far_contacts: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -149,7 +154,7 @@ def depth_tolerant(grasps: GraspSet, objects: list[ObjectCloud], collider: Scene
     grade, backoff = np.zeros(n, np.int8), np.zeros(n)
     if n == 0:
         return grade, backoff
-    top = 2 if far_contacts else 1
+    top = top_grade(far_contacts)
     poses = np.asarray(grasps.poses, dtype=np.float64)
     offsets = range_scale_offsets(poses, viewpoint, fraction, gripper.finger_thickness)  # (K,N,3)
     K = len(offsets)
@@ -173,7 +178,7 @@ def depth_tolerant(grasps: GraspSet, objects: list[ObjectCloud], collider: Scene
             shifted[:, :3, 3] += offsets[:, rows[sel]].reshape(-1, 3)
             free = collider.approach_free(shifted, gripper, cfg.approach_distance).reshape(K, len(sel))
             held[sel] = free.all(axis=0)
-        got = np.where(held, 1, 0).astype(np.int8)
+        got = held.astype(np.int8)
         if far_contacts and held.any():   # the hand moved towards the camera: the scene farther than measured
             sel = np.flatnonzero(held)
             far = moved[sel].copy()
@@ -204,7 +209,7 @@ def tolerant_among_best(grasps: GraspSet, objects: list[ObjectCloud], collider: 
     fraction = cfg.depth_tolerance if fraction is None else fraction
     if n == 0 or fraction <= 0.0 or viewpoint is None:
         return grade, backoff
-    top = 2 if far_contacts else 1
+    top = top_grade(far_contacts)
     order = np.lexsort((-grasps.scores, grasps.instance_ids))   # by target, best first within each
     ids_sorted = grasps.instance_ids[order]
     first = np.r_[0, np.flatnonzero(np.diff(ids_sorted)) + 1]

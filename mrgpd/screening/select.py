@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..candidates.collision import SceneCollider
-from ..candidates.depth_tolerance import clear_of_table, tolerant_among_best
+from ..candidates.depth_tolerance import clear_of_table, tolerant_among_best, top_grade
 from ..config import CandidatesConfig, ScreeningConfig
 from ..geometry import backed_off
 from ..gripper import GripperGeometry
@@ -55,7 +55,7 @@ class GraspSelector:
         # (grade 2, where asked) before those that do not (a target none of whose grasps passes
         # that test keeps a collision-free tolerant one, ranked below the targets that have one).
         fractions = (wide_fraction, fraction) if wide_fraction > fraction else (fraction,)
-        grades = 2 if far_contacts else 1
+        grades = top_grade(far_contacts)
         tier, backoff = np.zeros(len(scored), np.int64), np.zeros(len(scored))
         for level, f in enumerate(fractions):
             rest = np.flatnonzero(~np.isin(scored.instance_ids, scored.instance_ids[tier > 0]))

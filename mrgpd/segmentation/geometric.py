@@ -8,8 +8,9 @@ is then still grasped, instead of ending a clutter-removal round with "nothing f
 For depth frames and for bare point clouds (docs/FORMATS.md, "Point clouds": `.pcd`/`.ply` input is
 never segmented by Mask R-CNN). The table is the support plane (mrgpd.support_plane); what
 lies above it is clustered with DBSCAN (Euclidean clustering with a density floor; `dbscan`,
-Open3D's `cluster_dbscan` in numpy and scipy, the same labels). Clustering runs on voxel centroids, not raw points, so its cost does not grow
-with the image resolution; every point inherits its voxel's cluster.
+Open3D's `cluster_dbscan` in numpy and scipy, the same labels). Clustering runs on voxel
+centroids, not raw points, so its cost does not grow with the image resolution; every point
+inherits its voxel's cluster.
 
 A cluster that is a wall (`wall_clusters`: within cfg.wall_thickness of one plane that
 stands steeper than 45 degrees, and wider than the gripper's opening in both directions of that
@@ -30,7 +31,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from ..config import Config, SegmentationConfig
-from ..geometry import transform_points, voxel_keys
+from ..geometry import transform_points, voxel_centroids
 from ..gripper import GripperGeometry
 from ..perception import crop_workspace, depth_to_points
 from ..support_plane import SupportPlane, find_support_plane
@@ -156,11 +157,7 @@ def dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
 
 def _cluster_voxels(points: np.ndarray, cfg: SegmentationConfig) -> tuple[np.ndarray, np.ndarray]:
     """DBSCAN on voxel centroids: (voxel labels (V,), inverse (N,) voxel of each point)."""
-    _, inverse, counts = np.unique(voxel_keys(points, cfg.cluster_voxel), return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    centroids = np.zeros((len(counts), 3))
-    np.add.at(centroids, inverse, points)
-    centroids /= counts[:, None]
+    centroids, inverse = voxel_centroids(points, cfg.cluster_voxel)
     return dbscan(centroids, cfg.cluster_eps, cfg.cluster_density), inverse
 
 
